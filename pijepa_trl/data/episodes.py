@@ -1,0 +1,264 @@
+"""The one on-disk episode format every source is converted to.
+
+Layout of a store ``ROOT``::
+
+    ROOT/store.json                      {"format": "pijepa_trl.episodes/1", ...}
+    ROOT/episodes/<episode_id>/
+        pixels.npy       (T, H, W, 3) uint8
+        pose.npy         (T, 3) float64, x, y in metres, yaw in radians
+        placeholder.npy  (T,) bool, True for frames that carry no image (all-white tails)
+        episode.json     id, source, split, instructions, metadata
+
+Each episode folder is written under a temporary name and renamed into place
+only when complete, so an interrupted writer never leaves an episode that
+loads. Arrays are opened memory-mapped: a store may be larger than RAM.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pijepa_trl.io import atomic_path, atomic_write_json
+
+STORE_FORMAT = "pijepa_trl.episodes/1"
+SPLITS = ("train", "val", "test")
+_SAFE_ID = re.compile(r"[^A-Za-z0-9_.=-]+")
+
+
+def safe_episode_id(raw: str) -> str:
+    """A file-system-safe form of an episode id (keeps letters, digits, ``_.=-``)."""
+    safe = _SAFE_ID.sub("_", raw).strip("._")
+    if not safe:
+        raise ValueError(f"episode id {raw!r} has no usable characters")
+    return safe
+
+
+@dataclass
+class Episode:
+    """One episode: frames, poses, instructions and metadata.
+
+    Attributes:
+        episode_id: unique within a store.
+        pixels: (T, H, W, 3) uint8 RGB frames.
+        pose: (T, 3) float64 poses (x, y metres; yaw radians).
+        instructions: the episode's instructions (alternatives; one is drawn per sample).
+        split: ``"train"``, ``"val"`` or ``"test"``.
+        source: where it came from (``"navworld"``, ``"cast_filtered_dataset"``, ``"gnm"``...).
+        placeholder: (T,) bool, True for frames without a real image.
+        metadata: JSON-serialisable extras (``normalization_factor``, ``metres_per_step``...).
+    """
+
+    episode_id: str
+    pixels: np.ndarray
+    pose: np.ndarray
+    instructions: list[str] = field(default_factory=list)
+    split: str = "train"
+    source: str = ""
+    placeholder: np.ndarray | None = None
+    metadata: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.pose = np.asarray(self.pose)
+        if self.placeholder is None:
+            self.placeholder = np.zeros(len(self.pose), dtype=bool)
+        self.validate()
+
+    def __len__(self) -> int:
+        return int(self.pose.shape[0])
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first field that breaks the format."""
+        name = f"episode {self.episode_id!r}"
+        px, pose = self.pixels, self.pose
+        if px.ndim != 4 or px.shape[-1] != 3:
+            raise ValueError(f"{name}: pixels must be (T, H, W, 3), found shape {tuple(px.shape)}")
+        if px.dtype != np.uint8:
+            raise ValueError(f"{name}: pixels must be uint8, found {px.dtype}")
+        if pose.ndim != 2 or pose.shape[1] != 3:
+            raise ValueError(f"{name}: pose must be (T, 3) as (x, y, yaw), found {tuple(pose.shape)}")
+        if len(px) != len(pose):
+            raise ValueError(f"{name}: {len(px)} frames but {len(pose)} poses")
+        if len(pose) == 0:
+            raise ValueError(f"{name}: has no steps")
+        if not np.isfinite(pose).all():
+            raise ValueError(f"{name}: pose holds NaN/inf at steps {np.nonzero(~np.isfinite(pose).all(1))[0][:5]}")
+        if self.placeholder.shape != (len(pose),):
+            raise ValueError(
+                f"{name}: placeholder must be ({len(pose)},), found {tuple(self.placeholder.shape)}"
+            )
+        if self.split not in SPLITS:
+            raise ValueError(f"{name}: split must be one of {SPLITS}, found {self.split!r}")
+        if not all(isinstance(s, str) for s in self.instructions):
+            raise ValueError(f"{name}: instructions must be strings, found {self.instructions!r}")
+
+    def info(self) -> dict:
+        """The JSON part of the episode (everything but the arrays)."""
+        return {
+            "episode_id": self.episode_id,
+            "length": len(self),
+            "image_shape": list(self.pixels.shape[1:]),
+            "instructions": list(self.instructions),
+            "split": self.split,
+            "source": self.source,
+            "metadata": self.metadata,
+        }
+
+    def to_tensordict(self):
+        """A TensorDict with batch size [T]: ``pixels``, ``pose``, ``placeholder``.
+
+        Instructions and metadata are not per step; read them from the episode.
+        """
+        import torch
+        from tensordict import TensorDict
+
+        from pijepa_trl import keys
+
+        return TensorDict(
+            {
+                keys.PIXELS: torch.from_numpy(np.ascontiguousarray(self.pixels)),
+                keys.POSE: torch.from_numpy(np.ascontiguousarray(self.pose)),
+                "placeholder": torch.from_numpy(np.ascontiguousarray(self.placeholder)),
+            },
+            batch_size=[len(self)],
+        )
+
+
+def _init_store(root: Path, **store_meta) -> None:
+    meta_path = root / "store.json"
+    if meta_path.exists():
+        found = json.loads(meta_path.read_text()).get("format")
+        if found != STORE_FORMAT:
+            raise ValueError(f"{root}: expected an episode store of format {STORE_FORMAT!r}, found {found!r}")
+        return
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(meta_path, {"format": STORE_FORMAT, **store_meta})
+
+
+def write_episode(root: str | os.PathLike, episode: Episode, *, overwrite: bool = False) -> Path:
+    """Write ``episode`` into the store at ``root`` (created if needed), atomically.
+
+    Returns the episode's folder. Raises ``FileExistsError`` if an episode with
+    the same id exists, unless ``overwrite``.
+    """
+    root = Path(root)
+    _init_store(root)
+    episode.validate()
+    folder = root / "episodes" / safe_episode_id(episode.episode_id)
+    if folder.exists() and not overwrite:
+        raise FileExistsError(f"{folder}: episode {episode.episode_id!r} already exists")
+    with atomic_path(folder) as tmp:
+        tmp.mkdir()
+        np.save(tmp / "pixels.npy", np.ascontiguousarray(episode.pixels))
+        np.save(tmp / "pose.npy", np.asarray(episode.pose, dtype=np.float64))
+        np.save(tmp / "placeholder.npy", np.asarray(episode.placeholder, dtype=bool))
+        (tmp / "episode.json").write_text(json.dumps(episode.info(), indent=1) + "\n")
+    return folder
+
+
+class EpisodeStore:
+    """Read access to an episode store: by index, by id, by split, by window.
+
+    Arrays are memory-mapped; nothing is loaded until indexed.
+
+    Example:
+        >>> import tempfile
+        >>> root = tempfile.mkdtemp()
+        >>> ep = Episode("ep0", np.zeros((5, 8, 8, 3), np.uint8), np.zeros((5, 3)), ["go forward"])
+        >>> _ = write_episode(root, ep)
+        >>> store = EpisodeStore(root)
+        >>> len(store), store.info(0)["instructions"], store.frames(0, 1, 3).shape
+        (1, ['go forward'], (2, 8, 8, 3))
+    """
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        meta_path = self.root / "store.json"
+        if not meta_path.exists():
+            raise FileNotFoundError(f"{self.root}: not an episode store (no store.json)")
+        found = json.loads(meta_path.read_text()).get("format")
+        if found != STORE_FORMAT:
+            raise ValueError(f"{self.root}: expected store format {STORE_FORMAT!r}, found {found!r}")
+        ep_dir = self.root / "episodes"
+        folders = sorted(ep_dir.iterdir()) if ep_dir.exists() else []
+        # Only complete episodes: a temporary folder of an interrupted writer starts with ".tmp".
+        self._folders = [f for f in folders if not f.name.startswith(".") and (f / "episode.json").exists()]
+        self._infos = [json.loads((f / "episode.json").read_text()) for f in self._folders]
+        self._by_id = {info["episode_id"]: i for i, info in enumerate(self._infos)}
+
+    def __len__(self) -> int:
+        return len(self._folders)
+
+    def __iter__(self) -> Iterator[Episode]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def info(self, index: int) -> dict:
+        """The JSON part of episode ``index`` (id, length, instructions, split, metadata)."""
+        return self._infos[index]
+
+    @property
+    def infos(self) -> Sequence[dict]:
+        """The JSON part of every episode, in store order."""
+        return self._infos
+
+    def index_of(self, episode_id: str) -> int:
+        """Store index of the episode with id ``episode_id``."""
+        try:
+            return self._by_id[episode_id]
+        except KeyError:
+            raise KeyError(f"{self.root}: no episode with id {episode_id!r}") from None
+
+    def indices(self, split: str | None = None) -> list[int]:
+        """Indices of the episodes of ``split`` (all when None)."""
+        if split is not None and split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS} or None, found {split!r}")
+        return [i for i, info in enumerate(self._infos) if split is None or info["split"] == split]
+
+    def lengths(self) -> np.ndarray:
+        """(E,) number of steps of every episode."""
+        return np.array([info["length"] for info in self._infos], dtype=np.int64)
+
+    def _array(self, index: int, name: str) -> np.ndarray:
+        return np.load(self._folders[index] / f"{name}.npy", mmap_mode="r")
+
+    def pixels(self, index: int) -> np.ndarray:
+        """(T, H, W, 3) uint8, memory-mapped."""
+        return self._array(index, "pixels")
+
+    def pose(self, index: int) -> np.ndarray:
+        """(T, 3) float64, memory-mapped."""
+        return self._array(index, "pose")
+
+    def placeholder(self, index: int) -> np.ndarray:
+        """(T,) bool, memory-mapped."""
+        return self._array(index, "placeholder")
+
+    def frames(self, index: int, start: int, stop: int) -> np.ndarray:
+        """Frames ``start:stop`` of episode ``index`` as an in-memory (stop-start, H, W, 3) array."""
+        length = self._infos[index]["length"]
+        if not 0 <= start < stop <= length:
+            raise IndexError(
+                f"episode {self._infos[index]['episode_id']!r}: window [{start}, {stop}) "
+                f"outside its {length} steps"
+            )
+        return np.array(self.pixels(index)[start:stop])
+
+    def __getitem__(self, index: int) -> Episode:
+        info = self._infos[index]
+        return Episode(
+            episode_id=info["episode_id"],
+            pixels=self.pixels(index),
+            pose=self.pose(index),
+            instructions=list(info["instructions"]),
+            split=info["split"],
+            source=info.get("source", ""),
+            placeholder=self.placeholder(index),
+            metadata=dict(info.get("metadata", {})),
+        )
