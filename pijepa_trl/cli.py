@@ -38,7 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="pijepa",
         description="Policy-guided world-model planning for language-conditioned navigation.",
     )
-    parser.add_argument("--version", action="version", version=f"pijepa_trl {pijepa_trl.__version__}")
+    parser.add_argument(
+        "--version", action="version", version=f"pijepa_trl {pijepa_trl.__version__}"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         if _available(name):

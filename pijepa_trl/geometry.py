@@ -156,9 +156,7 @@ def actions_to_poses(
     return torch.cat((first, later), dim=-2)
 
 
-def start_to_local(
-    actions: torch.Tensor, *, circle_tol: float | None = CIRCLE_TOL
-) -> torch.Tensor:
+def start_to_local(actions: torch.Tensor, *, circle_tol: float | None = CIRCLE_TOL) -> torch.Tensor:
     """The paper's transform T: policy (start-frame) chunk -> world-model (local) actions.
 
     ``phi_t = sum_{tau<t} atan2(sin dpsi_tau, cos dpsi_tau)`` and
@@ -175,9 +173,7 @@ def start_to_local(
     return torch.cat((rotate(actions[..., :2], -phi), actions[..., 2:]), dim=-1)
 
 
-def local_to_start(
-    actions: torch.Tensor, *, circle_tol: float | None = CIRCLE_TOL
-) -> torch.Tensor:
+def local_to_start(actions: torch.Tensor, *, circle_tol: float | None = CIRCLE_TOL) -> torch.Tensor:
     """Inverse of :func:`start_to_local`: world-model (local) actions -> policy chunk."""
     _check_actions(actions, circle_tol)
     phi = _headings_before_each_step(torch.atan2(actions[..., 2], actions[..., 3]))
@@ -188,6 +184,8 @@ def relative_poses(poses: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
     """Express poses (..., T, 3) in the body frame of ``origin`` (..., 3)."""
     check_last_dim(poses, 3, "poses", "(..., T, 3)")
     check_last_dim(origin, 3, "origin", "(..., 3)")
-    xy = rotate(poses[..., :2] - origin[..., None, :2], -origin[..., None, 2].expand_as(poses[..., 0]))
+    xy = rotate(
+        poses[..., :2] - origin[..., None, :2], -origin[..., None, 2].expand_as(poses[..., 0])
+    )
     yaw = wrap_angle(poses[..., 2] - origin[..., None, 2])
     return torch.cat((xy, yaw[..., None]), dim=-1)

@@ -71,7 +71,9 @@ class BoundsNormalizer:
                 f"found shape {tuple(self.low.shape)}"
             )
         if (self.high < self.low).any():
-            raise ValueError(f"high < low somewhere: low={self.low.tolist()}, high={self.high.tolist()}")
+            raise ValueError(
+                f"high < low somewhere: low={self.low.tolist()}, high={self.high.tolist()}"
+            )
 
     @classmethod
     def fit(
@@ -166,7 +168,9 @@ class BoundsNormalizer:
     def from_state_dict(cls, state: dict) -> BoundsNormalizer:
         """Inverse of :meth:`state_dict`."""
         if state.get("format") != _FORMAT:
-            raise ValueError(f"expected a normaliser of format {_FORMAT!r}, found {state.get('format')!r}")
+            raise ValueError(
+                f"expected a normaliser of format {_FORMAT!r}, found {state.get('format')!r}"
+            )
         return cls(
             low=torch.tensor(state["low"]),
             high=torch.tensor(state["high"]),

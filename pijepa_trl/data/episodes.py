@@ -82,13 +82,17 @@ class Episode:
         if px.dtype != np.uint8:
             raise ValueError(f"{name}: pixels must be uint8, found {px.dtype}")
         if pose.ndim != 2 or pose.shape[1] != 3:
-            raise ValueError(f"{name}: pose must be (T, 3) as (x, y, yaw), found {tuple(pose.shape)}")
+            raise ValueError(
+                f"{name}: pose must be (T, 3) as (x, y, yaw), found {tuple(pose.shape)}"
+            )
         if len(px) != len(pose):
             raise ValueError(f"{name}: {len(px)} frames but {len(pose)} poses")
         if len(pose) == 0:
             raise ValueError(f"{name}: has no steps")
         if not np.isfinite(pose).all():
-            raise ValueError(f"{name}: pose holds NaN/inf at steps {np.nonzero(~np.isfinite(pose).all(1))[0][:5]}")
+            raise ValueError(
+                f"{name}: pose holds NaN/inf at steps {np.nonzero(~np.isfinite(pose).all(1))[0][:5]}"
+            )
         if self.placeholder.shape != (len(pose),):
             raise ValueError(
                 f"{name}: placeholder must be ({len(pose)},), found {tuple(self.placeholder.shape)}"
@@ -135,7 +139,9 @@ def _init_store(root: Path, **store_meta) -> None:
     if meta_path.exists():
         found = json.loads(meta_path.read_text()).get("format")
         if found != STORE_FORMAT:
-            raise ValueError(f"{root}: expected an episode store of format {STORE_FORMAT!r}, found {found!r}")
+            raise ValueError(
+                f"{root}: expected an episode store of format {STORE_FORMAT!r}, found {found!r}"
+            )
         return
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_json(meta_path, {"format": STORE_FORMAT, **store_meta})
@@ -184,11 +190,15 @@ class EpisodeStore:
             raise FileNotFoundError(f"{self.root}: not an episode store (no store.json)")
         found = json.loads(meta_path.read_text()).get("format")
         if found != STORE_FORMAT:
-            raise ValueError(f"{self.root}: expected store format {STORE_FORMAT!r}, found {found!r}")
+            raise ValueError(
+                f"{self.root}: expected store format {STORE_FORMAT!r}, found {found!r}"
+            )
         ep_dir = self.root / "episodes"
         folders = sorted(ep_dir.iterdir()) if ep_dir.exists() else []
         # Only complete episodes: a temporary folder of an interrupted writer starts with ".tmp".
-        self._folders = [f for f in folders if not f.name.startswith(".") and (f / "episode.json").exists()]
+        self._folders = [
+            f for f in folders if not f.name.startswith(".") and (f / "episode.json").exists()
+        ]
         self._infos = [json.loads((f / "episode.json").read_text()) for f in self._folders]
         self._by_id = {info["episode_id"]: i for i, info in enumerate(self._infos)}
 
