@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import re
+from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,8 @@ from pijepa_trl.io import atomic_path, atomic_write_json
 
 STORE_FORMAT = "pijepa_trl.episodes/1"
 SPLITS = ("train", "val", "test")
+#: How many memory-mapped arrays an EpisodeStore keeps open at once.
+_OPEN_MEMMAPS = 96
 _SAFE_ID = re.compile(r"[^A-Za-z0-9_.=-]+")
 
 
@@ -111,6 +114,7 @@ class Episode:
             "instructions": list(self.instructions),
             "split": self.split,
             "source": self.source,
+            "num_placeholder": int(np.count_nonzero(self.placeholder)),
             "metadata": self.metadata,
         }
 
@@ -201,6 +205,8 @@ class EpisodeStore:
         ]
         self._infos = [json.loads((f / "episode.json").read_text()) for f in self._folders]
         self._by_id = {info["episode_id"]: i for i, info in enumerate(self._infos)}
+        # A few recently used memmaps stay open (each holds a file descriptor).
+        self._open: OrderedDict[tuple[int, str], np.ndarray] = OrderedDict()
 
     def __len__(self) -> int:
         return len(self._folders)
@@ -236,7 +242,16 @@ class EpisodeStore:
         return np.array([info["length"] for info in self._infos], dtype=np.int64)
 
     def _array(self, index: int, name: str) -> np.ndarray:
-        return np.load(self._folders[index] / f"{name}.npy", mmap_mode="r")
+        key = (index, name)
+        arr = self._open.get(key)
+        if arr is None:
+            arr = np.load(self._folders[index] / f"{name}.npy", mmap_mode="r")
+            self._open[key] = arr
+            if len(self._open) > _OPEN_MEMMAPS:
+                self._open.popitem(last=False)
+        else:
+            self._open.move_to_end(key)
+        return arr
 
     def pixels(self, index: int) -> np.ndarray:
         """(T, H, W, 3) uint8, memory-mapped."""
