@@ -39,3 +39,8 @@ PLAN_MEAN = (PLANNER, "mean")  # (..., H, A) final sampling mean
 PLAN_STD = (PLANNER, "std")  # (..., H, A) final sampling std
 PLAN_COSTS = (PLANNER, "costs")  # (..., J, N) cost of every candidate
 PLAN_COST = (PLANNER, "cost")  # (...,) cost of the selected plan
+PRIOR_MEAN = (PLANNER, "prior_mean")  # (..., H, A) initial sampling mean (from the prior)
+PRIOR_STD = (PLANNER, "prior_std")  # (..., H, A) initial sampling std, after clamping
+
+# torchrl's InitTracker flag: True on the first step of an episode
+IS_INIT = "is_init"
