@@ -44,3 +44,7 @@ PRIOR_STD = (PLANNER, "prior_std")  # (..., H, A) initial sampling std, after cl
 
 # torchrl's InitTracker flag: True on the first step of an episode
 IS_INIT = "is_init"
+
+# Policy training batches, under ("policy", ...)
+POLICY_TARGET = (POLICY, "target_chunk")  # (..., H, 4) normalised start-frame chunk (diffusion target)
+HISTORY_MASK = (POLICY, "history_mask")  # (..., w) bool, False for padded history frames
