@@ -1,0 +1,26 @@
+"""The one trainer shared by the world model and the policy."""
+
+from pijepa_trl.training.checkpoint import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_NAME,
+    config_to_dict,
+    load_checkpoint,
+    save_checkpoint,
+)
+from pijepa_trl.training.config import TrainerConfig
+from pijepa_trl.training.distributed import DistInfo, init_distributed
+from pijepa_trl.training.schedule import warmup_cosine
+from pijepa_trl.training.trainer import Trainer
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_NAME",
+    "DistInfo",
+    "Trainer",
+    "TrainerConfig",
+    "config_to_dict",
+    "init_distributed",
+    "load_checkpoint",
+    "save_checkpoint",
+    "warmup_cosine",
+]

@@ -1,0 +1,121 @@
+"""Resumable training checkpoints: one atomic file holding everything needed.
+
+A checkpoint is a dict saved with :func:`pijepa_trl.io.atomic_torch_save`:
+
+* ``format``: :data:`CHECKPOINT_FORMAT`;
+* ``kind``: what was trained (``"world_model"``, ``"policy"``, ...);
+* ``model_config``: the JSON-able config of the trained component;
+* ``model``: its ``state_dict`` (parameters and buffers, e.g. latent statistics);
+* ``extras``: JSON-able extras, e.g. the action normaliser's ``state_dict()``;
+* ``trainer_config``, ``optimizer``, ``scheduler``, ``rng``, ``step``: the resume state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from pijepa_trl.io import atomic_torch_save
+
+CHECKPOINT_FORMAT = "pijepa_trl.checkpoint/1"
+#: File name of the resumable checkpoint inside a trainer's ``out_dir``.
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+def config_to_dict(config: Any) -> dict:
+    """A plain dict from a dataclass config, a dict, or None (empty dict).
+
+    Example:
+        >>> from pijepa_trl.training import TrainerConfig
+        >>> config_to_dict(TrainerConfig(steps=3))["steps"]
+        3
+    """
+    if config is None:
+        return {}
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        return _plain(dataclasses.asdict(config))
+    if isinstance(config, dict):
+        return _plain(dict(config))
+    raise TypeError(
+        f"config: expected a dataclass instance or a dict, found {type(config).__name__}"
+    )
+
+
+def _plain(obj: Any) -> Any:
+    """Tuples -> lists recursively, so configs compare equal after a save/load round trip."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
+    """Write ``state`` (a checkpoint dict, see module doc) to ``path`` atomically."""
+    state = dict(state)
+    state["format"] = CHECKPOINT_FORMAT
+    atomic_torch_save(path, state)
+
+
+def config_mismatch(found: dict, expected: dict) -> list[str]:
+    """Human-readable differences ``key: checkpoint=... expected=...`` between two configs."""
+    diffs = []
+    for key in sorted(set(found) | set(expected)):
+        a, b = found.get(key, "<missing>"), expected.get(key, "<missing>")
+        if a != b:
+            diffs.append(f"{key}: checkpoint={a!r} expected={b!r}")
+    return diffs
+
+
+def load_checkpoint(
+    path: str | os.PathLike,
+    expected_config: Any = None,
+    *,
+    expected_kind: str | None = None,
+    map_location: str | torch.device = "cpu",
+) -> dict:
+    """Load a checkpoint written by the trainer and check it is the one expected.
+
+    Args:
+        path: the checkpoint file, or a trainer ``out_dir`` holding ``checkpoint.pt``.
+        expected_config: a dataclass or dict; when given, the stored ``model_config``
+            must equal it, otherwise a ``ValueError`` lists every differing field.
+        expected_kind: when given, the stored ``kind`` must equal it.
+        map_location: passed to ``torch.load``.
+
+    Returns:
+        The checkpoint dict (see the module docstring).
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as e:  # noqa: BLE001 - re-raised with the path
+        raise ValueError(
+            f"{path}: not a readable torch checkpoint ({type(e).__name__}: {e})"
+        ) from e
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise ValueError(
+            f"{path}: expected a checkpoint of format {CHECKPOINT_FORMAT!r}, found {found!r}"
+        )
+    if expected_kind is not None and state.get("kind") != expected_kind:
+        raise ValueError(
+            f"{path}: expected a {expected_kind!r} checkpoint, found kind {state.get('kind')!r}"
+        )
+    if expected_config is not None:
+        diffs = config_mismatch(state.get("model_config", {}), config_to_dict(expected_config))
+        if diffs:
+            raise ValueError(
+                f"{path}: checkpoint was trained with another config; differing fields: "
+                + "; ".join(diffs)
+                + ". Build the model from the checkpoint's model_config, or point to the right checkpoint."
+            )
+    return state

@@ -1,0 +1,101 @@
+"""Data parallelism under ``torchrun``: rank discovery, parameter broadcast, gradient averaging.
+
+Gradients are averaged explicitly after ``backward`` (one flattened all-reduce)
+rather than through ``torch.nn.parallel.DistributedDataParallel``: loss modules
+hold a reference to the bare model, so a DDP wrapper would be bypassed. The
+result is the same synchronous data parallelism. CPU uses the ``gloo`` backend,
+CUDA ``nccl``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    """Where this process sits in a data-parallel run."""
+
+    rank: int = 0
+    """Global rank of this process."""
+    world_size: int = 1
+    """Number of processes."""
+    local_rank: int = 0
+    """Rank on this node (selects the CUDA device)."""
+
+    @property
+    def is_main(self) -> bool:
+        """True on the process that logs, evaluates and checkpoints."""
+        return self.rank == 0
+
+    @property
+    def enabled(self) -> bool:
+        """True when more than one process takes part."""
+        return self.world_size > 1
+
+
+def init_distributed(device: str | torch.device = "cpu") -> DistInfo:
+    """Join the process group described by torchrun's environment, if any.
+
+    Without ``WORLD_SIZE`` (or with ``WORLD_SIZE=1``) nothing is initialised.
+    """
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    rank = int(os.environ["RANK"])
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if not dist.is_initialized():
+        backend = "nccl" if torch.device(device).type == "cuda" else "gloo"
+        dist.init_process_group(backend=backend)
+    return DistInfo(rank=rank, world_size=world, local_rank=local_rank)
+
+
+def broadcast_parameters(module: torch.nn.Module, info: DistInfo) -> None:
+    """Copy rank 0's parameters and buffers to every rank."""
+    if not info.enabled:
+        return
+    with torch.no_grad():
+        for t in list(module.parameters()) + list(module.buffers()):
+            dist.broadcast(t.data, src=0)
+
+
+def average_gradients(params: list[torch.nn.Parameter], info: DistInfo) -> None:
+    """Average ``.grad`` of ``params`` over ranks (missing grads count as zeros)."""
+    if not info.enabled:
+        return
+    grads = []
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        grads.append(p.grad)
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+    flat /= info.world_size
+    offset = 0
+    for g in grads:
+        n = g.numel()
+        g.copy_(flat[offset : offset + n].view_as(g))
+        offset += n
+
+
+def barrier(info: DistInfo) -> None:
+    """Wait for every rank (no-op in a single process)."""
+    if info.enabled:
+        dist.barrier()
+
+
+def shard_batch(batch, info: DistInfo):
+    """This rank's contiguous shard of a global batch (a TensorDict with batch dim 0)."""
+    if not info.enabled:
+        return batch
+    total = batch.batch_size[0]
+    if total % info.world_size:
+        raise ValueError(
+            f"batch_size: expected a multiple of the world size {info.world_size}, found {total}"
+        )
+    per = total // info.world_size
+    return batch[info.rank * per : (info.rank + 1) * per]

@@ -1,0 +1,320 @@
+"""The one training loop shared by the world model and the policy."""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from tqdm.auto import tqdm
+
+from pijepa_trl.training.checkpoint import (
+    CHECKPOINT_NAME,
+    config_mismatch,
+    config_to_dict,
+    load_checkpoint,
+    save_checkpoint,
+)
+from pijepa_trl.training.config import TrainerConfig
+from pijepa_trl.training.distributed import (
+    DistInfo,
+    average_gradients,
+    barrier,
+    broadcast_parameters,
+    init_distributed,
+    shard_batch,
+)
+from pijepa_trl.training.schedule import warmup_cosine
+
+#: Trainer-config fields that change the optimisation: a resumed run must keep them.
+_RESUME_FIELDS = (
+    "steps",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "betas",
+    "warmup_steps",
+    "min_lr_ratio",
+    "grad_clip",
+    "seed",
+)
+
+
+def _param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW groups: decay on matrices, none on biases / norms / 1-d parameters."""
+    decay, no_decay = [], []
+    for p in model.parameters():
+        if not p.requires_grad:
+            continue
+        (decay if p.ndim >= 2 else no_decay).append(p)
+    groups = [{"params": decay, "weight_decay": weight_decay}]
+    if no_decay:
+        groups.append({"params": no_decay, "weight_decay": 0.0})
+    return groups
+
+
+def _make_logger(config: TrainerConfig, info: DistInfo):
+    if config.logger == "none" or config.out_dir is None or not info.is_main:
+        return None
+    log_dir = str(Path(config.out_dir) / "logs")
+    if config.logger == "csv":
+        from torchrl.record.loggers import CSVLogger
+
+        return CSVLogger(exp_name=config.exp_name, log_dir=log_dir)
+    from torchrl.record.loggers import TensorboardLogger
+
+    return TensorboardLogger(exp_name=config.exp_name, log_dir=log_dir)
+
+
+class Trainer:
+    """AdamW + warm-up/cosine + clipping + resumable checkpoints + logging + DDP.
+
+    The trainer owns nothing model-specific: ``loss_module(batch)`` returns a
+    TensorDict whose ``loss_*`` entries are summed and minimised; any other
+    scalar entry is logged as a diagnostic. The optimiser holds ``model``'s
+    parameters only (never a planner's or an env's).
+
+    Data parallelism: launched under ``torchrun`` the trainer joins the process
+    group (gloo on CPU). ``sample_batch(generator)`` must return the GLOBAL batch
+    of ``config.batch_size`` (every rank draws the same one from identically
+    seeded generators) and each rank trains on its contiguous shard; gradients
+    are averaged, so N processes reproduce one process over the same batch.
+
+    Args:
+        model: the module whose parameters are trained (and saved).
+        loss_module: callable ``TensorDict -> TensorDict`` of ``loss_*`` terms,
+            usually a ``torchrl.objectives.LossModule`` wrapping ``model``.
+        sample_batch: ``torch.Generator -> TensorDict`` (batch dim 0 first), the
+            global batch.
+        config: a :class:`TrainerConfig`.
+        evaluate: optional ``model -> Mapping[str, float]`` run on rank 0 under
+            ``torch.no_grad`` and ``model.eval()``; results are logged as ``val/<name>``.
+        checkpoint_extras: JSON-able dict saved in the checkpoint (normalisation
+            statistics, data provenance...).
+        model_config: the component's config (dataclass or dict) saved in the
+            checkpoint and checked by :func:`load_checkpoint` and on resume.
+        kind: what is trained, stored in the checkpoint (``"world_model"``, ``"policy"``).
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> model = nn.Linear(2, 1)
+        >>> def sample(g):
+        ...     x = torch.randn(8, 2, generator=g)
+        ...     return TensorDict({"x": x, "y": x.sum(-1, keepdim=True)}, [8])
+        >>> def loss(td):
+        ...     return TensorDict({"loss_mse": ((model(td["x"]) - td["y"]) ** 2).mean()}, [])
+        >>> cfg = TrainerConfig(steps=200, batch_size=8, lr=0.05, progress=False, logger="none")
+        >>> out = Trainer(model=model, loss_module=loss, sample_batch=sample, config=cfg).fit()
+        >>> out["step"], out["train"]["loss_mse"] < 1e-3
+        (200, True)
+    """
+
+    def __init__(
+        self,
+        *,
+        model: nn.Module,
+        loss_module: Callable[[TensorDictBase], TensorDictBase],
+        sample_batch: Callable[[torch.Generator], TensorDictBase],
+        config: TrainerConfig,
+        evaluate: Callable[[nn.Module], Mapping[str, float]] | None = None,
+        checkpoint_extras: dict | None = None,
+        model_config: Any = None,
+        kind: str = "model",
+    ) -> None:
+        if not isinstance(config, TrainerConfig):
+            raise TypeError(f"config: expected a TrainerConfig, found {type(config).__name__}")
+        self.config = config
+        self.info = init_distributed(config.device)
+        self.device = torch.device(config.device)
+        if self.device.type == "cuda" and self.info.enabled:
+            self.device = torch.device("cuda", self.info.local_rank)
+        self.model = model.to(self.device)
+        self.loss_module = loss_module
+        if isinstance(loss_module, nn.Module):
+            loss_module.to(self.device)
+        self.sample_batch = sample_batch
+        self.evaluate = evaluate
+        self.checkpoint_extras = dict(checkpoint_extras or {})
+        self.model_config = config_to_dict(model_config)
+        self.kind = kind
+        self.params = [p for p in model.parameters() if p.requires_grad]
+        if not self.params:
+            raise ValueError("model: expected at least one trainable parameter, found none")
+        self.optimizer = torch.optim.AdamW(
+            _param_groups(model, config.weight_decay), lr=config.lr, betas=config.betas
+        )
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer,
+            lambda s: warmup_cosine(
+                s, total=config.steps, warmup=config.warmup_steps, min_ratio=config.min_lr_ratio
+            ),
+        )
+        self.generator = torch.Generator().manual_seed(config.seed)
+        torch.manual_seed(config.seed + self.info.rank)
+        self.step = 0
+        self.last_eval: dict[str, float] = {}
+        self.logger = _make_logger(config, self.info)
+        broadcast_parameters(self.model, self.info)
+        if config.resume and self.checkpoint_path is not None and self.checkpoint_path.is_file():
+            self.load(self.checkpoint_path)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def checkpoint_path(self) -> Path | None:
+        """``out_dir/checkpoint.pt``, or None without an ``out_dir``."""
+        return None if self.config.out_dir is None else Path(self.config.out_dir) / CHECKPOINT_NAME
+
+    def state_dict(self) -> dict:
+        """Everything a checkpoint holds (see :mod:`pijepa_trl.training.checkpoint`)."""
+        return {
+            "kind": self.kind,
+            "model_config": self.model_config,
+            "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+            "extras": self.checkpoint_extras,
+            "trainer_config": config_to_dict(self.config),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "step": self.step,
+            "rng": {
+                "generator": self.generator.get_state(),
+                "torch": torch.get_rng_state(),
+                "python": random.getstate(),
+            },
+            "last_eval": self.last_eval,
+        }
+
+    def save(self, path: str | Path | None = None) -> Path | None:
+        """Write the checkpoint atomically (rank 0 only); returns its path."""
+        path = Path(path) if path is not None else self.checkpoint_path
+        if path is not None and self.info.is_main:
+            save_checkpoint(path, self.state_dict())
+        barrier(self.info)
+        return path
+
+    def load(self, path: str | Path) -> None:
+        """Restore a checkpoint written by :meth:`save` (same model config required)."""
+        state = load_checkpoint(path, self.model_config or None, expected_kind=self.kind)
+        stored = state.get("trainer_config", {})
+        mine = config_to_dict(self.config)
+        diffs = config_mismatch(
+            {k: stored.get(k) for k in _RESUME_FIELDS}, {k: mine[k] for k in _RESUME_FIELDS}
+        )
+        if diffs:
+            raise ValueError(
+                f"{path}: cannot resume with a different optimisation setup: "
+                + "; ".join(diffs)
+                + ". Use another out_dir, or resume=False to start over."
+            )
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step = int(state["step"])
+        self.generator.set_state(state["rng"]["generator"])
+        torch.set_rng_state(state["rng"]["torch"])
+        random.setstate(state["rng"]["python"])
+        self.last_eval = dict(state.get("last_eval", {}))
+
+    # ------------------------------------------------------------------ loop
+    def train_step(self) -> dict[str, float]:
+        """One optimisation step on a fresh global batch; returns the logged scalars."""
+        batch = self.sample_batch(self.generator)
+        batch = shard_batch(batch, self.info).to(self.device)
+        self.model.train()
+        out = self.loss_module(batch)
+        loss_keys = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]  # noqa: SIM118 (TensorDict iterates its batch dim)
+        if not loss_keys:
+            raise ValueError(
+                f"loss_module: expected a TensorDict with loss_* entries, found keys {list(out.keys())}"
+            )
+        total = sum(out.get(k) for k in loss_keys)
+        if not torch.isfinite(total):
+            raise FloatingPointError(
+                f"non-finite loss {total.item()} at step {self.step}: "
+                + ", ".join(f"{k}={out.get(k).item():.4g}" for k in loss_keys)
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        average_gradients(self.params, self.info)
+        clip = self.config.grad_clip if self.config.grad_clip is not None else math.inf
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        scalars = {
+            "loss": float(total.detach()),
+            "grad_norm": float(grad_norm),
+            "lr": self.scheduler.get_last_lr()[0],
+        }
+        for k, v in out.items():
+            if isinstance(k, str) and isinstance(v, torch.Tensor) and v.numel() == 1:
+                scalars[k] = float(v.detach())
+        return scalars
+
+    def run_evaluation(self) -> dict[str, float]:
+        """Run ``evaluate`` on rank 0 (no grad, eval mode) and log ``val/*``."""
+        if self.evaluate is None:
+            return {}
+        result: dict[str, float] = {}
+        if self.info.is_main:
+            rng = torch.get_rng_state()  # evaluation never shifts the training RNG stream
+            self.model.eval()
+            try:
+                with torch.no_grad():
+                    result = {k: float(v) for k, v in dict(self.evaluate(self.model)).items()}
+            finally:
+                self.model.train()
+                torch.set_rng_state(rng)
+            self._log({f"val/{k}": v for k, v in result.items()})
+            self.last_eval = result
+        barrier(self.info)
+        return result
+
+    def _log(self, scalars: Mapping[str, float]) -> None:
+        if self.logger is not None:
+            for k, v in scalars.items():
+                self.logger.log_scalar(k, v, step=self.step)
+
+    def fit(self) -> dict:
+        """Train to ``config.steps`` (or ``config.stop_after``), resuming where it stood.
+
+        Returns:
+            ``{"step", "train" (last step's scalars), "eval" (last evaluation), "elapsed_s"}``.
+        """
+        cfg = self.config
+        stop = cfg.stop_after or cfg.steps
+        start = time.perf_counter()
+        scalars: dict[str, float] = {}
+        bar = tqdm(
+            total=stop,
+            initial=self.step,
+            desc=cfg.exp_name,
+            disable=not (cfg.progress and self.info.is_main),
+            dynamic_ncols=True,
+        )
+        try:
+            while self.step < stop:
+                scalars = self.train_step()
+                bar.update(1)
+                if self.step % cfg.log_every == 0 or self.step == stop:
+                    self._log({f"train/{k}": v for k, v in scalars.items()})
+                    bar.set_postfix(loss=f"{scalars['loss']:.4g}")
+                if cfg.eval_every and self.step % cfg.eval_every == 0 and self.step < stop:
+                    self.run_evaluation()
+                if cfg.ckpt_every and self.step % cfg.ckpt_every == 0 and self.step < stop:
+                    self.save()
+        finally:
+            bar.close()
+        self.run_evaluation()
+        self.save()
+        return {
+            "step": self.step,
+            "train": scalars,
+            "eval": dict(self.last_eval),
+            "elapsed_s": time.perf_counter() - start,
+        }
