@@ -1,0 +1,89 @@
+"""Configuration of the policy-guided MPPI planner (paper, section 3.3 and 4.1)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+Selection = Literal["sample", "mean", "best"]
+SELECTIONS = ("sample", "mean", "best")
+GenericCost = Literal["terminal", "sum"]
+GENERIC_COSTS = ("terminal", "sum")
+
+
+@dataclass
+class MPPIConfig:
+    """Hyper-parameters of :class:`~pijepa_trl.planners.PolicyPriorMPPIPlanner`.
+
+    The defaults are the paper's (J=4, N=32, K=4, lambda=0.8, sigma in
+    [0.01, 0.05], H=8).
+
+    Example:
+        >>> MPPIConfig().num_samples
+        32
+        >>> MPPIConfig(num_elites=64)
+        Traceback (most recent call last):
+        ...
+        ValueError: num_elites: expected 1 <= num_elites <= num_samples (32), found 64
+    """
+
+    horizon: int = 8
+    """H: number of actions in a plan."""
+    iterations: int = 4
+    """J: MPPI refinement iterations."""
+    num_samples: int = 32
+    """N: candidate action sequences sampled per iteration."""
+    num_elites: int = 4
+    """K: lowest-cost candidates that update the sampling distribution."""
+    temperature: float = 0.8
+    """lambda: inverse temperature of the elite weights exp(lambda (c_min - c_k))."""
+    std_min: float = 0.01
+    """sigma_min: lower clamp of the sampling std (normalised action units)."""
+    std_max: float = 0.05
+    """sigma_max: upper clamp of the sampling std; also sigma^0 of the zero-mean prior."""
+    action_low: float = -1.0
+    """Candidates are clamped to [action_low, action_high] (normalised actions)."""
+    action_high: float = 1.0
+    """Upper clamp of the candidates."""
+    selection: Selection = "sample"
+    """Returned plan: "sample" one elite with probability w_k (paper), "mean" the
+    final weighted mean, or "best" the lowest-cost candidate of the last iteration."""
+    generic_cost: GenericCost = "terminal"
+    """Cost on envs without ``candidate_costs``: minus the last step's reward
+    ("terminal", the paper's eq. plan_cost) or minus the summed rewards ("sum")."""
+    eps: float = 1e-8
+    """Added to every denominator."""
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "iterations", "num_samples"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected a positive int, found {value!r}")
+        if not isinstance(self.num_elites, int) or not 1 <= self.num_elites <= self.num_samples:
+            raise ValueError(
+                f"num_elites: expected 1 <= num_elites <= num_samples ({self.num_samples}), "
+                f"found {self.num_elites!r}"
+            )
+        if not (math.isfinite(self.temperature) and self.temperature > 0):
+            raise ValueError(
+                f"temperature: expected a finite value > 0, found {self.temperature!r}"
+            )
+        if not (0 < self.std_min <= self.std_max and math.isfinite(self.std_max)):
+            raise ValueError(
+                f"std_min, std_max: expected 0 < std_min <= std_max < inf, "
+                f"found {self.std_min!r}, {self.std_max!r}"
+            )
+        if not self.action_low < self.action_high:
+            raise ValueError(
+                f"action_low, action_high: expected low < high, "
+                f"found {self.action_low!r}, {self.action_high!r}"
+            )
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection: expected one of {SELECTIONS}, found {self.selection!r}")
+        if self.generic_cost not in GENERIC_COSTS:
+            raise ValueError(
+                f"generic_cost: expected one of {GENERIC_COSTS}, found {self.generic_cost!r}"
+            )
+        if not self.eps > 0:
+            raise ValueError(f"eps: expected > 0, found {self.eps!r}")

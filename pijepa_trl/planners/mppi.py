@@ -1,0 +1,204 @@
+"""PolicyPriorMPPIPlanner: the paper's Algorithm 1 as a torchrl MPC planner."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.modules.planners import MPCPlannerBase
+
+from pijepa_trl import keys
+from pijepa_trl.planners.config import MPPIConfig
+from pijepa_trl.planners.gaussian_prior import GaussianPrior
+from pijepa_trl.planners.outputs import write_plan_outputs
+from pijepa_trl.planners.prior_base import ActionPrior, PriorOutput, check_prior_output
+from pijepa_trl.planners.scoring import candidate_costs
+
+
+class PolicyPriorMPPIPlanner(MPCPlannerBase):
+    """MPPI over a model-based env, started from a pluggable prior (paper, Algorithm 1).
+
+    ``planner(td)`` keeps torchrl's :meth:`MPCPlannerBase.forward`: it calls
+    :meth:`planning` and writes the first action of the plan at ``action_key``.
+    :meth:`planning` runs, for a TensorDict of any batch shape ``*B`` (every
+    row planned at once):
+
+    1. :meth:`init_distribution`: (mu^0, sigma^0) from the prior, sigma clamped
+       to ``[std_min, std_max]``;
+    2. J times: :meth:`sample` N candidates ``clamp(mu + sigma * eps, -1, 1)``,
+       :meth:`score` them (terminal latent distance to the goal),
+       :meth:`elites` (top-K lowest costs and their weights
+       ``exp(lambda (c_min - c_k))`` normalised, which cannot overflow), and
+       :meth:`update` (weighted mean and std, std clamped);
+    3. :meth:`select`: one elite drawn with probability w_k (the paper), or the
+       weighted mean, or the best candidate (``config.selection``).
+
+    Diagnostics go under ``("planner", ...)`` in the input TensorDict:
+    ``keys.PLAN`` (*B, H, *S), ``keys.PLAN_MEAN``, ``keys.PLAN_STD``,
+    ``keys.PLAN_COSTS`` (*B, J, N), ``keys.PLAN_COST`` (*B,),
+    ``keys.PRIOR_MEAN`` and ``keys.PRIOR_STD`` (*B, H, *S).
+
+    Scoring uses ``env.candidate_costs(td, actions)`` when the env has it (the
+    batched, KV-cached fast path of ``JEPAWorldModelEnv``), else rolls the
+    candidates through the env's ``step`` and takes minus the terminal reward
+    (see :mod:`pijepa_trl.planners.scoring`). NaN or +inf costs count as the
+    worst possible cost.
+
+    Args:
+        env: a torchrl env that is not batch-locked (e.g. ``JEPAWorldModelEnv``).
+        prior: initial distribution; ``GaussianPrior()`` (Default MPPI) if omitted,
+            ``PolicyPrior(...)`` for PiJEPA, ``WarmStartPrior()`` for closed loop.
+        config: hyper-parameters (the paper's by default).
+        generator: source of all randomness (same seed, same plan).
+        action_key: where the first action is written.
+
+    Example:
+        >>> from pijepa_trl.planners.testing import LinearLatentEnv
+        >>> from tensordict import TensorDict
+        >>> env = LinearLatentEnv(latent_dim=4, action_dim=2)
+        >>> td = env.reset(TensorDict({"latent": torch.zeros(4), "goal_latent": torch.ones(4)}, []))
+        >>> planner = PolicyPriorMPPIPlanner(env, generator=torch.Generator().manual_seed(0))
+        >>> out = planner(td)
+        >>> tuple(out["action"].shape), tuple(out[keys.PLAN_COSTS].shape)
+        ((2,), (4, 32))
+    """
+
+    def __init__(
+        self,
+        env: EnvBase,
+        *,
+        prior: ActionPrior | None = None,
+        config: MPPIConfig | None = None,
+        generator: torch.Generator | None = None,
+        action_key=keys.ACTION,
+    ) -> None:
+        super().__init__(env=env, action_key=action_key)
+        self.config = config if config is not None else MPPIConfig()
+        if not isinstance(self.config, MPPIConfig):
+            raise ValueError(f"config: expected an MPPIConfig, found {type(self.config).__name__}")
+        self.prior = prior if prior is not None else GaussianPrior()
+        if not isinstance(self.prior, ActionPrior):
+            raise ValueError(f"prior: expected an ActionPrior, found {type(self.prior).__name__}")
+        self.generator = generator
+        self.action_shape = tuple(self.action_spec.shape)
+        self.action_dim = math.prod(self.action_shape)
+
+    # -- Algorithm 1, one step per method -------------------------------------------------
+
+    def init_distribution(self, td: TensorDictBase) -> PriorOutput:
+        """Stage 1: (mu^0, sigma^0) (*B, H, A) from the prior, sigma clamped."""
+        cfg = self.config
+        out = self.prior(
+            td,
+            horizon=cfg.horizon,
+            action_dim=self.action_dim,
+            dtype=self.action_spec.dtype,
+            generator=self.generator,
+        )
+        check_prior_output(out, td.batch_size, cfg.horizon, self.action_dim)
+        mean = out.mean.clamp(cfg.action_low, cfg.action_high)
+        std = out.std.clamp(cfg.std_min, cfg.std_max)
+        return PriorOutput(mean=mean, std=std)
+
+    def sample(self, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+        """N candidates (*B, N, H, A) = clamp(mu + sigma * eps, low, high), eps ~ N(0, I)."""
+        cfg = self.config
+        batch = mean.shape[:-2]
+        shape = (*batch, cfg.num_samples, *mean.shape[-2:])  # (*B, N, H, A)
+        noise = torch.randn(shape, generator=self.generator, dtype=mean.dtype, device=mean.device)
+        candidates = mean.unsqueeze(-3) + std.unsqueeze(-3) * noise
+        return candidates.clamp(cfg.action_low, cfg.action_high)
+
+    def score(self, td: TensorDictBase, candidates: torch.Tensor) -> torch.Tensor:
+        """Costs (*B, N) of candidates (*B, N, H, A); NaN and +inf become +inf."""
+        batch = td.batch_size
+        actions = candidates.reshape(*batch, *candidates.shape[len(batch) : -1], *self.action_shape)
+        costs = candidate_costs(self.env, td, actions, generic_cost=self.config.generic_cost)
+        return torch.nan_to_num(costs, nan=math.inf, posinf=math.inf)
+
+    def elites(
+        self, candidates: torch.Tensor, costs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Top-K elites (*B, K, H, A), their costs (*B, K) ascending and weights (*B, K).
+
+        ``w_k = exp(lambda (c_min - c_k)) / (sum_k' exp(lambda (c_min - c_k')) + eps)``:
+        every exponent is <= 0 and the best elite's is 0, so nothing overflows
+        and the denominator is >= 1. Elites with infinite cost get weight 0.
+        """
+        cfg = self.config
+        elite_costs, index = costs.topk(cfg.num_elites, dim=-1, largest=False, sorted=True)
+        gather = index[..., None, None].expand(*index.shape, *candidates.shape[-2:])
+        elite_actions = candidates.gather(-3, gather)  # (*B, K, H, A)
+        best = elite_costs[..., :1]  # (*B, 1) c_min
+        gap = (best - elite_costs).to(candidates.dtype)  # (*B, K) <= 0
+        finite = torch.isfinite(elite_costs) & torch.isfinite(best)
+        logits = torch.where(finite, cfg.temperature * gap, torch.full_like(gap, -math.inf))
+        logits[..., 0] = 0.0  # the best elite always counts, even if every cost is inf
+        unnorm = logits.exp()
+        weights = unnorm / (unnorm.sum(-1, keepdim=True) + cfg.eps)
+        return elite_actions, elite_costs, weights
+
+    def update(
+        self, elite_actions: torch.Tensor, weights: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """mu = sum_k w_k a_k, sigma = clamp(sqrt(sum_k w_k (a_k - mu)^2)): (*B, H, A) each."""
+        cfg = self.config
+        w = weights[..., None, None]  # (*B, K, 1, 1)
+        mean = (w * elite_actions).sum(-3)  # (*B, H, A)
+        var = (w * (elite_actions - mean.unsqueeze(-3)).square()).sum(-3)
+        std = var.clamp_min(0.0).sqrt().clamp(cfg.std_min, cfg.std_max)
+        return mean, std
+
+    def select(
+        self,
+        td: TensorDictBase,
+        elite_actions: torch.Tensor,
+        elite_costs: torch.Tensor,
+        weights: torch.Tensor,
+        mean: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The plan (*B, H, A) and its cost (*B,), by ``config.selection``."""
+        selection = self.config.selection
+        if selection == "mean":
+            plan = mean.clamp(self.config.action_low, self.config.action_high)
+            return plan, self.score(td, plan.unsqueeze(-3)).squeeze(-1)
+        if selection == "best":
+            return elite_actions.select(-3, 0), elite_costs[..., 0]
+        flat = weights.reshape(-1, weights.shape[-1])  # (prod B, K)
+        pick = torch.multinomial(flat, 1, generator=self.generator)  # (prod B, 1)
+        pick = pick.reshape(weights.shape[:-1])  # (*B,)
+        gather = pick[..., None, None, None].expand(*pick.shape, 1, *elite_actions.shape[-2:])
+        plan = elite_actions.gather(-3, gather).squeeze(-3)  # (*B, H, A)
+        cost = elite_costs.gather(-1, pick[..., None]).squeeze(-1)  # (*B,)
+        return plan, cost
+
+    # -- torchrl entry point ---------------------------------------------------------------
+
+    @torch.no_grad()
+    def planning(self, td: TensorDictBase) -> torch.Tensor:
+        """Algorithm 1 for every row of ``td``; returns the first action (*B, *S)."""
+        batch = td.batch_size
+        prior = self.init_distribution(td)
+        mean, std = prior.mean, prior.std
+        all_costs = []
+        for _ in range(self.config.iterations):
+            candidates = self.sample(mean, std)
+            costs = self.score(td, candidates)
+            all_costs.append(costs)
+            elite_actions, elite_costs, weights = self.elites(candidates, costs)
+            mean, std = self.update(elite_actions, weights)
+        plan, cost = self.select(td, elite_actions, elite_costs, weights, mean)
+        write_plan_outputs(
+            td,
+            plan=plan,
+            mean=mean,
+            std=std,
+            action_shape=self.action_shape,
+            costs=torch.stack(all_costs, dim=-2),  # (*B, J, N)
+            cost=cost,
+            prior_mean=prior.mean,
+            prior_std=prior.std,
+        )
+        return plan.select(-2, 0).reshape(*batch, *self.action_shape)

@@ -1,0 +1,135 @@
+"""Scoring candidate action sequences with a model-based env.
+
+Two paths, chosen per env:
+
+* Fast path: an env with a ``candidate_costs(state, actions)`` method (such as
+  :class:`pijepa_trl.world_model.JEPAWorldModelEnv`) scores all candidates in
+  one batched call: ``state`` is the planner's input TensorDict (batch ``*B``)
+  and ``actions`` are ``(*B, N, H, *action_shape)``; it returns ``(*B, N)``
+  costs (lower is better).
+* Generic path: any torchrl :class:`~torchrl.envs.EnvBase` that is not
+  batch-locked (typically a :class:`~torchrl.envs.model_based.ModelBasedEnvBase`).
+  The input TensorDict is expanded to ``(*B, N)``, rolled out for ``H`` steps
+  with the candidate actions (``env.rollout(auto_reset=False,
+  break_when_any_done=False)``), and the cost is minus the reward at the last
+  step ("terminal", the paper's eq. plan_cost when the reward is minus the
+  latent distance to the goal) or minus the summed rewards ("sum"). A candidate
+  that reaches ``done`` before ``H`` is scored at its first ``done`` step: later
+  rewards are ignored, as torchrl's planners do.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+
+from pijepa_trl.planners.config import GENERIC_COSTS
+
+
+def has_fast_path(env: EnvBase) -> bool:
+    """Whether ``env`` scores candidates itself through ``candidate_costs``."""
+    return callable(getattr(env, "candidate_costs", None))
+
+
+class _ActionSequence:
+    """A rollout policy that writes precomputed actions (..., H, *S), one step per call."""
+
+    def __init__(self, actions: torch.Tensor, action_key, action_ndim: int) -> None:
+        self.actions = actions
+        self.action_key = action_key
+        self.time_dim = actions.ndim - action_ndim - 1
+        self.step = 0
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        horizon = self.actions.shape[self.time_dim]
+        if self.step >= horizon:
+            raise ValueError(f"rollout asked for step {self.step + 1} of a {horizon}-step plan")
+        td.set(self.action_key, self.actions.select(self.time_dim, self.step))
+        self.step += 1
+        return td
+
+
+def _state_keys(env: EnvBase, td: TensorDictBase) -> list:
+    """Keys of ``td`` an env step can read: observations, states and done flags."""
+    wanted = set(env.full_observation_spec.keys(True, True))
+    wanted |= set(env.full_state_spec.keys(True, True))
+    wanted |= set(env.full_done_spec.keys(True, True))
+    return [k for k in td.keys(True, True) if k in wanted]
+
+
+def generic_candidate_costs(
+    env: EnvBase,
+    td: TensorDictBase,
+    actions: torch.Tensor,
+    *,
+    cost: str = "terminal",
+) -> torch.Tensor:
+    """Score candidates through the env's own ``step``: the generic path.
+
+    Args:
+        env: a torchrl env that accepts any batch size (not batch-locked).
+        td: the current state, batch ``*B``.
+        actions: (*B, N, H, *action_shape) candidate action sequences.
+        cost: "terminal" (minus the last reward) or "sum" (minus the return).
+
+    Returns:
+        (*B, N) costs, lower is better.
+    """
+    if cost not in GENERIC_COSTS:
+        raise ValueError(f"cost: expected one of {GENERIC_COSTS}, found {cost!r}")
+    batch = td.batch_size
+    action_ndim = len(env.action_spec.shape)
+    num, horizon = actions.shape[len(batch)], actions.shape[len(batch) + 1]
+    state = td.select(*_state_keys(env, td))
+    state = state.unsqueeze(-1).expand(*batch, num).clone()  # (*B, N)
+    policy = _ActionSequence(actions, env.action_key, action_ndim)
+    out = env.rollout(
+        max_steps=horizon,
+        policy=policy,
+        auto_reset=False,
+        tensordict=state,
+        break_when_any_done=False,
+    )  # (*B, N, H)
+    reward_key = env.reward_key if isinstance(env.reward_key, tuple) else (env.reward_key,)
+    reward = out.get(("next", *reward_key))  # (*B, N, H, *reward_shape)
+    reward = reward.reshape(*batch, num, horizon, -1).sum(-1)  # (*B, N, H)
+    done = torch.zeros(*batch, num, horizon, dtype=torch.bool, device=reward.device)
+    for key in env.done_keys:
+        key = key if isinstance(key, tuple) else (key,)
+        if key[-1] == "done":  # "done" covers termination and truncation
+            flag = out.get(("next", *key), None)
+            if flag is not None:
+                done |= flag.reshape(*batch, num, horizon, -1).any(-1)
+    done[..., -1] = True
+    first_done = done.int().argmax(-1)  # (*B, N) first step that ends the episode
+    if cost == "terminal":
+        return -reward.gather(-1, first_done[..., None]).squeeze(-1)
+    steps = torch.arange(horizon, device=reward.device)
+    valid = steps <= first_done[..., None]  # (*B, N, H)
+    return -(reward * valid).sum(-1)
+
+
+def candidate_costs(
+    env: EnvBase,
+    td: TensorDictBase,
+    actions: torch.Tensor,
+    *,
+    generic_cost: str = "terminal",
+) -> torch.Tensor:
+    """Costs (*B, N) of candidates (*B, N, H, *action_shape): fast path if the env has one.
+
+    The result is checked for shape; NaN and +inf are left for the caller to
+    handle (the planner treats them as the worst cost).
+    """
+    batch = td.batch_size
+    expected = actions.shape[: len(batch) + 1]
+    if has_fast_path(env):
+        costs = env.candidate_costs(td, actions)
+    else:
+        costs = generic_candidate_costs(env, td, actions, cost=generic_cost)
+    if tuple(costs.shape) != tuple(expected):
+        raise ValueError(
+            f"candidate costs: expected shape {tuple(expected)} (*B, N), found {tuple(costs.shape)}"
+        )
+    return costs

@@ -1,0 +1,199 @@
+"""PolicyPriorMPPIPlanner: Algorithm 1, shapes, determinism, convergence, numerics."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from conftest import make_state
+from tensordict import TensorDict
+
+from pijepa_trl import keys
+from pijepa_trl.planners import GaussianPrior, MPPIConfig, PolicyPriorMPPIPlanner
+from pijepa_trl.planners.testing import FastLinearLatentEnv, LinearLatentEnv
+
+
+def gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+@pytest.mark.parametrize("batch", [(), (3,), (2, 3)])
+@pytest.mark.parametrize("fast", [False, True])
+def test_shapes_and_diagnostics(batch, fast):
+    env = (FastLinearLatentEnv if fast else LinearLatentEnv)(latent_dim=4, action_dim=2)
+    td = make_state(env, batch)
+    cfg = MPPIConfig()
+    out = PolicyPriorMPPIPlanner(env, generator=gen())(td)
+    assert out[keys.ACTION].shape == (*batch, 2)
+    for key in (keys.PLAN, keys.PLAN_MEAN, keys.PLAN_STD, keys.PRIOR_MEAN, keys.PRIOR_STD):
+        assert out[key].shape == (*batch, cfg.horizon, 2), key
+    assert out[keys.PLAN_COSTS].shape == (*batch, cfg.iterations, cfg.num_samples)
+    assert out[keys.PLAN_COST].shape == batch
+    assert torch.equal(out[keys.ACTION], out[keys.PLAN][..., 0, :])
+    std = out[keys.PLAN_STD]
+    assert (std >= cfg.std_min - 1e-7).all() and (std <= cfg.std_max + 1e-7).all()
+    # Default MPPI: mu^0 = 0, sigma^0 = sigma_max
+    assert torch.equal(out[keys.PRIOR_MEAN], torch.zeros_like(out[keys.PRIOR_MEAN]))
+    assert torch.allclose(out[keys.PRIOR_STD], torch.full_like(std, cfg.std_max))
+    # the selected plan is an elite of the last iteration: its cost is among them
+    last = out[keys.PLAN_COSTS][..., -1, :]
+    assert ((last - out[keys.PLAN_COST][..., None]).abs().min(-1).values < 1e-6).all()
+
+
+def test_batch_rows_are_planned_independently(fast_env):
+    """A batched call gives every row a plan at least as good as its prior mean."""
+    td = make_state(fast_env, (6,), goal_scale=0.02)
+    out = PolicyPriorMPPIPlanner(fast_env, generator=gen())(td.clone())
+    zero = fast_env.candidate_costs(td, torch.zeros(6, 1, 8, 2))[:, 0]
+    assert (out[keys.PLAN_COST] <= zero + 1e-6).all()
+
+
+@pytest.mark.parametrize("selection", ["sample", "mean", "best"])
+def test_same_seed_same_plan(env, selection):
+    td = make_state(env, (2,))
+    cfg = MPPIConfig(selection=selection)
+    a = PolicyPriorMPPIPlanner(env, config=cfg, generator=gen(3))(td.clone())
+    b = PolicyPriorMPPIPlanner(env, config=cfg, generator=gen(3))(td.clone())
+    c = PolicyPriorMPPIPlanner(env, config=cfg, generator=gen(4))(td.clone())
+    assert torch.equal(a[keys.PLAN], b[keys.PLAN])
+    assert torch.equal(a[keys.PLAN_COSTS], b[keys.PLAN_COSTS])
+    assert not torch.equal(a[keys.PLAN], c[keys.PLAN])
+
+
+def test_converges_to_known_optimum(fast_env):
+    """With room to move (wide std, many iterations) MPPI reaches the linear env's optimum."""
+    td = make_state(fast_env, (2,), goal_scale=0.3)
+    start = fast_env.candidate_costs(td, torch.zeros(2, 1, 8, 2))[:, 0]
+    cfg = MPPIConfig(iterations=30, num_samples=64, num_elites=8, std_max=0.5, temperature=50.0)
+    out = PolicyPriorMPPIPlanner(fast_env, config=cfg, generator=gen())(td)
+    best = fast_env.optimal_cost(td)
+    assert (best < 1e-8).all()  # M has full column rank: the goal is reachable
+    assert (out[keys.PLAN_COST] < 0.01 * start).all()
+
+
+def test_paper_defaults_improve_on_the_prior_mean(fast_env):
+    td = make_state(fast_env, (8,), goal_scale=0.05)
+    zero = fast_env.candidate_costs(td, torch.zeros(8, 1, 8, 2))[:, 0]
+    out = PolicyPriorMPPIPlanner(fast_env, config=MPPIConfig(selection="best"), generator=gen())(td)
+    assert (out[keys.PLAN_COST] < zero).all()
+    # iteration costs go down on average
+    per_iter = out[keys.PLAN_COSTS].min(-1).values.mean(0)  # (J,)
+    assert per_iter[-1] < per_iter[0]
+
+
+def test_selection_modes(fast_env):
+    td = make_state(fast_env, (3,))
+    out = PolicyPriorMPPIPlanner(fast_env, config=MPPIConfig(selection="mean"), generator=gen())(
+        td.clone()
+    )
+    assert torch.allclose(out[keys.PLAN], out[keys.PLAN_MEAN].clamp(-1, 1))
+    expected = fast_env.candidate_costs(td, out[keys.PLAN][:, None])[:, 0]
+    assert torch.allclose(out[keys.PLAN_COST], expected)
+    out = PolicyPriorMPPIPlanner(fast_env, config=MPPIConfig(selection="best"), generator=gen())(
+        td.clone()
+    )
+    assert torch.allclose(out[keys.PLAN_COST], out[keys.PLAN_COSTS][:, -1].min(-1).values)
+
+
+def test_candidates_are_clamped(env):
+    planner = PolicyPriorMPPIPlanner(
+        env, prior=GaussianPrior(mean=0.99), config=MPPIConfig(std_max=5.0), generator=gen()
+    )
+    mean = torch.full((2, 8, 2), 0.99)
+    cand = planner.sample(mean, torch.full_like(mean, 5.0))
+    assert cand.shape == (2, 32, 8, 2)
+    assert cand.abs().max() <= 1.0
+    assert (cand == 1.0).any() and (cand == -1.0).any()
+
+
+def test_weights_cannot_overflow_and_skip_bad_costs(env):
+    planner = PolicyPriorMPPIPlanner(env, config=MPPIConfig(num_samples=5, num_elites=4))
+    cand = torch.randn(2, 5, 8, 2)
+    costs = torch.tensor(
+        [[1e6, 0.0, math.inf, math.nan, 3e38], [math.inf, math.nan, math.inf, math.inf, math.inf]]
+    )
+    costs = torch.nan_to_num(costs, nan=math.inf, posinf=math.inf)
+    elites, elite_costs, w = planner.elites(cand, costs)
+    assert torch.isfinite(w).all()
+    assert torch.allclose(w.sum(-1), torch.ones(2))
+    assert w[0, 0] > 0.999 and elite_costs[0, 0] == 0.0
+    assert torch.equal(elites[0, 0], cand[0, 1])
+    # all candidates bad: still a finite, usable distribution
+    assert w[1, 0] > 0.999
+    mean, std = planner.update(elites, w)
+    assert torch.isfinite(mean).all() and torch.isfinite(std).all()
+
+
+def test_diverging_model_gives_finite_plan():
+    """An env whose costs are NaN/inf for most candidates still yields a finite plan."""
+
+    class Bad(FastLinearLatentEnv):
+        def candidate_costs(self, state, actions):
+            c = super().candidate_costs(state, actions)
+            c[..., ::2] = math.nan
+            c[..., 1::4] = math.inf
+            return c
+
+    env = Bad(latent_dim=4, action_dim=2)
+    out = PolicyPriorMPPIPlanner(env, generator=gen())(make_state(env, (2,)))
+    assert torch.isfinite(out[keys.PLAN]).all() and torch.isfinite(out[keys.PLAN_COST]).all()
+
+
+def test_double_precision_env():
+    env = FastLinearLatentEnv(latent_dim=3, action_dim=2, dtype=torch.float64)
+    td = make_state(env, (2,), dtype=torch.float64)
+    out = PolicyPriorMPPIPlanner(env, generator=gen())(td)
+    assert out[keys.PLAN].dtype == torch.float64
+
+
+def test_rejects_bad_arguments(env):
+    with pytest.raises(ValueError, match="config"):
+        PolicyPriorMPPIPlanner(env, config={"horizon": 8})
+    with pytest.raises(ValueError, match="prior"):
+        PolicyPriorMPPIPlanner(env, prior=torch.nn.Identity())
+    for bad in (
+        {"horizon": 0},
+        {"num_elites": 0},
+        {"temperature": -1.0},
+        {"std_min": 0.1, "std_max": 0.05},
+        {"selection": "max"},
+        {"generic_cost": "mean"},
+    ):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            MPPIConfig(**bad)
+
+
+def test_prior_with_wrong_shape_is_rejected(env):
+    class Wrong(GaussianPrior):
+        def forward(self, td, *, horizon, action_dim, dtype, generator=None):
+            return super().forward(td, horizon=horizon + 1, action_dim=action_dim, dtype=dtype)
+
+    planner = PolicyPriorMPPIPlanner(env, prior=Wrong())
+    with pytest.raises(ValueError, match=r"prior mean: expected shape \(8, 2\)"):
+        planner(make_state(env))
+
+
+def test_env_state_is_not_modified(fast_env):
+    td = make_state(fast_env, (2,))
+    before = td.clone()
+    out = PolicyPriorMPPIPlanner(fast_env, generator=gen())(td)
+    for key in (keys.LATENT, keys.GOAL_LATENT):
+        assert torch.equal(out[key], before[key])
+
+
+def test_planner_is_a_rollout_policy(env):
+    """torchrl's env.rollout with our planner as the policy (the model env as the real env)."""
+    td = make_state(env, (2,), goal_scale=0.02)
+    planner = PolicyPriorMPPIPlanner(env, generator=gen())
+    traj = env.rollout(3, planner, auto_reset=False, tensordict=td)
+    assert traj.batch_size == (2, 3)
+    assert traj[keys.PLAN].shape == (2, 3, 8, 2)
+    assert torch.isfinite(traj["next", "reward"]).all()
+
+
+def test_device_follows_env():
+    env = FastLinearLatentEnv(latent_dim=2, action_dim=2)
+    planner = PolicyPriorMPPIPlanner(env)
+    td = TensorDict({keys.LATENT: torch.zeros(2), keys.GOAL_LATENT: torch.ones(2)}, [])
+    assert planner(env.reset(td))[keys.ACTION].device == env.device
