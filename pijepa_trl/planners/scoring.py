@@ -9,9 +9,8 @@ Two paths, chosen per env:
   costs (lower is better).
 * Generic path: any torchrl :class:`~torchrl.envs.EnvBase` that is not
   batch-locked (typically a :class:`~torchrl.envs.model_based.ModelBasedEnvBase`).
-  The input TensorDict is expanded to ``(*B, N)``, rolled out for ``H`` steps
-  with the candidate actions (``env.rollout(auto_reset=False,
-  break_when_any_done=False)``), and the cost is minus the reward at the last
+  The input TensorDict is expanded to ``(*B, N)`` and stepped ``H`` times with
+  the candidate actions (``env.step`` then ``step_mdp``: no auto-reset), and the cost is minus the reward at the last
   step ("terminal", the paper's eq. plan_cost when the reward is minus the
   latent distance to the goal) or minus the summed rewards ("sum"). A candidate
   that reaches ``done`` before ``H`` is scored at its first ``done`` step: later
@@ -23,6 +22,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import step_mdp
 
 from pijepa_trl.planners.config import GENERIC_COSTS
 
@@ -30,24 +30,6 @@ from pijepa_trl.planners.config import GENERIC_COSTS
 def has_fast_path(env: EnvBase) -> bool:
     """Whether ``env`` scores candidates itself through ``candidate_costs``."""
     return callable(getattr(env, "candidate_costs", None))
-
-
-class _ActionSequence:
-    """A rollout policy that writes precomputed actions (..., H, *S), one step per call."""
-
-    def __init__(self, actions: torch.Tensor, action_key, action_ndim: int) -> None:
-        self.actions = actions
-        self.action_key = action_key
-        self.time_dim = actions.ndim - action_ndim - 1
-        self.step = 0
-
-    def __call__(self, td: TensorDictBase) -> TensorDictBase:
-        horizon = self.actions.shape[self.time_dim]
-        if self.step >= horizon:
-            raise ValueError(f"rollout asked for step {self.step + 1} of a {horizon}-step plan")
-        td.set(self.action_key, self.actions.select(self.time_dim, self.step))
-        self.step += 1
-        return td
 
 
 def _state_keys(env: EnvBase, td: TensorDictBase) -> list:
@@ -79,28 +61,33 @@ def generic_candidate_costs(
     if cost not in GENERIC_COSTS:
         raise ValueError(f"cost: expected one of {GENERIC_COSTS}, found {cost!r}")
     batch = td.batch_size
-    action_ndim = len(env.action_spec.shape)
     num, horizon = actions.shape[len(batch)], actions.shape[len(batch) + 1]
     state = td.select(*_state_keys(env, td))
-    state = state.unsqueeze(-1).expand(*batch, num).clone()  # (*B, N)
-    policy = _ActionSequence(actions, env.action_key, action_ndim)
-    out = env.rollout(
-        max_steps=horizon,
-        policy=policy,
-        auto_reset=False,
-        tensordict=state,
-        break_when_any_done=False,
-    )  # (*B, N, H)
-    reward_key = env.reward_key if isinstance(env.reward_key, tuple) else (env.reward_key,)
-    reward = out.get(("next", *reward_key))  # (*B, N, H, *reward_shape)
-    reward = reward.reshape(*batch, num, horizon, -1).sum(-1)  # (*B, N, H)
-    done = torch.zeros(*batch, num, horizon, dtype=torch.bool, device=reward.device)
-    for key in env.done_keys:
-        key = key if isinstance(key, tuple) else (key,)
-        if key[-1] == "done":  # "done" covers termination and truncation
-            flag = out.get(("next", *key), None)
-            if flag is not None:
-                done |= flag.reshape(*batch, num, horizon, -1).any(-1)
+    current = state.unsqueeze(-1).expand(*batch, num).clone()  # (*B, N)
+    time_dim = len(batch) + 1
+    rewards, dones = [], []
+    for step in range(horizon):
+        current.set(env.action_key, actions.select(time_dim, step))  # (*B, N, *S)
+        current = env.step(current)
+        nxt = current.get("next")
+        rewards.append(nxt.get(env.reward_key).reshape(*batch, num, -1).sum(-1))  # (*B, N)
+        done = torch.zeros(*batch, num, dtype=torch.bool, device=rewards[-1].device)
+        for key in env.done_keys:
+            key = key if isinstance(key, tuple) else (key,)
+            if key[-1] == "done":  # "done" covers termination and truncation
+                flag = nxt.get(key, None)
+                if flag is not None:
+                    done |= flag.reshape(*batch, num, -1).any(-1)
+        dones.append(done)
+        current = step_mdp(
+            current,
+            keep_other=True,
+            reward_keys=env.reward_keys,
+            done_keys=env.done_keys,
+            action_keys=env.action_keys,
+        )
+    reward = torch.stack(rewards, dim=-1)  # (*B, N, H)
+    done = torch.stack(dones, dim=-1)  # (*B, N, H)
     done[..., -1] = True
     first_done = done.int().argmax(-1)  # (*B, N) first step that ends the episode
     if cost == "terminal":

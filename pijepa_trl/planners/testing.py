@@ -99,6 +99,12 @@ class LinearLatentEnv(ModelBasedEnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict[self.action_key]
         batch = tensordict.batch_size
+        expected = (*batch, *self.action_spec.shape)
+        if tuple(action.shape) != expected:
+            raise ValueError(
+                f"LinearLatentEnv.step: expected action of shape {expected} (*B, *S), "
+                f"found {tuple(action.shape)}"
+            )
         action = action.reshape(*batch, -1)  # (*B, A)
         latent = self.world_model(tensordict[keys.LATENT], action)  # (*B, d)
         goal = tensordict[keys.GOAL_LATENT]
@@ -129,3 +135,27 @@ class FastLinearLatentEnv(LinearLatentEnv):
         final = state[keys.LATENT].unsqueeze(-2) + flat.sum(-2) @ self.matrix.T  # (*B, N, d)
         err = (final - state[keys.GOAL_LATENT].unsqueeze(-2)).square().mean(-1)
         return self.reward_scale * err
+
+
+class RolloutAdvantage(nn.Module):
+    """An "advantage module" for torchrl's ``MPPIPlanner``, which needs one.
+
+    Writes ``"advantage"`` (..., T, 1) = the return from each step on
+    (``terminal=False``), or the final step's reward at every step
+    (``terminal=True``, the paper's terminal planning cost). No value network:
+    torchrl's planner only reads the first step.
+    """
+
+    def __init__(self, *, terminal: bool = True, reward_key=("next", keys.REWARD)) -> None:
+        super().__init__()
+        self.terminal = terminal
+        self.reward_key = reward_key
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        reward = td.get(self.reward_key)  # (..., T, 1)
+        if self.terminal:
+            adv = reward[..., -1:, :].expand_as(reward)
+        else:
+            adv = reward.flip(-2).cumsum(-2).flip(-2)
+        td.set("advantage", adv)
+        return td
