@@ -1,0 +1,295 @@
+"""The feature cache: every frame of an episode store encoded once, memory-mapped.
+
+Layout of a cache ``OUT`` built from a store ``DATA``::
+
+    OUT/cache.json                       format, encoder spec, tokens_shape, dtype,
+                                         episode_ids (the store's order), source store
+    OUT/episodes/<episode_id>/
+        latent.npy       (T, n, d) float16 or float32 tokens of every frame
+        placeholder.npy  (T,) bool, copied from the store
+
+Placeholder frames (no image) are **not** encoded: their tokens are stored as
+zeros and ``placeholder(i)`` says which they are; consumers must not use them
+as images (the window samplers already skip them).
+
+Every episode folder is written under a temporary name and renamed into place
+when complete, so an interrupted run leaves no episode that loads; running
+:func:`encode_store` again skips the episodes already done (resume). Under
+``torchrun`` each rank encodes the episodes ``i`` with ``i % world_size == rank``
+into the same ``OUT``: shards are disjoint, so ranks never write the same file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pijepa_trl.data.episodes import EpisodeStore, safe_episode_id
+from pijepa_trl.io import atomic_path, atomic_write_json
+
+CACHE_FORMAT = "pijepa_trl.features/1"
+_DTYPES = {"float16": np.float16, "float32": np.float32}
+
+
+class FeatureCache:
+    """Read access to a feature cache, aligned with the episode store it came from.
+
+    ``cache.latent(i)`` is the ``(T, n, d)`` memmap of the store's episode ``i``
+    (same index, same id: ``cache.episode_ids[i] == store.info(i)["episode_id"]``).
+
+    Example:
+        >>> import tempfile
+        >>> from pijepa_trl.data.episodes import Episode, write_episode
+        >>> from pijepa_trl.encoders import load_encoder
+        >>> data, out = tempfile.mkdtemp(), tempfile.mkdtemp()
+        >>> ep = Episode("ep0", np.zeros((3, 64, 64, 3), np.uint8), np.zeros((3, 3)), ["stop"])
+        >>> _ = write_episode(data, ep)
+        >>> cache = encode_store(data, load_encoder("navworld"), out, progress=False)
+        >>> len(cache), cache.latent(0).shape, cache.latent(0).dtype, cache.tokens_shape
+        (1, (3, 16, 64), dtype('float16'), (16, 64))
+    """
+
+    def __init__(self, root: str | os.PathLike, *, store: EpisodeStore | None = None):
+        self.root = Path(root)
+        meta_path = self.root / "cache.json"
+        if not meta_path.exists():
+            raise FileNotFoundError(
+                f"{self.root}: not a feature cache (no cache.json); build one with `pijepa encode`"
+            )
+        meta = json.loads(meta_path.read_text())
+        if meta.get("format") != CACHE_FORMAT:
+            raise ValueError(
+                f"{self.root}: expected cache format {CACHE_FORMAT!r}, found {meta.get('format')!r}"
+            )
+        self.meta = meta
+        self.episode_ids: list[str] = list(meta["episode_ids"])
+        self._by_id = {eid: i for i, eid in enumerate(self.episode_ids)}
+        if store is not None:
+            self.check_aligned(store)
+
+    def __len__(self) -> int:
+        return len(self.episode_ids)
+
+    @property
+    def tokens_shape(self) -> tuple[int, int]:
+        """(n, d) tokens per frame."""
+        n, d = self.meta["tokens_shape"]
+        return int(n), int(d)
+
+    @property
+    def dtype(self) -> np.dtype:
+        """Storage dtype (float16 or float32)."""
+        return np.dtype(self.meta["dtype"])
+
+    @property
+    def encoder(self) -> dict:
+        """How the latents were made: ``{"name", "weights", "options"}``."""
+        return dict(self.meta["encoder"])
+
+    def _folder(self, index: int) -> Path:
+        return self.root / "episodes" / safe_episode_id(self.episode_ids[index])
+
+    def index_of(self, episode_id: str) -> int:
+        """Index of the episode with id ``episode_id``."""
+        try:
+            return self._by_id[episode_id]
+        except KeyError:
+            raise KeyError(f"{self.root}: no episode with id {episode_id!r}") from None
+
+    def is_encoded(self, index: int) -> bool:
+        """Whether episode ``index`` has been written (complete)."""
+        return (self._folder(index) / "latent.npy").exists()
+
+    def missing(self) -> list[int]:
+        """Indices of the episodes not encoded yet (empty once complete)."""
+        return [i for i in range(len(self)) if not self.is_encoded(i)]
+
+    @property
+    def complete(self) -> bool:
+        """True when every episode is encoded."""
+        return not self.missing()
+
+    def latent(self, index: int) -> np.ndarray:
+        """(T, n, d) tokens of episode ``index``, memory-mapped read-only.
+
+        Rows of placeholder frames are zeros (see :meth:`placeholder`).
+        """
+        if not 0 <= index < len(self):
+            raise IndexError(f"{self.root}: episode index {index} outside [0, {len(self)})")
+        path = self._folder(index) / "latent.npy"
+        if not path.exists():
+            raise FileNotFoundError(
+                f"{self.root}: episode {self.episode_ids[index]!r} is not encoded yet; "
+                "run `pijepa encode` again with the same arguments to finish the cache"
+            )
+        return np.load(path, mmap_mode="r")
+
+    def placeholder(self, index: int) -> np.ndarray:
+        """(T,) bool: True for frames without an image (their latents are zeros)."""
+        self.latent(index)  # same checks and message
+        return np.load(self._folder(index) / "placeholder.npy", mmap_mode="r")
+
+    def latents(self, index: int, start: int, stop: int) -> np.ndarray:
+        """Tokens of frames ``start:stop`` of episode ``index`` as an in-memory float32 array."""
+        lat = self.latent(index)
+        if not 0 <= start < stop <= len(lat):
+            raise IndexError(
+                f"episode {self.episode_ids[index]!r}: window [{start}, {stop}) outside its {len(lat)} steps"
+            )
+        return np.asarray(lat[start:stop], dtype=np.float32)
+
+    def check_aligned(self, store: EpisodeStore) -> None:
+        """Raise ``ValueError`` unless the cache holds exactly ``store``'s episodes, in order."""
+        ids = [info["episode_id"] for info in store.infos]
+        if ids != self.episode_ids:
+            extra = sorted(set(ids) - set(self.episode_ids))[:5]
+            gone = sorted(set(self.episode_ids) - set(ids))[:5]
+            raise ValueError(
+                f"feature cache {self.root} is not aligned with store {store.root}: "
+                f"{len(self.episode_ids)} cached vs {len(ids)} stored episodes "
+                f"(only in store: {extra}, only in cache: {gone}, or another order); re-encode the store"
+            )
+
+
+def distributed_rank_world() -> tuple[int, int]:
+    """(rank, world_size) from ``torch.distributed`` if initialised, else torchrun's env, else (0, 1)."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+def encode_store(
+    store: EpisodeStore | str | os.PathLike,
+    encoder,
+    out: str | os.PathLike,
+    *,
+    batch_size: int = 64,
+    dtype: str = "float16",
+    rank: int | None = None,
+    world_size: int | None = None,
+    progress: bool = True,
+) -> FeatureCache:
+    """Encode every (non-placeholder) frame of ``store`` once into a feature cache at ``out``.
+
+    Resumable: episodes already in ``out`` are skipped, so re-running after an
+    interruption finishes the job. Sharded: with ``world_size`` > 1 (read from
+    ``torch.distributed`` / torchrun's ``RANK`` and ``WORLD_SIZE`` when not
+    given) this process only encodes episodes ``i % world_size == rank``; when
+    ``torch.distributed`` is initialised all ranks meet at a barrier at the end.
+
+    Args:
+        store: the episode store (or its folder).
+        encoder: a :class:`~pijepa_trl.encoders.frozen.FrozenEncoder` (anything with
+            ``encode(uint8 (B, H, W, 3)) -> (B, n, d)``, ``tokens_shape()`` and ``spec``).
+        out: the cache folder (created if needed).
+        batch_size: frames per encoder call.
+        dtype: storage dtype, ``"float16"`` (default, half the disk) or ``"float32"``.
+        rank, world_size: this process's shard (default: from the environment).
+        progress: show a tqdm bar (frames).
+
+    Returns:
+        The :class:`FeatureCache` at ``out`` (complete once every rank is done).
+
+    Raises:
+        ValueError: ``out`` holds a cache made with another encoder, dtype or store.
+    """
+    from tqdm.auto import tqdm
+
+    if not isinstance(store, EpisodeStore):
+        store = EpisodeStore(store)
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, found {dtype!r}")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, found {batch_size}")
+    env_rank, env_world = distributed_rank_world()
+    rank = env_rank if rank is None else rank
+    world_size = env_world if world_size is None else world_size
+    if not 0 <= rank < world_size:
+        raise ValueError(f"rank must be in [0, world_size={world_size}), found {rank}")
+
+    out = Path(out)
+    spec = encoder.spec.to_json() if hasattr(encoder.spec, "to_json") else dict(encoder.spec)
+    meta = {
+        "format": CACHE_FORMAT,
+        "encoder": spec,
+        "tokens_shape": list(encoder.tokens_shape()),
+        "dtype": dtype,
+        "episode_ids": [info["episode_id"] for info in store.infos],
+        "store": str(store.root),
+        "placeholder_frames": "zeros, not encoded",
+    }
+    _init_cache(out, meta)
+    cache = FeatureCache(out)
+
+    mine = [i for i in range(len(store)) if i % world_size == rank]
+    todo = [i for i in mine if not cache.is_encoded(i)]
+    total = int(sum(store.info(i)["length"] for i in todo))
+    bar = tqdm(
+        total=total,
+        unit="frame",
+        desc=f"encode {spec['name']}" + (f" [rank {rank}/{world_size}]" if world_size > 1 else ""),
+        disable=not progress,
+        position=rank if world_size > 1 else None,
+    )
+    n, d = cache.tokens_shape
+    for i in todo:
+        _encode_episode(
+            store, i, encoder, cache._folder(i), (n, d), _DTYPES[dtype], batch_size, bar
+        )
+    bar.close()
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.barrier()
+    return FeatureCache(out)
+
+
+def _init_cache(out: Path, meta: dict) -> None:
+    meta_path = out / "cache.json"
+    if meta_path.exists():
+        found = json.loads(meta_path.read_text())
+        for key in ("format", "encoder", "tokens_shape", "dtype", "episode_ids"):
+            if found.get(key) != meta[key]:
+                shown = (
+                    f"{len(found.get(key) or [])} episodes vs {len(meta[key])}"
+                    if key == "episode_ids"
+                    else f"found {found.get(key)!r}, expected {meta[key]!r}"
+                )
+                raise ValueError(
+                    f"{out}: holds a feature cache whose {key} differs from this run ({shown}); "
+                    "use another --out folder, or delete this one to re-encode"
+                )
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(meta_path, meta)  # identical content from every rank: any winner is fine
+
+
+def _encode_episode(
+    store, index, encoder, folder: Path, tokens_shape, np_dtype, batch_size, bar
+) -> None:
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    # Leftovers of a killed run on this episode (only this rank ever writes it).
+    for stale in folder.parent.glob(f".tmp-{folder.name}-*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    pixels = store.pixels(index)  # (T, H, W, 3) memmap
+    placeholder = np.asarray(store.placeholder(index), dtype=bool)
+    real = np.nonzero(~placeholder)[0]
+    with atomic_path(folder) as tmp:
+        tmp.mkdir()
+        latent = np.lib.format.open_memmap(
+            tmp / "latent.npy", mode="w+", dtype=np_dtype, shape=(len(placeholder), *tokens_shape)
+        )
+        latent[placeholder] = 0
+        for start in range(0, len(real), batch_size):
+            rows = real[start : start + batch_size]
+            frames = torch.from_numpy(np.ascontiguousarray(pixels[rows]))  # (b, H, W, 3)
+            tokens = encoder.encode(frames)  # (b, n, d)
+            latent[rows] = tokens.detach().float().cpu().numpy().astype(np_dtype)
+            bar.update(len(rows))
+        bar.update(int(placeholder.sum()))
+        latent.flush()
+        del latent
+        np.save(tmp / "placeholder.npy", placeholder)

@@ -1,0 +1,119 @@
+"""``load_encoder(name, weights=None, **options)``: every frozen image encoder by name.
+
+Names:
+
+- ``navworld``: the embedded random-feature encoder (no weights; 16 x 64 tokens at 64x64).
+- ``dinov2_vits14``, ``dinov2_vitb14``, ``dinov2_vitl14``, ``dinov2_vitg14`` and
+  their ``*_reg`` variants: DINOv2 from the official ``.pth`` state dict or a
+  Hugging Face ``Dinov2Model`` folder (final-normed patch tokens, no CLS or
+  registers; 256 x 384 for ViT-S/14 at 224x224).
+- ``vjepa2_vitl`` (also ``vjepa2_vith``, ``vjepa2_vitg``): V-JEPA 2 from the
+  official ``vitl.pt`` or a Hugging Face ``VJEPA2Model`` folder; a frame is
+  duplicated into one 2-frame tubelet (256 x 1024 at 256x256).
+
+Options common to all (:class:`~pijepa_trl.encoders.frozen.FrozenEncoderConfig`):
+``image_size``, ``mean``, ``std``, ``layer_norm`` (default True), ``chunk_size``,
+``resize_mode``, plus ``device`` and ``dtype`` ("float32", "float16", "bfloat16").
+Other options go to the backbone's config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import torch
+
+from pijepa_trl.encoders.frozen import EncoderSpec, FrozenEncoder, FrozenEncoderConfig
+
+_FROZEN_FIELDS = {f.name for f in dataclasses.fields(FrozenEncoderConfig)} - {"out_dtype"}
+_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
+
+
+def _jsonable(value):
+    if isinstance(value, tuple | list):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, torch.dtype):
+        return str(value).removeprefix("torch.")
+    return value
+
+
+def available_encoders() -> list[str]:
+    """The names :func:`load_encoder` accepts."""
+    from pijepa_trl.encoders.dinov2 import DINOV2_ARCHS
+    from pijepa_trl.encoders.vjepa2 import VJEPA2_ARCHS
+
+    return ["navworld", *DINOV2_ARCHS, *VJEPA2_ARCHS]
+
+
+def load_encoder(name: str, weights: str | os.PathLike | None = None, **options) -> FrozenEncoder:
+    """Build a frozen image encoder: a TensorDictModule ``pixels -> latent``.
+
+    Args:
+        name: see the module docstring (``navworld``, ``dinov2_vits14``, ``vjepa2_vitl``...).
+        weights: a checkpoint file or a Hugging Face folder (None for ``navworld``).
+        **options: preprocessing options (``image_size``, ``layer_norm``,
+            ``chunk_size``...), ``device``, ``dtype``, and backbone options
+            (``grid``, ``dim``, ``seed`` for navworld; ``checkpoint_key`` for V-JEPA 2...).
+
+    Raises:
+        ValueError: unknown name, unknown option, or a checkpoint that does not
+            fit the architecture (the message names the offending keys).
+
+    Example:
+        >>> enc = load_encoder("navworld", grid=(2, 2), dim=8)
+        >>> enc.tokens_shape(), enc.spec.options["grid"]
+        ((4, 8), [2, 2])
+    """
+    options = dict(options)
+    device = options.pop("device", None)
+    dtype_name = options.pop("dtype", "float32")
+    if dtype_name not in _DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, found {dtype_name!r}")
+    spec = EncoderSpec(
+        name=name,
+        weights=None if weights is None else str(weights),
+        options={k: _jsonable(v) for k, v in sorted(options.items())},
+    )
+    spec.options["dtype"] = dtype_name
+    frozen_kwargs = {k: options.pop(k) for k in list(options) if k in _FROZEN_FIELDS}
+
+    if name == "navworld":
+        from pijepa_trl.encoders.navworld_encoder import NavWorldEncoderConfig, RandomConvBackbone
+
+        if weights is not None:
+            raise ValueError(
+                f"encoder 'navworld' is embedded and takes no weights, found {weights!r}"
+            )
+        backbone_fields = {f.name for f in dataclasses.fields(NavWorldEncoderConfig)}
+        _check_options(name, options, backbone_fields)
+        cfg = NavWorldEncoderConfig(image_size=frozen_kwargs.get("image_size", (64, 64)), **options)
+        frozen_kwargs["image_size"] = cfg.image_size
+        backbone = RandomConvBackbone(config=cfg)
+    elif name.startswith("dinov2_"):
+        from pijepa_trl.encoders.dinov2 import build_dinov2
+
+        backbone, default_size = build_dinov2(name, weights, **options)
+        frozen_kwargs.setdefault("image_size", default_size)
+        frozen_kwargs.setdefault("resize_mode", "bicubic")
+    elif name.startswith("vjepa2_"):
+        from pijepa_trl.encoders.vjepa2 import build_vjepa2
+
+        backbone, default_size = build_vjepa2(name, weights, **options)
+        frozen_kwargs.setdefault("image_size", default_size)
+        frozen_kwargs.setdefault("resize_mode", "bicubic")
+    else:
+        raise ValueError(f"unknown encoder {name!r}; expected one of {available_encoders()}")
+
+    config = FrozenEncoderConfig(**frozen_kwargs)
+    enc = FrozenEncoder(backbone=backbone.to(_DTYPES[dtype_name]), config=config, spec=spec)
+    return enc.to(device) if device is not None else enc
+
+
+def _check_options(name: str, options: dict, allowed: set[str]) -> None:
+    unknown = sorted(set(options) - allowed)
+    if unknown:
+        raise ValueError(
+            f"encoder {name!r}: unknown options {unknown}; expected preprocessing options "
+            f"{sorted(_FROZEN_FIELDS)} or backbone options {sorted(allowed)}"
+        )

@@ -1,0 +1,170 @@
+"""Feature cache: round trip, placeholders, resume, sharding, CLI and torchrun."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from pijepa_trl.cli import main as pijepa_main
+from pijepa_trl.data.episodes import EpisodeStore
+from pijepa_trl.encoders import FeatureCache, encode_store, load_encoder
+
+ENC_OPTS = {"grid": (2, 2), "dim": 8, "image_size": (32, 32), "channels": (8,)}
+
+
+class CountingEncoder:
+    """Wraps an encoder, counts frames, and can fail after ``fail_after`` calls (an interrupted run)."""
+
+    def __init__(self, enc, fail_after=None):
+        self.enc, self.fail_after, self.calls, self.frames = enc, fail_after, 0, 0
+        self.spec, self.tokens_shape = enc.spec, enc.tokens_shape
+
+    def encode(self, px):
+        if self.fail_after is not None and self.calls >= self.fail_after:
+            raise KeyboardInterrupt("simulated interruption")
+        self.calls += 1
+        self.frames += len(px)
+        return self.enc.encode(px)
+
+
+@pytest.fixture(scope="module")
+def enc():
+    return load_encoder("navworld", **ENC_OPTS)
+
+
+@pytest.mark.parametrize("dtype", ["float16", "float32"])
+def test_round_trip(tiny_store, tmp_path, enc, dtype):
+    store = EpisodeStore(tiny_store)
+    cache = encode_store(store, enc, tmp_path / "cache", batch_size=3, dtype=dtype, progress=False)
+    assert len(cache) == len(store) and cache.complete
+    assert cache.episode_ids == [i["episode_id"] for i in store.infos]
+    assert cache.tokens_shape == (4, 8) and cache.dtype == np.dtype(dtype)
+    assert cache.encoder["name"] == "navworld" and cache.encoder["options"]["dim"] == 8
+    for i in range(len(store)):
+        lat = cache.latent(i)
+        assert isinstance(lat, np.memmap) and lat.shape == (store.info(i)["length"], 4, 8)
+        ph = cache.placeholder(i)
+        np.testing.assert_array_equal(ph, store.placeholder(i))
+        expected = enc.encode(torch.from_numpy(np.array(store.pixels(i)))).numpy()
+        tol = 2e-3 if dtype == "float16" else 1e-5
+        np.testing.assert_allclose(lat[~ph], expected[~ph], atol=tol * 10, rtol=tol)
+        assert np.all(lat[ph] == 0)
+    assert cache.placeholder(1).sum() == 2
+    FeatureCache(tmp_path / "cache", store=store)  # aligned
+    assert cache.latents(0, 2, 5).shape == (3, 4, 8) and cache.latents(0, 2, 5).dtype == np.float32
+
+
+def test_interrupted_run_resumes(tiny_store, tmp_path, enc):
+    out = tmp_path / "cache"
+    # batch_size 3 and 7 frames: 3 calls per full episode; fail during the 3rd episode.
+    broken = CountingEncoder(enc, fail_after=7)
+    with pytest.raises(KeyboardInterrupt):
+        encode_store(tiny_store, broken, out, batch_size=3, progress=False)
+    partial = FeatureCache(out)
+    assert partial.missing() == [2, 3, 4] and not partial.complete
+    with pytest.raises(FileNotFoundError, match="not encoded yet"):
+        partial.latent(2)
+    assert not list((out / "episodes").glob(".tmp-*"))  # the partial episode was removed
+    # A killed process (no cleanup) leaves a temporary folder: it never loads and is cleared on resume.
+    (out / "episodes" / ".tmp-ep002-abc" / "ep002").mkdir(parents=True)
+    resumed = CountingEncoder(enc)
+    cache = encode_store(tiny_store, resumed, out, batch_size=3, progress=False)
+    assert cache.complete
+    assert resumed.frames == 3 * 7  # only the three missing episodes
+    assert not list((out / "episodes").glob(".tmp-*"))
+    again = CountingEncoder(enc)
+    encode_store(tiny_store, again, out, batch_size=3, progress=False)
+    assert again.frames == 0
+
+
+def test_placeholders_are_not_encoded(tiny_store, tmp_path, enc):
+    counting = CountingEncoder(enc)
+    encode_store(tiny_store, counting, tmp_path / "c", batch_size=100, progress=False)
+    assert counting.frames == 5 * 7 - 2
+
+
+def test_mismatched_cache_is_refused(tiny_store, tmp_path, enc):
+    out = tmp_path / "cache"
+    encode_store(tiny_store, enc, out, progress=False)
+    with pytest.raises(ValueError, match="encoder differs"):
+        encode_store(
+            tiny_store, load_encoder("navworld", **{**ENC_OPTS, "seed": 3}), out, progress=False
+        )
+    with pytest.raises(ValueError, match="dtype differs"):
+        encode_store(tiny_store, enc, out, dtype="float32", progress=False)
+
+
+def test_misaligned_store_is_detected(tiny_store, tmp_path, enc):
+    from conftest import make_store
+
+    cache = encode_store(tiny_store, enc, tmp_path / "cache", progress=False)
+    other = EpisodeStore(make_store(tmp_path / "other", episodes=3))
+    with pytest.raises(ValueError, match="not aligned"):
+        cache.check_aligned(other)
+
+
+def test_shards_are_disjoint_and_complete(tiny_store, tmp_path, enc):
+    out = tmp_path / "cache"
+    seen = []
+    for rank in range(2):
+        counting = CountingEncoder(enc)
+        cache = encode_store(tiny_store, counting, out, rank=rank, world_size=2, progress=False)
+        seen.append(counting.frames)
+        if rank == 0:
+            assert cache.missing() == [1, 3]
+    assert cache.complete and seen == [21, 12]  # episodes 0, 2, 4 vs 1 (5 real frames), 3
+
+
+def test_cli(tiny_store, tmp_path, capsys):
+    out = tmp_path / "cache"
+    args = [
+        "encode",
+        "--data",
+        str(tiny_store),
+        "--out",
+        str(out),
+        "--encoder",
+        "navworld",
+        "--quiet",
+    ]
+    args += ["--option", "grid=[2,2]", "--option", "dim=8", "--dtype", "float32"]
+    assert pijepa_main(args) == 0
+    assert "5/5 episodes, 4 x 8 tokens" in capsys.readouterr().out
+    cache = FeatureCache(out)
+    assert cache.complete and cache.dtype == np.float32
+    assert (
+        pijepa_main(["encode", "--data", str(tiny_store), "--out", str(out), "--quiet"]) == 1
+    )  # other encoder
+
+
+def test_torchrun_two_cpu_ranks(tiny_store, tmp_path):
+    out = tmp_path / "cache"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+    cmd += [
+        "-m",
+        "pijepa_trl.cli",
+        "encode",
+        "--data",
+        str(tiny_store),
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    cmd += ["--option", "grid=[2,2]", "--option", "dim=8", "--device", "cpu"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "5/5 episodes" in res.stdout
+    cache = FeatureCache(out, store=EpisodeStore(tiny_store))
+    assert cache.complete
+    enc = load_encoder("navworld", grid=(2, 2), dim=8)
+    store = EpisodeStore(tiny_store)
+    for i in range(len(cache)):
+        ph = store.placeholder(i)
+        expected = enc.encode(torch.from_numpy(np.array(store.pixels(i)))).numpy()
+        np.testing.assert_allclose(cache.latent(i)[~ph], expected[~ph], atol=2e-2, rtol=2e-3)
