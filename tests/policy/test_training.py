@@ -1,0 +1,129 @@
+import pytest
+import torch
+from synthetic import make_store, tiny_overrides, torch_gen
+
+from pijepa_trl import keys
+from pijepa_trl.encoders import load_text_encoder
+from pijepa_trl.normalization import BoundsNormalizer
+from pijepa_trl.policy.data import PolicyBatchSampler, dataset_of
+from pijepa_trl.policy.train import PolicyTrainingConfig, load_policy, train_policy
+from pijepa_trl.training import TrainerConfig
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return make_store(tmp_path_factory.mktemp("store"))
+
+
+def _norm():
+    return BoundsNormalizer(
+        low=torch.tensor([0.0, -1.0, -0.3, 0.9]), high=torch.tensor([1.5, 1.0, 0.3, 1.0])
+    )
+
+
+@pytest.mark.parametrize("history", [1, 2])
+def test_batch_sampler_shapes_and_mixture(data, history):
+    store, cache = data
+    text = load_text_encoder("navworld", length=6, dim=8)
+    sampler = PolicyBatchSampler(
+        store=store,
+        cache=cache,
+        normalizer=_norm(),
+        text_encoder=text,
+        horizon=4,
+        history=history,
+        weights={"original": 1.0, "counterfactual": 3.0},
+        batch_size=64,
+    )
+    td = sampler(torch_gen(0))
+    latent_key = keys.LATENT if history == 1 else keys.LATENT_CONTEXT
+    lat_shape = (64, 4, 6) if history == 1 else (64, history, 4, 6)
+    assert td[latent_key].shape == lat_shape
+    assert td[keys.POLICY_TARGET].shape == (64, 4, 4) and td[keys.POLICY_TARGET].abs().max() <= 1
+    assert td[keys.INSTRUCTION_TOKENS].shape == (64, 6, 8)
+    if history == 2:  # a window starting at frame 0 has its first history frame padded
+        first = sampler.batch(torch.tensor([[0, 0]]), ["turn left"])
+        assert first[keys.HISTORY_MASK].tolist() == [[False, True]]
+    windows = sampler.sample_windows(4000, torch_gen(1))
+    cf = sum(dataset_of(store.info(e)) == "counterfactual" for e in windows[:, 0].tolist())
+    assert 0.7 < cf / 4000 < 0.8  # weight 3 : 1
+    again = sampler(torch_gen(0))
+    assert torch.equal(again[keys.POLICY_TARGET], td[keys.POLICY_TARGET])
+
+
+def test_sampler_rejects_episodes_without_instructions(tmp_path):
+    import numpy as np
+    from synthetic import FakeCache
+
+    from pijepa_trl.data.episodes import Episode, EpisodeStore, write_episode
+
+    write_episode(tmp_path, Episode("e", np.zeros((6, 2, 2, 3), np.uint8), np.zeros((6, 3)), []))
+    store = EpisodeStore(tmp_path)
+    with pytest.raises(ValueError, match="empty instruction list"):
+        PolicyBatchSampler(
+            store=store,
+            cache=FakeCache([np.zeros((6, 4, 6), np.float32)]),
+            normalizer=_norm(),
+            text_encoder=load_text_encoder("navworld"),
+            horizon=3,
+        )
+
+
+@pytest.fixture(scope="module")
+def trained(data, tmp_path_factory):
+    store, cache = data
+    out = tmp_path_factory.mktemp("run")
+    cfg = PolicyTrainingConfig(
+        horizon=4,
+        diffusion_steps=8,
+        model_overrides=tiny_overrides(),
+        loss_repeats=4,
+        counterfactual_weight=2.0,
+    )
+    tcfg = TrainerConfig(
+        steps=250,
+        batch_size=32,
+        lr=3e-3,
+        warmup_steps=10,
+        out_dir=str(out),
+        progress=False,
+        logger="csv",
+        log_every=50,
+    )
+    text = load_text_encoder("navworld", length=6, dim=16)
+    module, result = train_policy(
+        store=store, cache=cache, trainer_config=tcfg, config=cfg, text_encoder=text
+    )
+    return module, result, out
+
+
+def test_training_writes_a_loadable_checkpoint(trained, data):
+    module, result, out = trained
+    assert result["step"] == 250 and (out / "checkpoint.pt").is_file()
+    assert "loss_diffusion" in result["eval"]
+    store, cache = data
+    loaded = load_policy(out, text_encoder=load_text_encoder("navworld", length=6, dim=16))
+    td = {keys.LATENT: torch.from_numpy(cache.latent(0)[:1])}
+    from tensordict import TensorDict
+
+    a = module(TensorDict({**td, keys.INSTRUCTION: "turn left"}, [1]), generator=torch_gen(3))
+    b = loaded(TensorDict({**td, keys.INSTRUCTION: "turn left"}, [1]), generator=torch_gen(3))
+    assert torch.allclose(a[keys.ACTION_CHUNKS], b[keys.ACTION_CHUNKS], atol=1e-5)
+    with pytest.raises(ValueError, match="text_encoder"):
+        load_policy(out, text_encoder=load_text_encoder("navworld", length=6, dim=8))
+
+
+def test_trained_policy_follows_the_instruction(trained, data):
+    from tensordict import TensorDict
+
+    module, _, _ = trained
+    store, cache = data
+    val = store.indices("val")[0]  # a start observation shared by three instructions
+    latent = torch.from_numpy(cache.latent(val)[0]).expand(3, -1, -1)
+    td = TensorDict({keys.LATENT: latent}, [3])
+    td[keys.INSTRUCTION] = ["turn left", "go forward", "turn right"]
+    module.num_samples = 8
+    mean = module(td, generator=torch_gen(0))[keys.ACTION_CHUNK_MEAN]  # (3, H, 4)
+    final_lateral = mean[:, :, 1].sum(-1)  # start-frame y: left positive
+    print("final lateral", final_lateral.tolist())
+    assert final_lateral[0] > final_lateral[1] + 0.1 > final_lateral[2] + 0.2, final_lateral
