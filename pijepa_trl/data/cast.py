@@ -1,0 +1,266 @@
+"""CAST (counterfactual augmented navigation data) -> episodes.
+
+CAST is released as RLDS datasets written by TFDS: ``cast_filtered_dataset``,
+``cast_counterfactual_dataset`` and atomic-behaviour datasets (``atomic_*``),
+each ``<name>/<version>/`` with TFRecord shards. Per step they hold
+``observation/image`` (PNG), ``observation/state`` ``(x, y, yaw)``, and
+``language_instruction``: 10 slots padded with ``''``; per episode
+``episode_metadata/{episode_id, file_path, normalization_factor}``.
+
+Conversion (:func:`cast_episode`):
+
+* pixels <- ``steps/observation/image`` (optionally resized);
+* pose <- ``steps/observation/state`` (metres, radians);
+* instructions <- the non-empty slots of ``language_instruction``, unique, in
+  order of first appearance over the steps (one is drawn per training sample,
+  :func:`pijepa_trl.data.windows.sample_instructions`);
+* placeholder <- frames whose every pixel is >= ``white_threshold`` (the
+  all-white tails of counterfactual episodes): never used where an image is
+  needed (:class:`~pijepa_trl.data.windows.WindowSampler`);
+* metadata <- ``normalization_factor`` (GNM's metric waypoint spacing, also
+  stored as ``metres_per_step``), ``file_path``, the RLDS episode id, dataset
+  name and split.
+
+Example:
+    >>> report = import_cast("CAST/", "store/", datasets=["cast_filtered_dataset"])  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pijepa_trl.data.episodes import SPLITS, Episode
+from pijepa_trl.data.importer import ImportReport, import_episodes
+from pijepa_trl.data.rlds import RLDSDataset, resolve_dataset_dir
+
+#: The two main CAST datasets; atomic ones are found by their ``atomic_`` prefix.
+CAST_MAIN_DATASETS = ("cast_filtered_dataset", "cast_counterfactual_dataset")
+#: How RLDS split names map onto store splits.
+DEFAULT_SPLIT_MAP = {"train": "train", "val": "val", "validation": "val", "test": "test"}
+
+
+@dataclass
+class CastConfig:
+    """How CAST episodes are converted."""
+
+    image_size: tuple[int, int] | None = None
+    """(H, W) to resize frames to with OpenCV area interpolation; None keeps the stored size."""
+    white_threshold: int = 250
+    """A frame whose every pixel is >= this is a placeholder (all-white)."""
+    image_key: str = "observation/image"
+    """Step feature holding the frames."""
+    state_key: str = "observation/state"
+    """Step feature holding (x, y, yaw)."""
+    instruction_key: str = "language_instruction"
+    """Step feature holding the padded instruction slots."""
+
+    def __post_init__(self) -> None:
+        if self.image_size is not None:
+            size = tuple(int(v) for v in self.image_size)
+            if len(size) != 2 or min(size) < 1:
+                raise ValueError(f"image_size: expected (H, W) positive, found {self.image_size!r}")
+            self.image_size = size
+        if not 0 <= int(self.white_threshold) <= 255:
+            raise ValueError(f"white_threshold: expected 0..255, found {self.white_threshold!r}")
+
+
+def _get(td, path: str):
+    return td.get(tuple(path.split("/")))
+
+
+def _resize(pixels: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+    import cv2
+
+    if size is None or tuple(pixels.shape[1:3]) == size:
+        return pixels
+    h, w = size
+    return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in pixels])
+
+
+def placeholder_frames(pixels: np.ndarray, threshold: int = 250) -> np.ndarray:
+    """(T,) bool: frames whose every pixel is >= ``threshold`` (all white).
+
+    Example:
+        >>> px = np.full((3, 2, 2, 3), 255, np.uint8); px[1, 0, 0, 0] = 10
+        >>> placeholder_frames(px).tolist()
+        [True, False, True]
+    """
+    flat = pixels.reshape(len(pixels), -1)  # (T, H*W*C)
+    return flat.min(axis=1) >= threshold if flat.shape[1] else np.zeros(len(pixels), bool)
+
+
+def instructions_from_slots(rows: Sequence[Sequence[str]]) -> list[str]:
+    """Unique non-empty instructions over steps, in order of first appearance.
+
+    Example:
+        >>> instructions_from_slots([["go", "", ""], ["go", "turn left", ""]])
+        ['go', 'turn left']
+    """
+    seen: dict[str, None] = {}
+    for row in rows:
+        for s in [row] if isinstance(row, str) else row:
+            s = s.decode("utf-8", "replace") if isinstance(s, bytes) else s
+            s = s.strip()
+            if s:
+                seen.setdefault(s, None)
+    return list(seen)
+
+
+def cast_episode(
+    td, *, dataset: str, split: str, config: CastConfig | None = None, index: int | None = None
+) -> Episode:
+    """Convert one CAST RLDS episode TensorDict (from :func:`~pijepa_trl.data.rlds.read_episodes`)."""
+    config = config or CastConfig()
+    steps = td.get("steps")
+    meta = td.get("episode_metadata", None)
+    raw_id = None
+    if meta is not None and meta.get("episode_id", None) is not None:
+        raw_id = meta["episode_id"]
+    if not raw_id:
+        if index is None:
+            raise ValueError(
+                f"{dataset}: episode without episode_metadata/episode_id and no index given"
+            )
+        raw_id = f"{split}_{index:07d}"
+    pixels = _get(steps, config.image_key)
+    state = _get(steps, config.state_key)
+    if pixels is None or state is None:
+        raise ValueError(
+            f"{dataset} episode {raw_id!r}: expected step features {config.image_key!r} and "
+            f"{config.state_key!r}, found {sorted(steps.keys(True, True))}"
+        )
+    pixels = pixels.numpy()
+    if pixels.ndim != 4 or pixels.shape[-1] != 3:
+        raise ValueError(
+            f"{dataset} episode {raw_id!r}: expected RGB frames (T, H, W, 3), found {pixels.shape}"
+        )
+    placeholder = placeholder_frames(pixels, config.white_threshold)
+    pixels = _resize(pixels, config.image_size)
+    instr = []
+    if steps.get(config.instruction_key, None) is not None:
+        instr = instructions_from_slots(steps[config.instruction_key])
+    metadata = {"dataset": dataset, "rlds_split": split, "rlds_episode_id": raw_id}
+    if meta is not None:
+        for key in list(meta.keys()):
+            value = meta[key]
+            if hasattr(value, "tolist"):
+                value = value.tolist()
+            if key != "episode_id":
+                metadata[key] = value
+    if "normalization_factor" in metadata:
+        metadata["metres_per_step"] = metadata["normalization_factor"]
+    store_split = DEFAULT_SPLIT_MAP.get(split)
+    if store_split not in SPLITS:
+        raise ValueError(
+            f"{dataset}: split {split!r} has no store split; expected one of {sorted(DEFAULT_SPLIT_MAP)}"
+        )
+    return Episode(
+        episode_id=f"{dataset}/{raw_id}",
+        pixels=np.ascontiguousarray(pixels),
+        pose=state.numpy().astype(np.float64),
+        instructions=instr,
+        split=store_split,
+        source=dataset,
+        placeholder=placeholder,
+        metadata=metadata,
+    )
+
+
+def find_cast_datasets(root: str | os.PathLike, names: Sequence[str] | None = None) -> list[Path]:
+    """TFDS dataset folders under ``root`` (``root`` itself, or ``root/<name>[/<version>]``).
+
+    Args:
+        root: one dataset folder, or a folder of datasets.
+        names: keep only these dataset names (e.g. ``["cast_filtered_dataset"]``).
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such folder")
+    try:
+        candidates = [resolve_dataset_dir(root)]
+    except FileNotFoundError:
+        candidates = []
+        for sub in sorted(p for p in root.iterdir() if p.is_dir()):
+            try:
+                candidates.append(resolve_dataset_dir(sub))
+            except FileNotFoundError:
+                continue
+    if not candidates:
+        raise FileNotFoundError(
+            f"{root}: no TFDS dataset (dataset_info.json) in it or its subfolders"
+        )
+    if names is None:
+        return candidates
+    by_name = {RLDSDataset(p).name: p for p in candidates}
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        raise FileNotFoundError(f"{root}: datasets {missing} not found; found {sorted(by_name)}")
+    return [by_name[n] for n in names]
+
+
+def iter_cast_episodes(
+    root: str | os.PathLike,
+    *,
+    datasets: Sequence[str] | None = None,
+    splits: Sequence[str] | None = None,
+    config: CastConfig | None = None,
+    verify: bool = True,
+) -> Iterator[Episode]:
+    """Stream CAST episodes of every dataset and split under ``root``, one at a time."""
+    for folder in find_cast_datasets(root, datasets):
+        ds = RLDSDataset(folder)
+        for split in ds.splits:
+            if splits is not None and split not in splits:
+                continue
+            for k, td in enumerate(ds.episodes(split, verify=verify)):
+                yield cast_episode(td, dataset=ds.name, split=split, config=config, index=k)
+
+
+def count_cast_episodes(
+    root: str | os.PathLike,
+    *,
+    datasets: Sequence[str] | None = None,
+    splits: Sequence[str] | None = None,
+) -> int:
+    """Episodes :func:`iter_cast_episodes` will yield, from ``dataset_info.json`` (for progress bars)."""
+    total = 0
+    for folder in find_cast_datasets(root, datasets):
+        ds = RLDSDataset(folder)
+        total += sum(ds.num_episodes(s) for s in ds.splits if splits is None or s in splits)
+    return total
+
+
+def import_cast(
+    root: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    datasets: Sequence[str] | None = None,
+    splits: Sequence[str] | None = None,
+    config: CastConfig | None = None,
+    overwrite: bool = False,
+    memory_budget_bytes: int | None = None,
+    progress: bool = True,
+) -> ImportReport:
+    """Import CAST datasets under ``root`` into the episode store ``out``, streaming."""
+    config = config or CastConfig()
+    return import_episodes(
+        iter_cast_episodes(root, datasets=datasets, splits=splits, config=config),
+        out,
+        total=count_cast_episodes(root, datasets=datasets, splits=splits),
+        overwrite=overwrite,
+        memory_budget_bytes=memory_budget_bytes,
+        progress=progress,
+        desc="import cast",
+        store_meta={
+            "format": "cast",
+            "source": str(Path(root).resolve()),
+            "datasets": [RLDSDataset(p).name for p in find_cast_datasets(root, datasets)],
+            "image_size": config.image_size,
+            "white_threshold": config.white_threshold,
+        },
+    )

@@ -1,0 +1,129 @@
+"""``pijepa data ...``: import datasets into an episode store, and summarise a store.
+
+Examples::
+
+    pijepa data import --format cast ~/CAST --out data/cast --image-size 128 128
+    pijepa data import --format cast ~/CAST --out data/cast --datasets cast_filtered_dataset
+    pijepa data import --format gnm ~/gnm/recon --out data/recon --splits ~/gnm/data_splits/recon \
+        --dataset recon --metres-per-step 0.25 --image-size 96 96
+    pijepa data info data/cast [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from pijepa_trl.data.episodes import EpisodeStore
+
+
+def _import(args: argparse.Namespace) -> int:
+    budget = None if args.memory_budget_mb is None else int(args.memory_budget_mb * 2**20)
+    size = tuple(args.image_size) if args.image_size else None
+    if args.format == "cast":
+        from pijepa_trl.data.cast import CastConfig, import_cast
+
+        report = import_cast(
+            args.src,
+            args.out,
+            datasets=args.datasets,
+            splits=args.rlds_splits,
+            config=CastConfig(image_size=size, white_threshold=args.white_threshold),
+            overwrite=args.overwrite,
+            memory_budget_bytes=budget,
+            progress=not args.quiet,
+        )
+    else:
+        from pijepa_trl.data.gnm import GNMConfig, import_gnm
+
+        report = import_gnm(
+            args.src,
+            args.out,
+            config=GNMConfig(
+                dataset=args.dataset,
+                image_size=size,
+                metres_per_step=args.metres_per_step,
+                test_as=args.test_as,
+            ),
+            splits_dir=args.splits,
+            overwrite=args.overwrite,
+            memory_budget_bytes=budget,
+            progress=not args.quiet,
+        )
+    print(
+        f"{args.out}: wrote {report.written} episodes ({report.steps} steps), "
+        f"skipped {report.skipped} already present; per split {report.per_split}; "
+        f"largest episode {report.peak_episode_bytes / 2**20:.1f} MiB"
+    )
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    from pijepa_trl.data.info import format_summary, store_summary
+
+    summary = store_summary(EpisodeStore(args.dir), actions=not args.no_actions)
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``data import`` and ``data info`` to the ``pijepa`` parser."""
+    data = subparsers.add_parser(
+        "data", help="import datasets into an episode store; summarise a store"
+    )
+    sub = data.add_subparsers(dest="data_command", metavar="ACTION", required=True)
+
+    imp = sub.add_parser(
+        "import", help="convert CAST (RLDS/TFRecord) or GNM folders into an episode store"
+    )
+    imp.add_argument(
+        "src",
+        help="CAST: a dataset folder or a folder of datasets; GNM: a dataset folder of trajectories",
+    )
+    imp.add_argument("--format", choices=("cast", "gnm"), required=True)
+    imp.add_argument(
+        "--out", required=True, help="episode store folder (created; re-running resumes)"
+    )
+    imp.add_argument(
+        "--image-size", type=int, nargs=2, metavar=("H", "W"), help="resize frames to H W"
+    )
+    imp.add_argument(
+        "--overwrite", action="store_true", help="rewrite episodes already in the store"
+    )
+    imp.add_argument(
+        "--memory-budget-mb",
+        type=float,
+        default=None,
+        help="refuse any single episode larger than this in memory",
+    )
+    imp.add_argument("--quiet", action="store_true", help="no progress bar")
+    cast = imp.add_argument_group("cast")
+    cast.add_argument(
+        "--datasets", nargs="+", help="only these dataset names (default: every one found)"
+    )
+    cast.add_argument("--rlds-splits", nargs="+", help="only these RLDS splits (default: all)")
+    cast.add_argument(
+        "--white-threshold", type=int, default=250, help="placeholder if every pixel >= this"
+    )
+    gnm = imp.add_argument_group("gnm")
+    gnm.add_argument(
+        "--dataset", default="gnm", help="source name of the episodes (recon, scand...)"
+    )
+    gnm.add_argument(
+        "--splits", help="folder with <split>/traj_names.txt files (GNM data_splits/<dataset>)"
+    )
+    gnm.add_argument(
+        "--metres-per-step", type=float, help="GNM metric waypoint spacing, kept in metadata"
+    )
+    gnm.add_argument(
+        "--test-as", default="test", choices=("val", "test"), help="store split of GNM 'test' lists"
+    )
+    imp.set_defaults(handler=_import)
+
+    info = sub.add_parser(
+        "info", help="episodes/steps per split, instructions, placeholders, action statistics"
+    )
+    info.add_argument("dir", help="episode store folder")
+    info.add_argument("--json", action="store_true", help="print JSON")
+    info.add_argument("--no-actions", action="store_true", help="skip the action statistics")
+    info.set_defaults(handler=_info)

@@ -1,0 +1,132 @@
+"""Streaming import of episodes into an :class:`~pijepa_trl.data.episodes.EpisodeStore`.
+
+Readers (CAST, GNM, NavWorld...) yield :class:`~pijepa_trl.data.episodes.Episode`
+objects one at a time; :func:`import_episodes` writes each one atomically and
+drops it before the next is read, so an import never holds more than one
+episode in memory, whatever the size of the dataset. An interrupted import is
+resumed by running it again: episodes already in the store are skipped.
+
+Example:
+    >>> import tempfile
+    >>> from pijepa_trl.data.episodes import Episode
+    >>> eps = (Episode(f"e{k}", np.zeros((3, 2, 2, 3), np.uint8), np.zeros((3, 3))) for k in range(4))
+    >>> report = import_episodes(eps, tempfile.mkdtemp(), progress=False)
+    >>> report.written, report.steps
+    (4, 12)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pijepa_trl.data.episodes import Episode, _init_store, safe_episode_id, write_episode
+from pijepa_trl.io import atomic_write_json
+
+
+@dataclass
+class ImportReport:
+    """What an import did."""
+
+    written: int = 0
+    """Episodes written."""
+    skipped: int = 0
+    """Episodes already present (resumed import), left untouched."""
+    steps: int = 0
+    """Steps written."""
+    bytes_written: int = 0
+    """Array bytes written."""
+    peak_episode_bytes: int = 0
+    """Largest in-memory episode (pixels + poses + flags) seen."""
+    per_split: dict = field(default_factory=dict)
+    """Episodes written per split."""
+
+
+def episode_nbytes(episode: Episode) -> int:
+    """Bytes of an episode's arrays (what it costs in memory while being imported)."""
+    return int(
+        episode.pixels.nbytes
+        + np.asarray(episode.pose).nbytes
+        + np.asarray(episode.placeholder).nbytes
+    )
+
+
+def import_episodes(
+    episodes: Iterable[Episode],
+    out: str | os.PathLike,
+    *,
+    total: int | None = None,
+    overwrite: bool = False,
+    memory_budget_bytes: int | None = None,
+    progress: bool = True,
+    desc: str = "import",
+    on_episode: Callable[[Episode], None] | None = None,
+    store_meta: dict | None = None,
+) -> ImportReport:
+    """Write every episode of ``episodes`` into the store at ``out``, one at a time.
+
+    Args:
+        episodes: an iterable (ideally a generator) of episodes.
+        out: the store folder (created if needed).
+        total: number of episodes, for the progress bar.
+        overwrite: rewrite episodes that exist; otherwise they are skipped (resume).
+        memory_budget_bytes: refuse (``ValueError``) any single episode whose arrays
+            exceed this: the import streams, so this bounds its memory use.
+        progress: show a tqdm progress bar.
+        desc: progress bar label.
+        on_episode: called with each episode after it is written.
+        store_meta: extra JSON appended, with the counts, to the ``imports`` list of
+            ``<out>/import.json`` when the import completes.
+
+    Returns:
+        An :class:`ImportReport`.
+    """
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    _init_store(out)
+    report = ImportReport()
+    bar = tqdm(total=total, desc=desc, unit="ep", disable=not progress)
+    try:
+        for episode in episodes:
+            nbytes = episode_nbytes(episode)
+            report.peak_episode_bytes = max(report.peak_episode_bytes, nbytes)
+            if memory_budget_bytes is not None and nbytes > memory_budget_bytes:
+                raise ValueError(
+                    f"episode {episode.episode_id!r} needs {nbytes} bytes in memory, over the "
+                    f"budget of {memory_budget_bytes}; raise the budget or resize images on import"
+                )
+            folder = out / "episodes" / safe_episode_id(episode.episode_id)
+            if folder.exists() and not overwrite:
+                report.skipped += 1
+            else:
+                write_episode(out, episode, overwrite=overwrite)
+                report.written += 1
+                report.steps += len(episode)
+                report.bytes_written += nbytes
+                report.per_split[episode.split] = report.per_split.get(episode.split, 0) + 1
+                if on_episode is not None:
+                    on_episode(episode)
+            bar.update(1)
+            bar.set_postfix(steps=report.steps, skipped=report.skipped)
+            del episode
+    finally:
+        bar.close()
+    record = {
+        "written": report.written,
+        "skipped": report.skipped,
+        "steps": report.steps,
+        "per_split": report.per_split,
+        **(store_meta or {}),
+    }
+    # One entry per import run into this store (several datasets may share one store).
+    log_path = out / "import.json"
+    log = json.loads(log_path.read_text()) if log_path.exists() else {"imports": []}
+    log["imports"].append(record)
+    atomic_write_json(log_path, log)
+    return report
