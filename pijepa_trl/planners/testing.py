@@ -40,6 +40,7 @@ class LinearLatentEnv(ModelBasedEnvBase):
         reward_scale: rewards are multiplied by this (to test numerics).
         seed: seed of the dynamics matrix.
         dtype: float dtype of the specs.
+        latent_key, goal_key: where the state and the goal live.
 
     Example:
         >>> env = LinearLatentEnv(latent_dim=3, action_dim=2)
@@ -57,6 +58,8 @@ class LinearLatentEnv(ModelBasedEnvBase):
         reward_scale: float = 1.0,
         seed: int = 0,
         dtype: torch.dtype = torch.float32,
+        latent_key=keys.LATENT,
+        goal_key=keys.GOAL_LATENT,
     ) -> None:
         if action_shape is None:
             action_shape = action_dim if action_dim is not None else 2
@@ -65,11 +68,13 @@ class LinearLatentEnv(ModelBasedEnvBase):
         matrix = torch.randn(latent_dim, math.prod(shape), generator=g, dtype=dtype)
         super().__init__(_LinearDynamics(matrix), batch_size=torch.Size([]))
         self.latent_dim = latent_dim
+        self.latent_key = latent_key
+        self.goal_key = goal_key
         self.reward_scale = float(reward_scale)
         self.observation_spec = Composite(
             {
-                keys.LATENT: Unbounded((latent_dim,), dtype=dtype),
-                keys.GOAL_LATENT: Unbounded((latent_dim,), dtype=dtype),
+                self.latent_key: Unbounded((latent_dim,), dtype=dtype),
+                self.goal_key: Unbounded((latent_dim,), dtype=dtype),
             }
         )
         self.state_spec = self.observation_spec.clone()
@@ -83,18 +88,18 @@ class LinearLatentEnv(ModelBasedEnvBase):
 
     def optimal_cost(self, state: TensorDictBase) -> torch.Tensor:
         """Lowest terminal cost reachable ignoring action bounds (*B,)."""
-        gap = state[keys.GOAL_LATENT] - state[keys.LATENT]  # (*B, d)
+        gap = state[self.goal_key] - state[self.latent_key]  # (*B, d)
         proj = self.matrix @ torch.linalg.pinv(self.matrix)  # (d, d)
         resid = gap - gap @ proj.T
         return self.reward_scale * resid.square().mean(-1)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        if tensordict is None or keys.LATENT not in tensordict:
+        if tensordict is None or self.latent_key not in tensordict:
             raise ValueError(
-                f"LinearLatentEnv.reset: expected a TensorDict with {keys.LATENT!r} and "
-                f"{keys.GOAL_LATENT!r}; it never invents a random state"
+                f"LinearLatentEnv.reset: expected a TensorDict with {self.latent_key!r} and "
+                f"{self.goal_key!r}; it never invents a random state"
             )
-        return tensordict.select(keys.LATENT, keys.GOAL_LATENT).clone()
+        return tensordict.select(self.latent_key, self.goal_key).clone()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict[self.action_key]
@@ -106,14 +111,14 @@ class LinearLatentEnv(ModelBasedEnvBase):
                 f"found {tuple(action.shape)}"
             )
         action = action.reshape(*batch, -1)  # (*B, A)
-        latent = self.world_model(tensordict[keys.LATENT], action)  # (*B, d)
-        goal = tensordict[keys.GOAL_LATENT]
+        latent = self.world_model(tensordict[self.latent_key], action)  # (*B, d)
+        goal = tensordict[self.goal_key]
         reward = -self.reward_scale * (latent - goal).square().mean(-1, keepdim=True)
         done = torch.zeros(*batch, 1, dtype=torch.bool, device=latent.device)
         return TensorDict(
             {
-                keys.LATENT: latent,
-                keys.GOAL_LATENT: goal,
+                self.latent_key: latent,
+                self.goal_key: goal,
                 keys.REWARD: reward,
                 keys.DONE: done,
                 keys.TERMINATED: done.clone(),
@@ -132,8 +137,8 @@ class FastLinearLatentEnv(LinearLatentEnv):
         """Fast path: (*B, N) terminal costs of (*B, N, H, *S) candidates, in closed form."""
         batch = state.batch_size
         flat = actions.reshape(*actions.shape[: len(batch) + 2], -1)  # (*B, N, H, A)
-        final = state[keys.LATENT].unsqueeze(-2) + flat.sum(-2) @ self.matrix.T  # (*B, N, d)
-        err = (final - state[keys.GOAL_LATENT].unsqueeze(-2)).square().mean(-1)
+        final = state[self.latent_key].unsqueeze(-2) + flat.sum(-2) @ self.matrix.T  # (*B, N, d)
+        err = (final - state[self.goal_key].unsqueeze(-2)).square().mean(-1)
         return self.reward_scale * err
 
 

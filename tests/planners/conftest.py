@@ -6,7 +6,6 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from pijepa_trl import keys
 from pijepa_trl.planners.testing import FastLinearLatentEnv, LinearLatentEnv
 
 
@@ -17,7 +16,7 @@ def make_state(env, batch=(), seed=0, goal_scale=0.5, dtype=torch.float32) -> Te
     latent = torch.randn(*batch, d, generator=g, dtype=dtype)
     move = goal_scale * (2 * torch.rand(*batch, env.matrix.shape[1], generator=g, dtype=dtype) - 1)
     goal = latent + 8 * move @ env.matrix.T.to(dtype)
-    return env.reset(TensorDict({keys.LATENT: latent, keys.GOAL_LATENT: goal}, list(batch)))
+    return env.reset(TensorDict({env.latent_key: latent, env.goal_key: goal}, list(batch)))
 
 
 @pytest.fixture
