@@ -18,7 +18,7 @@ trajectory must share one size.
 Example:
     >>> import tempfile
     >>> root = tempfile.mkdtemp()
-    >>> write_gnm_trajectory(root, "t0", np.zeros((3, 8, 8, 3), np.uint8), np.zeros((3, 2)), np.zeros(3))
+    >>> _ = write_gnm_trajectory(root, "t0", np.zeros((3, 8, 8, 3), np.uint8), np.zeros((3, 2)), np.zeros(3))
     >>> [ep.episode_id for ep in iter_gnm_episodes(root, config=GNMConfig(dataset="demo"))]
     ['demo/t0']
 """

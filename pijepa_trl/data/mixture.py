@@ -19,8 +19,8 @@ Example:
     ...     generator=torch.Generator().manual_seed(0),
     ... )
     >>> out = mix.sample(1000)
-    >>> out.shape, round(float((out[:, 0] == 1).float().mean()), 1)
-    (torch.Size([1000, 3]), 0.8)
+    >>> out.shape, abs(float((out[:, 0] == 1).float().mean()) - 0.75) < 0.05  # weight 3 of 4
+    (torch.Size([1000, 3]), True)
 """
 
 from __future__ import annotations
