@@ -1,0 +1,67 @@
+"""NavWorld: the embedded navigation benchmark (worlds, renderer, expert, generator, TorchRL env).
+
+The TorchRL environment is imported lazily so that the generator's worker
+processes do not pay for importing torch.
+"""
+
+from pijepa_trl.navworld.checker import follows_instruction
+from pijepa_trl.navworld.expert import ExpertConfig, Segment, feasible_segments, run_behaviour
+from pijepa_trl.navworld.generator import (
+    DEFAULT_EPISODES,
+    GeneratorConfig,
+    generate_dataset,
+    world_seed,
+)
+from pijepa_trl.navworld.instructions import BEHAVIOURS, paraphrases, parse_instruction
+from pijepa_trl.navworld.landmarks import COLOURS, SHAPES, Landmark
+from pijepa_trl.navworld.renderer import SUPPORTED_RESOLUTIONS, Renderer, RendererConfig
+from pijepa_trl.navworld.robot import METRES_PER_STEP, ROBOT_RADIUS, move, unicycle_step
+from pijepa_trl.navworld.world import World, WorldConfig, make_world
+
+_LAZY = {
+    "NavWorldEnv": "pijepa_trl.navworld.env",
+    "NavWorldEnvConfig": "pijepa_trl.navworld.env",
+    "NavWorldExpertPolicy": "pijepa_trl.navworld.env",
+    "expert_action_normalizer": "pijepa_trl.navworld.env",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'pijepa_trl.navworld' has no attribute {name!r}")
+
+
+__all__ = [
+    "BEHAVIOURS",
+    "COLOURS",
+    "DEFAULT_EPISODES",
+    "METRES_PER_STEP",
+    "ROBOT_RADIUS",
+    "SHAPES",
+    "SUPPORTED_RESOLUTIONS",
+    "ExpertConfig",
+    "GeneratorConfig",
+    "Landmark",
+    "NavWorldEnv",
+    "NavWorldEnvConfig",
+    "NavWorldExpertPolicy",
+    "Renderer",
+    "RendererConfig",
+    "Segment",
+    "World",
+    "WorldConfig",
+    "expert_action_normalizer",
+    "feasible_segments",
+    "follows_instruction",
+    "generate_dataset",
+    "make_world",
+    "move",
+    "paraphrases",
+    "parse_instruction",
+    "run_behaviour",
+    "unicycle_step",
+    "world_seed",
+]
