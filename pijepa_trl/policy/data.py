@@ -16,7 +16,7 @@ start and where a frame is a placeholder).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
@@ -45,6 +45,41 @@ def dataset_of(info: Mapping) -> str:
     if bool(meta.get("counterfactual", False)) or "counterfactual" in str(info.get("source", "")):
         return COUNTERFACTUAL
     return ORIGINAL
+
+
+def observation_latents(
+    store: EpisodeStore,
+    latent_of: Callable[[int], torch.Tensor | np.ndarray],
+    windows: torch.Tensor,
+    history: int,
+    *,
+    tokens_shape: tuple[int, int],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Latents of frames ``t - history + 1 .. t`` for windows ``(episode, t)``.
+
+    Args:
+        store: the episode store (for placeholder flags).
+        latent_of: episode index -> its (T, n, d) latents (a cache's ``latent``).
+        windows: (B, 2) ``(episode, t)``.
+        history: frames per observation w.
+        tokens_shape: (n, d).
+
+    Returns:
+        ``latent`` (B, w, n, d) float32, zeros where padded, and ``mask`` (B, w)
+        bool, False for frames before the episode start or placeholders.
+    """
+    b, (n, d) = len(windows), tokens_shape
+    latent = torch.zeros(b, history, n, d)
+    mask = torch.zeros(b, history, dtype=torch.bool)
+    for row, (ep, t) in enumerate(torch.as_tensor(windows).tolist()):
+        lat = latent_of(ep)
+        ph = store.placeholder(ep)
+        for k in range(history):
+            f = t - (history - 1 - k)
+            if f >= 0 and not ph[f]:
+                latent[row, k] = torch.as_tensor(np.asarray(lat[f], dtype=np.float32))
+                mask[row, k] = True
+    return latent, mask
 
 
 class PolicyBatchSampler:
@@ -170,18 +205,11 @@ class PolicyBatchSampler:
     def batch(self, windows: torch.Tensor, instructions: list[str]) -> TensorDict:
         """The training TensorDict for given windows and one instruction per window."""
         b, w, h = len(windows), self.history, self.horizon
-        n, d = self.tokens_shape
-        latent = torch.zeros(b, w, n, d)
-        hist_mask = torch.zeros(b, w, dtype=torch.bool)
+        latent, hist_mask = observation_latents(
+            self.store, self._latent, windows, w, tokens_shape=self.tokens_shape
+        )
         poses = np.empty((b, h + 1, 3), dtype=np.float64)
         for row, (ep, t) in enumerate(windows.tolist()):
-            lat = self._latent(ep)
-            ph = self.store.placeholder(ep)
-            for k in range(w):
-                f = t - (w - 1 - k)
-                if f >= 0 and not ph[f]:
-                    latent[row, k] = lat[f]
-                    hist_mask[row, k] = True
             poses[row] = self.store.pose(ep)[t : t + h + 1]
         chunk = poses_to_actions(torch.from_numpy(poses), "start").float()  # (B, H, 4)
         target = self.normalizer.normalize(chunk).values

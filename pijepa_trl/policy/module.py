@@ -1,7 +1,8 @@
 """The policy as a TensorDictModule: latent + instruction in, metric action chunks out.
 
 Reads ``keys.LATENT`` (*B, n, d) (or ``keys.LATENT_CONTEXT`` (*B, w, n, d) for a
-policy with a history) and either ``keys.INSTRUCTION`` (a str, or one str per
+policy with a history, with an optional ``keys.HISTORY_MASK`` (*B, w); a shorter
+context is left-padded) and either ``keys.INSTRUCTION`` (a str, or one str per
 batch element) or pre-computed ``keys.INSTRUCTION_TOKENS`` (*B, L, d_text) with
 ``keys.INSTRUCTION_MASK`` (*B, L). Writes:
 
@@ -223,8 +224,10 @@ class OctoPolicyModule(TensorDictModuleBase):
                 f"{keys.LATENT_CONTEXT}: expected (..., w, n, d), found shape {tuple(ctx.shape)}"
             )
         w = ctx.shape[-3]
+        given = tensordict.get(keys.HISTORY_MASK, None)  # (*B, w) bool, optional
         if w >= cfg.history:
-            return ctx[..., w - cfg.history :, :, :], None
+            mask = None if given is None else given[..., w - cfg.history :].bool()
+            return ctx[..., w - cfg.history :, :, :], mask
         pad = ctx.new_zeros(*ctx.shape[:-3], cfg.history - w, *ctx.shape[-2:])
         lead = ctx.shape[:-3]
         mask = torch.cat(
@@ -234,6 +237,8 @@ class OctoPolicyModule(TensorDictModuleBase):
             ),
             dim=-1,
         )
+        if given is not None:
+            mask = mask & torch.cat((mask[..., : cfg.history - w], given.bool()), dim=-1)
         return torch.cat((pad, ctx), dim=-3), mask
 
     def forward(

@@ -8,6 +8,7 @@ import torch
 from pijepa_trl.data.episodes import Episode, EpisodeStore, write_episode
 
 TURN = {"turn left": 0.25, "turn right": -0.25, "go forward": 0.0}
+BEHAVIOUR = {"turn left": "turn_left", "turn right": "turn_right", "go forward": "forward"}
 
 
 class FakeCache:
@@ -50,7 +51,7 @@ def make_store(root, *, groups: int = 6, length: int = 10, tokens=(4, 6), seed: 
                 [text, text.upper()],
                 split=split,
                 source="synthetic",
-                metadata={"counterfactual": k > 0, "group": g, "behaviour": text.replace(" ", "_")},
+                metadata={"counterfactual": k > 0, "group": g, "behaviour": BEHAVIOUR[text]},
             )
             write_episode(root, ep)
             later = rng.standard_normal((length - 1, *tokens)).astype(np.float32)

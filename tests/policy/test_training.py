@@ -127,3 +127,39 @@ def test_trained_policy_follows_the_instruction(trained, data):
     final_lateral = mean[:, :, 1].sum(-1)  # start-frame y: left positive
     print("final lateral", final_lateral.tolist())
     assert final_lateral[0] > final_lateral[1] + 0.1 > final_lateral[2] + 0.2, final_lateral
+
+
+def test_instruction_following_report_and_csv(trained, data, tmp_path):
+    from pijepa_trl.policy.report import (
+        counterfactual_starts,
+        instruction_following_report,
+        open_loop_ate,
+        write_instruction_following_csv,
+    )
+
+    module, _, _ = trained
+    store, cache = data
+    assert len(counterfactual_starts(store, "val")) == 3
+    rows = instruction_following_report(module, store, cache, split="val")
+    by = {r.behaviour: r for r in rows}
+    assert set(by) == {"turn_left", "turn_right", "forward", "all"}
+    assert by["all"].n == 3 and all(0 <= r.accuracy <= 1 for r in rows)
+    assert by["turn_left"].accuracy >= 0.75 and by["turn_right"].accuracy >= 0.75, rows
+    # a checker that never agrees gives 0
+    zero = instruction_following_report(module, store, cache, checker=lambda *a: False)
+    assert all(r.accuracy == 0 for r in zero)
+    write_instruction_following_csv(tmp_path / "if.csv", rows)
+    lines = (tmp_path / "if.csv").read_text().splitlines()
+    assert lines[0] == "behaviour,n,accuracy" and len(lines) == len(rows) + 1
+    ate = open_loop_ate(module, store, cache, split="val", count=12, seed=0)
+    assert ate["policy"]["ate_xy_final"]["n"] == 12
+    assert ate["policy"]["ate_xy_final"]["mean"] < ate["straight"]["ate_xy_final"]["mean"]
+
+
+def test_report_without_counterfactual_pairs_is_a_clear_error(trained, data):
+    from pijepa_trl.policy.report import instruction_following_report
+
+    module, _, _ = trained
+    store, cache = data
+    with pytest.raises(ValueError, match="counterfactual"):
+        instruction_following_report(module, store, cache, split="test")
