@@ -1,0 +1,164 @@
+"""World-model training loss: teacher-forced one-step loss + multi-step rollout loss (eq. wm_loss)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule
+
+from pijepa_trl import keys
+from pijepa_trl.world_model.predictor import FrameCausalPredictor
+
+
+@dataclass
+class WorldModelLossConfig:
+    """Which terms :class:`WorldModelLoss` computes and how.
+
+    Example:
+        >>> WorldModelLossConfig(context=3, rollout_steps=4).min_frames
+        7
+        >>> WorldModelLossConfig(bptt=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: bptt: expected None or a positive int, found 0
+    """
+
+    context: int = 3
+    """Ground-truth frames the rollout starts from (use the predictor's window w, as in planning)."""
+    rollout_steps: int = 4
+    """K_roll: autoregressive steps of the rollout loss (eq. wm_loss)."""
+    bptt: int | None = None
+    """Truncation length of backpropagation through the unroll (None: through all of it)."""
+    one_step_weight: float = 1.0
+    """Weight of the teacher-forced one-step loss over every frame of the window (0 disables it)."""
+    rollout_weight: float = 1.0
+    """Weight of the rollout loss (0 disables it)."""
+
+    def __post_init__(self) -> None:
+        for name in ("context", "rollout_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name}: expected a positive int, found {v!r}")
+        if self.bptt is not None and (not isinstance(self.bptt, int) or self.bptt < 1):
+            raise ValueError(f"bptt: expected None or a positive int, found {self.bptt!r}")
+        for name in ("one_step_weight", "rollout_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: expected >= 0, found {getattr(self, name)!r}")
+        if self.one_step_weight == 0 and self.rollout_weight == 0:
+            raise ValueError("one_step_weight and rollout_weight are both 0: nothing to train")
+
+    @property
+    def min_frames(self) -> int:
+        """Frames a training window needs: ``context + rollout_steps``."""
+        return self.context + self.rollout_steps
+
+
+class WorldModelLoss(LossModule):
+    """Teacher-forced one-step MSE + K_roll-step rollout MSE with truncated BPTT.
+
+    Reads a window of ``T >= context + rollout_steps`` frames, ``latent``
+    (B, T, n, d), and the ``T - 1`` actions taken at its frames, ``action``
+    (B, T-1, A) (normalised local frame). A shorter window raises a
+    ``ValueError``: the loss never silently degrades to fewer rollout steps.
+
+    * ``loss_one_step``: every frame predicted from the ground-truth frames
+      before it (one parallel pass, frame-causal mask), averaged over the T-1
+      predictions.
+    * ``loss_rollout``: eq. wm_loss: the predictor is unrolled for K_roll steps
+      from the first ``context`` ground-truth frames, feeding back its own
+      predictions (KV cached), and the per-step errors are SUMMED over k as in
+      the paper. Gradients flow through the unroll, cut every ``bptt`` steps.
+
+    Squared errors are averaged over tokens, dimensions and batch (the paper's
+    squared L2 norm divided by the constant n*d). Also returned (no gradient):
+    ``rollout_mse`` (K_roll,) per-step errors and ``copy_mse`` (K_roll,) of the
+    copy-the-last-context-frame baseline.
+
+    Example:
+        >>> from pijepa_trl.world_model import PredictorConfig, FrameCausalPredictor
+        >>> pred = FrameCausalPredictor(config=PredictorConfig(num_tokens=2, token_dim=4, width=8, depth=1, heads=2, window=2, action_hidden=8))
+        >>> loss = WorldModelLoss(predictor=pred, config=WorldModelLossConfig(context=2, rollout_steps=3))
+        >>> td = TensorDict({"latent": torch.randn(5, 5, 2, 4), "action": torch.randn(5, 4, 4)}, [5])
+        >>> out = loss(td)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_one_step', 'loss_rollout']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Input keys: the frames' latent tokens and the actions taken at them."""
+
+        latent: str = keys.LATENT
+        action: str = keys.ACTION
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, *, predictor: FrameCausalPredictor, config: WorldModelLossConfig) -> None:
+        super().__init__()
+        if not isinstance(config, WorldModelLossConfig):
+            raise TypeError(
+                f"config: expected a WorldModelLossConfig, found {type(config).__name__}"
+            )
+        self.predictor = predictor
+        self.config = config
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def _read(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg, pcfg = self.config, self.predictor.config
+        z = td.get(self.tensor_keys.latent)
+        a = td.get(self.tensor_keys.action)
+        if z.ndim != 4:
+            raise ValueError(
+                f"{self.tensor_keys.latent}: expected a window of shape (B, T, n, d), found {tuple(z.shape)}"
+            )
+        B, T = z.shape[:2]
+        if cfg.min_frames > T:
+            raise ValueError(
+                f"{self.tensor_keys.latent}: windows of {T} frames are too short for context={cfg.context} "
+                f"+ rollout_steps={cfg.rollout_steps}; sample windows of at least {cfg.min_frames} frames "
+                "(no silent fallback to fewer rollout steps)"
+            )
+        if tuple(a.shape) != (B, T - 1, pcfg.action_dim):
+            raise ValueError(
+                f"{self.tensor_keys.action}: expected the {T - 1} actions taken at the window's frames, "
+                f"shape {(B, T - 1, pcfg.action_dim)}, found {tuple(a.shape)}"
+            )
+        return z, a
+
+    def rollout_predictions(self, z: torch.Tensor, a: torch.Tensor) -> list[torch.Tensor]:
+        """The K_roll rollout predictions (each (B, n, d)), graph kept as the loss uses it."""
+        cfg = self.config
+        c, K = cfg.context, cfg.rollout_steps
+        cache = self.predictor.prefill(z[:, :c], a[:, : c - 1])
+        return list(
+            self.predictor.iter_rollout(z[:, c - 1], a[:, c - 1 : c - 1 + K], cache, bptt=cfg.bptt)
+        )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Loss terms of one batch of windows (see the class docstring)."""
+        cfg = self.config
+        z, a = self._read(tensordict)
+        self.predictor._check(
+            z[:, 1:], a, lat_name=self.tensor_keys.latent, act_name=self.tensor_keys.action
+        )
+        c, K = cfg.context, cfg.rollout_steps
+        out = {}
+        zero = z.new_zeros(())
+        if cfg.one_step_weight > 0:
+            tf = self.predictor(z[:, :-1], a)  # (B, T-1, n, d) predicts frames 1..T-1
+            out["loss_one_step"] = cfg.one_step_weight * (tf - z[:, 1:]).pow(2).mean()
+        if cfg.rollout_weight > 0:
+            preds = torch.stack(self.rollout_predictions(z, a), dim=1)  # (B, K, n, d)
+            target = z[:, c : c + K]  # (B, K, n, d)
+            per_step = (preds - target).pow(2).mean(dim=(0, 2, 3))  # (K,)
+            out["loss_rollout"] = cfg.rollout_weight * per_step.sum()
+            out["rollout_mse"] = per_step.detach()
+        else:
+            out["loss_rollout"] = zero
+        copy = z[:, c - 1 : c].expand(-1, K, -1, -1)  # (B, K, n, d)
+        out["copy_mse"] = (copy - z[:, c : c + K]).pow(2).mean(dim=(0, 2, 3)).detach()
+        return TensorDict(out, [])

@@ -1,0 +1,369 @@
+"""The JEPA world-model predictor P_psi: a frame-causal AdaLN transformer with a KV cache.
+
+Layout: the tokens of the frames in a sequence, ``(B, T, n, d)``, are projected
+to width ``D`` and processed by ``depth`` blocks. Actions condition the tokens
+of their frame through AdaLN (per-block shift, scale and gate, DiT's adaLN-Zero)
+computed by the action encoder A_psi: the action ``a_t`` TAKEN at frame ``t``
+modulates the tokens of frame ``t``, whose output predicts frame ``t + 1``.
+
+Attention is frame-causal with a sliding window of ``w`` frames: a token of
+frame ``t`` attends to every token of frames ``t-w+1 .. t`` (its own frame in
+full, no future frame). Position is encoded by a learned spatial embedding
+(one per token index, added to the input) and a learned per-layer, per-head
+bias on the relative frame offset ``t - s`` in ``0 .. w-1`` added to the
+attention logits. No absolute time index exists anywhere.
+
+KV cache and eviction (the documented choice). Each block caches the keys and
+values of the last ``w - 1`` frames; a step processes only the new frame and
+evicts the oldest. Because positions are relative, evicting needs no
+re-indexing and the cached computation is EXACTLY the uncached forward over
+the same frame sequence with the same sliding-window mask (tested). What it is
+not, and what no cache can be: a recomputation of the last ``w`` frames alone
+from scratch. With depth > 1, a kept frame's keys at a deep layer were
+computed while the frames before it were still visible, so its influence
+reaches back ``depth * (w - 1)`` frames, as in sliding-window attention
+language models. Training (teacher forcing and rollout, see
+:class:`~pijepa_trl.world_model.WorldModelLoss`) and planning both use this
+same definition, and :meth:`FrameCausalPredictor.predict` on a context of w
+frames is exactly the first step of a rollout from that context.
+
+Example:
+    >>> cfg = PredictorConfig(num_tokens=4, token_dim=8, width=16, depth=1, heads=2, window=2, action_hidden=8)
+    >>> model = FrameCausalPredictor(config=cfg)
+    >>> z = torch.randn(3, 2, 4, 8)  # (B, w, n, d)
+    >>> a = torch.zeros(3, 2, 4)  # (B, w, A)
+    >>> model.predict(z, a).shape
+    torch.Size([3, 4, 8])
+    >>> model.rollout(z, torch.zeros(3, 5, 4), past_actions=a[:, :1]).shape
+    torch.Size([3, 5, 4, 8])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pijepa_trl.checks import check_finite
+from pijepa_trl.world_model.config import PredictorConfig
+
+#: AdaLN chunks per block: shift, scale, gate for attention and for the MLP.
+_MODS_PER_BLOCK = 6
+
+
+class _Block(nn.Module):
+    """Pre-norm transformer block with AdaLN-Zero modulation and a KV cache."""
+
+    def __init__(self, *, width: int, heads: int, mlp_hidden: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+        self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.mlp = nn.Sequential(
+            nn.Linear(width, mlp_hidden), nn.GELU(approximate="tanh"), nn.Linear(mlp_hidden, width)
+        )
+
+    def forward(
+        self, x: torch.Tensor, mod: torch.Tensor, kv: torch.Tensor, bias: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, T, n, D), mod (B, T, 6, D), kv (B, 2, h, Lc, Dh), bias (h, T*n, Lc+T*n)."""
+        B, T, n, D = x.shape
+        shift1, scale1, gate1, shift2, scale2, gate2 = mod[:, :, :, None].unbind(2)  # (B, T, 1, D)
+        h = self.norm1(x) * (1 + scale1) + shift1  # (B, T, n, D)
+        qkv = self.qkv(h.reshape(B, T * n, D))  # (B, T*n, 3D)
+        qkv = qkv.view(B, T * n, 3, self.heads, D // self.heads).permute(
+            2, 0, 3, 1, 4
+        )  # (3, B, h, T*n, Dh)
+        q, k, v = qkv.unbind(0)  # (B, h, T*n, Dh)
+        k = torch.cat((kv[:, 0], k), dim=2)  # (B, h, Lc+T*n, Dh)
+        v = torch.cat((kv[:, 1], v), dim=2)
+        att = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # (B, h, T*n, Dh)
+        att = att.transpose(1, 2).reshape(B, T, n, D)
+        x = x + gate1 * self.proj(att)
+        x = x + gate2 * self.mlp(self.norm2(x) * (1 + scale2) + shift2)
+        return x, torch.stack((k, v), dim=1)  # (B, T, n, D), (B, 2, h, Lc+T*n, Dh)
+
+
+class FrameCausalPredictor(nn.Module):
+    """P_psi with A_psi: predicts the next frame's latent tokens from a frame sequence.
+
+    Args:
+        config: a :class:`PredictorConfig`.
+
+    Tensors (any leading batch dims ``*B``):
+        latents ``(*B, T, n, d)``; actions ``(*B, T, A)`` where ``actions[..., t, :]``
+        is taken at frame t; a KV cache ``(B, depth, 2, heads, Lc, head_dim)``
+        holding ``Lc / n <= w - 1`` frames (flattened batch).
+
+    Latents are standardised inside the model with the ``latent_mean`` /
+    ``latent_std`` buffers (see :meth:`set_latent_stats`); inputs and outputs
+    are in the encoder's own units.
+    """
+
+    def __init__(self, *, config: PredictorConfig) -> None:
+        super().__init__()
+        if not isinstance(config, PredictorConfig):
+            raise TypeError(f"config: expected a PredictorConfig, found {type(config).__name__}")
+        self.config = cfg = config
+        D = cfg.width
+        self.action_encoder = nn.Sequential(
+            nn.Linear(cfg.action_dim, cfg.action_hidden),
+            nn.SiLU(),
+            nn.Linear(cfg.action_hidden, cfg.action_hidden),
+        )
+        # One projection gives every block's (shift, scale, gate) x 2 and the final (shift, scale).
+        self.modulation = nn.Sequential(
+            nn.SiLU(), nn.Linear(cfg.action_hidden, (cfg.depth * _MODS_PER_BLOCK + 2) * D)
+        )
+        self.in_proj = nn.Linear(cfg.token_dim, D)
+        self.spatial_pos = nn.Parameter(torch.randn(cfg.num_tokens, D) * 0.02)
+        self.time_bias = nn.Parameter(torch.zeros(cfg.depth, cfg.heads, cfg.window))
+        hidden = max(1, round(cfg.mlp_ratio * D))
+        self.blocks = nn.ModuleList(
+            _Block(width=D, heads=cfg.heads, mlp_hidden=hidden) for _ in range(cfg.depth)
+        )
+        self.final_norm = nn.LayerNorm(D, elementwise_affine=False, eps=1e-6)
+        self.out_proj = nn.Linear(D, cfg.token_dim)
+        self.register_buffer("latent_mean", torch.zeros(cfg.token_dim))
+        self.register_buffer("latent_std", torch.ones(cfg.token_dim))
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+        # adaLN-Zero: every block starts as the identity, the head outputs zero.
+        nn.init.zeros_(self.modulation[-1].weight)
+        nn.init.zeros_(self.modulation[-1].bias)
+        nn.init.zeros_(self.out_proj.weight)
+        if not self.config.predict_delta:
+            nn.init.normal_(self.out_proj.weight, std=0.02)
+
+    # ------------------------------------------------------------ statistics
+    def set_latent_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Set the per-dimension latent standardisation (shape (d,) each, std > 0)."""
+        d = self.config.token_dim
+        mean, std = (
+            torch.as_tensor(mean, dtype=torch.float32),
+            torch.as_tensor(std, dtype=torch.float32),
+        )
+        if mean.shape != (d,) or std.shape != (d,):
+            raise ValueError(
+                f"latent stats: expected mean and std of shape ({d},), "
+                f"found {tuple(mean.shape)} and {tuple(std.shape)}"
+            )
+        if not (std > 0).all():
+            raise ValueError(f"latent std: expected > 0 everywhere, found min {std.min().item()}")
+        self.latent_mean.copy_(mean)
+        self.latent_std.copy_(std)
+
+    # ------------------------------------------------------------ internals
+    def empty_cache(self, batch: int, *, device=None, dtype=None) -> torch.Tensor:
+        """A KV cache holding no frame: (batch, depth, 2, heads, 0, head_dim)."""
+        cfg = self.config
+        p = self.in_proj.weight
+        return torch.zeros(
+            batch,
+            cfg.depth,
+            2,
+            cfg.heads,
+            0,
+            cfg.head_dim,
+            device=device or p.device,
+            dtype=dtype or p.dtype,
+        )
+
+    def _attn_bias(self, T: int, Tc: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+        """Per-layer float masks (depth, h, T*n, (Tc+T)*n): relative-time bias, -inf outside the window."""
+        cfg, n = self.config, self.config.num_tokens
+        q_frame = Tc + torch.arange(T, device=device)  # (T,)
+        k_frame = torch.arange(Tc + T, device=device)  # (Tk,)
+        delta = q_frame[:, None] - k_frame[None, :]  # (T, Tk)
+        allowed = (delta >= 0) & (delta < cfg.window)
+        bias = self.time_bias[:, :, delta.clamp(0, cfg.window - 1)]  # (depth, h, T, Tk)
+        bias = bias.masked_fill(~allowed, float("-inf")).to(dtype)
+        L, h, Tk = cfg.depth, cfg.heads, Tc + T
+        bias = bias[:, :, :, None, :, None].expand(L, h, T, n, Tk, n)  # (depth, h, T, n, Tk, n)
+        return bias.reshape(L, h, T * n, Tk * n)
+
+    def _forward(
+        self, latents: torch.Tensor, actions: torch.Tensor, cache: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """latents (B, T, n, d), actions (B, T, A), cache (B, depth, 2, h, Lc, Dh) -> pred, cache."""
+        cfg = self.config
+        B, T, n, _ = latents.shape
+        Tc = cache.shape[-2] // n
+        D = cfg.width
+        z = (latents - self.latent_mean) / self.latent_std  # (B, T, n, d)
+        x = self.in_proj(z) + self.spatial_pos  # (B, T, n, D)
+        mods = self.modulation(self.action_encoder(actions))  # (B, T, (6*depth+2)*D)
+        mods = mods.view(B, T, cfg.depth * _MODS_PER_BLOCK + 2, D)
+        bias = self._attn_bias(T, Tc, x.device, x.dtype)  # (depth, h, T*n, Tk*n)
+        keep = min(cfg.window - 1, Tc + T) * n  # tokens kept in the cache
+        new_cache = []
+        for i, block in enumerate(self.blocks):
+            mod = mods[:, :, i * _MODS_PER_BLOCK : (i + 1) * _MODS_PER_BLOCK]  # (B, T, 6, D)
+            x, kv = block(x, mod, cache[:, i], bias[i])
+            new_cache.append(kv[..., kv.shape[-2] - keep :, :])  # evict the oldest frames
+        shift, scale = mods[:, :, -2:, None].unbind(2)  # (B, T, 1, D)
+        out = self.out_proj(self.final_norm(x) * (1 + scale) + shift)  # (B, T, n, d)
+        if cfg.predict_delta:
+            out = z + out
+        pred = out * self.latent_std + self.latent_mean
+        return pred, torch.stack(new_cache, dim=1)  # (B, T, n, d), (B, depth, 2, h, keep, Dh)
+
+    def _check(
+        self, latents: torch.Tensor, actions: torch.Tensor, *, lat_name: str, act_name: str
+    ) -> None:
+        cfg = self.config
+        if (
+            not isinstance(latents, torch.Tensor)
+            or latents.ndim < 3
+            or tuple(latents.shape[-2:])
+            != (
+                cfg.num_tokens,
+                cfg.token_dim,
+            )
+        ):
+            shape = (
+                tuple(latents.shape)
+                if isinstance(latents, torch.Tensor)
+                else type(latents).__name__
+            )
+            raise ValueError(
+                f"{lat_name}: expected shape (*B, T, n={cfg.num_tokens}, d={cfg.token_dim}), found {shape}"
+            )
+        if (
+            not isinstance(actions, torch.Tensor)
+            or actions.ndim < 2
+            or actions.shape[-1] != cfg.action_dim
+        ):
+            shape = (
+                tuple(actions.shape)
+                if isinstance(actions, torch.Tensor)
+                else type(actions).__name__
+            )
+            raise ValueError(
+                f"{act_name}: expected shape (*B, T, A={cfg.action_dim}), found {shape}"
+            )
+        if latents.shape[:-3] != actions.shape[:-2]:
+            raise ValueError(
+                f"{lat_name} {tuple(latents.shape)} and {act_name} {tuple(actions.shape)}: "
+                "expected the same leading batch dims"
+            )
+        check_finite(latents, lat_name)
+        check_finite(actions, act_name)
+
+    # ------------------------------------------------------------ public API
+    def forward(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Teacher-forced predictions for every frame: (*B, T, n, d) -> (*B, T, n, d).
+
+        Output ``[..., t, :, :]`` predicts frame ``t + 1`` from frames ``<= t`` (the
+        last ``w`` at each layer) and ``actions[..., :t+1, :]``.
+        """
+        self._check(latents, actions, lat_name="latents", act_name="actions")
+        lead, (T, n, d) = latents.shape[:-3], latents.shape[-3:]
+        z = latents.reshape(-1, T, n, d)  # (B, T, n, d)
+        a = actions.reshape(-1, T, actions.shape[-1])  # (B, T, A)
+        pred, _ = self._forward(z, a, self.empty_cache(z.shape[0], device=z.device, dtype=z.dtype))
+        return pred.reshape(*lead, T, n, d)
+
+    def predict(self, latent_context: torch.Tensor, action_context: torch.Tensor) -> torch.Tensor:
+        """Next latent (*B, n, d) from ``latent_context`` (*B, T, n, d) and the actions
+        ``action_context`` (*B, T, A) taken at those frames (the last is the new action)."""
+        return self.forward(latent_context, action_context)[..., -1, :, :]
+
+    def prefill(
+        self, latent_context: torch.Tensor, past_actions: torch.Tensor | None
+    ) -> torch.Tensor:
+        """KV cache (B, depth, 2, h, Lc, Dh) of frames ``0 .. T-2`` of a context (B, T, n, d).
+
+        ``past_actions`` (B, T-1, A) are the actions taken at those frames; the
+        last context frame is processed by the first rollout step, with its action.
+        """
+        B, T = latent_context.shape[:2]
+        if T == 1:
+            return self.empty_cache(B, device=latent_context.device, dtype=latent_context.dtype)
+        if past_actions is None or past_actions.shape[1] != T - 1:
+            found = None if past_actions is None else tuple(past_actions.shape)
+            raise ValueError(
+                f"past_actions: a context of {T} frames needs the {T - 1} actions taken at its "
+                f"first {T - 1} frames, shape (B, {T - 1}, A), found {found}"
+            )
+        _, cache = self._forward(
+            latent_context[:, :-1],
+            past_actions,
+            self.empty_cache(B, device=latent_context.device, dtype=latent_context.dtype),
+        )
+        return cache
+
+    def step(
+        self, latent: torch.Tensor, action: torch.Tensor, cache: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One cached step: current frame (B, n, d) and its action (B, A) -> next frame, cache."""
+        pred, cache = self._forward(latent[:, None], action[:, None], cache)
+        return pred[:, 0], cache
+
+    def iter_rollout(
+        self,
+        latent: torch.Tensor,
+        actions: torch.Tensor,
+        cache: torch.Tensor,
+        *,
+        bptt: int | None = None,
+    ) -> Iterator[torch.Tensor]:
+        """Yield the predictions (B, n, d) of an autoregressive rollout, one per action.
+
+        Starts from the current frame ``latent`` (B, n, d) and the cache of the
+        frames before it; ``actions`` (B, H, A). Each prediction is fed back as
+        the next input. With ``bptt=k`` the graph is cut every k steps (the fed
+        back frame and the cache are detached): truncated backpropagation
+        through time. ``None`` backpropagates through the whole unroll.
+        """
+        if bptt is not None and bptt < 1:
+            raise ValueError(f"bptt: expected None or a positive int, found {bptt!r}")
+        z = latent
+        for h in range(actions.shape[1]):
+            if bptt is not None and h > 0 and h % bptt == 0:
+                z, cache = z.detach(), cache.detach()
+            z, cache = self.step(z, actions[:, h], cache)
+            yield z
+
+    def rollout(
+        self,
+        latent_context: torch.Tensor,
+        actions: torch.Tensor,
+        *,
+        past_actions: torch.Tensor | None = None,
+        bptt: int | None = None,
+    ) -> torch.Tensor:
+        """KV-cached autoregressive rollout: (*B, T, n, d), (*B, H, A) -> (*B, H, n, d).
+
+        ``actions[..., h, :]`` is taken at the h-th frame from the last context frame on;
+        ``past_actions`` (*B, T-1, A) are the actions taken at the other context
+        frames (required when T > 1). Output ``[..., h]`` is the frame after action h.
+        """
+        self._check(latent_context, actions, lat_name="latent_context", act_name="actions")
+        lead, (T, n, d) = latent_context.shape[:-3], latent_context.shape[-3:]
+        A, H = actions.shape[-1], actions.shape[-2]
+        z = latent_context.reshape(-1, T, n, d)  # (B, T, n, d)
+        a = actions.reshape(-1, H, A)  # (B, H, A)
+        pa = None
+        if past_actions is not None:
+            self._check(
+                latent_context[..., :1, :, :],
+                past_actions,
+                lat_name="latent_context",
+                act_name="past_actions",
+            )
+            pa = past_actions.reshape(z.shape[0], past_actions.shape[-2], A)  # (B, T-1, A)
+        cache = self.prefill(z, pa)
+        preds = torch.stack(
+            list(self.iter_rollout(z[:, -1], a, cache, bptt=bptt)), dim=1
+        )  # (B, H, n, d)
+        return preds.reshape(*lead, H, n, d)

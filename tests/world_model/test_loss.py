@@ -1,0 +1,91 @@
+import pytest
+import torch
+from tensordict import TensorDict
+
+from pijepa_trl.world_model import WorldModelLoss, WorldModelLossConfig
+
+
+def _window(B=4, T=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "latent": torch.randn(B, T, 3, 4, generator=g),
+            "action": torch.randn(B, T - 1, 4, generator=g),
+        },
+        [B],
+    )
+
+
+def test_loss_terms_and_shapes(predictor):
+    loss = WorldModelLoss(
+        predictor=predictor, config=WorldModelLossConfig(context=2, rollout_steps=4)
+    )
+    out = loss(_window())
+    assert out["loss_one_step"].ndim == 0 and out["loss_rollout"].ndim == 0
+    assert out["rollout_mse"].shape == (4,) and out["copy_mse"].shape == (4,)
+    torch.testing.assert_close(out["loss_rollout"], out["rollout_mse"].sum())
+
+
+def test_short_window_raises_no_silent_fallback(predictor):
+    loss = WorldModelLoss(
+        predictor=predictor, config=WorldModelLossConfig(context=3, rollout_steps=4)
+    )
+    with pytest.raises(ValueError, match="too short.*at least 7 frames"):
+        loss(_window(T=6))
+
+
+def test_bad_action_shape_and_nan(predictor):
+    loss = WorldModelLoss(
+        predictor=predictor, config=WorldModelLossConfig(context=2, rollout_steps=2)
+    )
+    td = _window(T=5)
+    td["action"] = torch.randn(4, 3, 4)
+    with pytest.raises(ValueError, match="4 actions taken"):
+        loss(td)
+    td = _window(T=5)
+    td["action"][0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        loss(td)
+
+
+@pytest.mark.parametrize(
+    "bptt, expect_nonzero",
+    [(None, [True, True, True]), (2, [True, False, False]), (1, [False, False, False])],
+)
+def test_gradients_flow_through_the_unroll_up_to_truncation(predictor, bptt, expect_nonzero):
+    loss = WorldModelLoss(
+        predictor=predictor, config=WorldModelLossConfig(context=2, rollout_steps=4, bptt=bptt)
+    )
+    td = _window(T=6)
+    preds = loss.rollout_predictions(td["latent"], td["action"])
+    target = td["latent"][:, 2:6]
+    for k in (1, 2, 3):  # loss of step k (0-based) w.r.t. the first prediction
+        lk = (preds[k] - target[:, k]).pow(2).mean()
+        (g,) = torch.autograd.grad(lk, preds[0], retain_graph=True, allow_unused=True)
+        nonzero = g is not None and g.abs().max() > 0
+        assert nonzero == expect_nonzero[k - 1], (bptt, k)
+
+
+def test_loss_decreases_when_training(predictor):
+    torch.manual_seed(0)
+    # a learnable toy dynamics: next frame = rotate tokens by the action's first component
+    B, T = 16, 6
+    z0 = torch.randn(B, 1, 3, 4)
+    acts = torch.rand(B, T - 1, 4) * 2 - 1
+    frames = [z0[:, 0]]
+    for t in range(T - 1):
+        frames.append(0.9 * frames[-1] + 0.3 * acts[:, t, :1, None])
+    td = TensorDict({"latent": torch.stack(frames, 1), "action": acts}, [B])
+    loss = WorldModelLoss(
+        predictor=predictor, config=WorldModelLossConfig(context=2, rollout_steps=3, bptt=2)
+    )
+    opt = torch.optim.Adam(predictor.parameters(), lr=3e-3)
+    first = None
+    for _ in range(60):
+        out = loss(td)
+        total = out["loss_one_step"] + out["loss_rollout"]
+        first = first if first is not None else total.item()
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+    assert total.item() < 0.3 * first
