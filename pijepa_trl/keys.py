@@ -48,3 +48,6 @@ IS_INIT = "is_init"
 # Policy training batches, under ("policy", ...)
 POLICY_TARGET = (POLICY, "target_chunk")  # (..., H, 4) normalised start-frame chunk (diffusion target)
 HISTORY_MASK = (POLICY, "history_mask")  # (..., w) bool, False for padded history frames
+
+# World-model env state: the predictor's KV cache of the context frames before the last
+WM_CACHE = "wm_cache"  # (..., depth, 2, heads, (w-1)*n, head_dim)
