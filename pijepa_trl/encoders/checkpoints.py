@@ -1,0 +1,120 @@
+"""Reading checkpoint files and loading them exactly, with errors that name the keys."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import torch
+from torch import nn
+
+#: Wrappers some training scripts put around a state dict.
+_NESTING_KEYS = ("state_dict", "model", "teacher", "module")
+
+
+def read_state_dict(path: str | os.PathLike, *, key: str | None = None) -> dict[str, torch.Tensor]:
+    """Tensors of a ``.pt``/``.pth``/``.safetensors`` checkpoint file, on the CPU.
+
+    Args:
+        path: the file.
+        key: take the state dict under this top-level key (``"encoder"`` for
+            V-JEPA 2's ``vitl.pt``). Without it, a dict holding only a known
+            wrapper (``state_dict``, ``model``, ``teacher``) is unwrapped.
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: ``key`` absent, or not a state dict.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint file not found")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        obj = load_file(str(path))
+    else:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    if key is not None:
+        if not isinstance(obj, Mapping) or key not in obj:
+            found = sorted(obj)[:10] if isinstance(obj, Mapping) else type(obj).__name__
+            raise ValueError(
+                f"{path}: expected a checkpoint with top-level key {key!r}, found keys {found}"
+            )
+        obj = obj[key]
+    elif isinstance(obj, Mapping) and not any(isinstance(v, torch.Tensor) for v in obj.values()):
+        for nest in _NESTING_KEYS:
+            if nest in obj and isinstance(obj[nest], Mapping):
+                obj = obj[nest]
+                break
+    if not isinstance(obj, Mapping) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise ValueError(
+            f"{path}: expected a state dict of tensors (or one under key={key!r}), found {type(obj).__name__}"
+        )
+    return dict(obj)
+
+
+def strip_prefixes(
+    state: Mapping[str, torch.Tensor], prefixes: Iterable[str]
+) -> dict[str, torch.Tensor]:
+    """Remove each of ``prefixes`` wherever it starts a key, repeatedly (``module.backbone.x`` -> ``x``).
+
+    Example:
+        >>> sorted(strip_prefixes({"module.backbone.a": 1, "b": 2}, ["module.", "backbone."]))
+        ['a', 'b']
+    """
+    prefixes = tuple(prefixes)
+    out = {}
+    for k, v in state.items():
+        changed = True
+        while changed:
+            changed = False
+            for p in prefixes:
+                if k.startswith(p):
+                    k, changed = k[len(p) :], True
+        out[k] = v
+    return out
+
+
+def load_exact(
+    module: nn.Module, state: Mapping[str, torch.Tensor], *, source: str, ignore: Iterable[str] = ()
+) -> None:
+    """Load ``state`` into ``module`` requiring the same keys and shapes.
+
+    Args:
+        module: the target (its ``state_dict`` keys are the official layout).
+        state: the tensors to load.
+        source: what ``state`` came from, for the message (a path and the architecture).
+        ignore: checkpoint keys that are expected and deliberately unused.
+
+    Raises:
+        ValueError: naming the missing keys, the unexpected keys and the keys of
+            the wrong shape (up to 8 of each, with the totals).
+    """
+    ignore = set(ignore)
+    state = {k: v for k, v in state.items() if k not in ignore}
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    wrong = sorted(
+        f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in set(own) & set(state)
+        if tuple(state[k].shape) != tuple(own[k].shape)
+    )
+    problems = []
+    for label, items in (
+        ("missing keys", missing),
+        ("unexpected keys", unexpected),
+        ("wrong shapes", wrong),
+    ):
+        if items:
+            shown = ", ".join(items[:8]) + (
+                f", ... ({len(items)} in all)" if len(items) > 8 else ""
+            )
+            problems.append(f"{label}: {shown}")
+    if problems:
+        raise ValueError(
+            f"{source}: the checkpoint does not fit the architecture; "
+            + "; ".join(problems)
+            + ". Check the encoder name/size options against the checkpoint."
+        )
+    module.load_state_dict(state, strict=True)
