@@ -1,0 +1,254 @@
+"""``JEPAWorldModelEnv``: the JEPA world model as a stateless TorchRL model-based env."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+from pijepa_trl import keys
+from pijepa_trl.checks import check_finite
+from pijepa_trl.world_model.predictor import FrameCausalPredictor
+
+#: What ``reset`` does when the observation has no ``action_context``.
+MISSING_ACTION_CONTEXT = ("error", "zeros")
+
+
+class JEPAWorldModelEnv(ModelBasedEnvBase):
+    """The predictor P_psi as a torchrl env over latent states, with a goal.
+
+    ``batch_size=[]`` and not batch-locked: every entry carries its own batch
+    dims ``*B`` and the planners may expand candidates freely. The whole state
+    lives in the TensorDict:
+
+    * ``latent_context`` (*B, w, n, d): the last w frames' latent tokens (oldest first);
+    * ``action_context`` (*B, w, A): the actions that LED TO those frames
+      (``action_context[..., j, :]`` was taken at the frame before frame j; the
+      first is unused by the predictor, it is kept for a fixed-size window);
+    * ``goal_latent`` (*B, n, d): the encoded goal frame;
+    * ``wm_cache`` (*B, depth, 2, heads, (w-1)*n, head_dim): the predictor's KV
+      cache of the first w-1 context frames, written by ``reset``/``step``.
+
+    ``step`` reads ``action`` (*B, A) (normalised local frame, in [-1, 1]),
+    predicts the next frame from the last context frame and the cache (so it
+    equals :meth:`FrameCausalPredictor.step` and, after ``reset``,
+    :meth:`FrameCausalPredictor.predict` on the context), slides the windows,
+    and gives ``reward = -(1/n) sum_i ||z_hat_i - z_g,i||^2`` (*B, 1): minus the
+    paper's planning cost, so torchrl's planners run on it unchanged, and the
+    reward of the last step is minus eq. plan_cost. ``done`` is always False.
+
+    ``reset(obs)`` never invents a state: ``obs`` must hold ``latent_context``
+    (*B, w, n, d) and ``goal_latent`` (*B, n, d), and ``action_context``
+    (*B, w, A) unless the env was built with ``missing_action_context="zeros"``
+    (then unknown past actions are zeros, i.e. mid-range normalised actions; a
+    documented approximation, off by default).
+
+    :meth:`candidate_costs` is the planners' fast path: terminal costs of
+    (*B, N, H, A) candidates in one batched KV-cached rollout.
+
+    Args:
+        predictor: a trained :class:`FrameCausalPredictor` (its window is w).
+        missing_action_context: "error" (default) or "zeros".
+        device: device of the env (defaults to the predictor's).
+
+    Example:
+        >>> from pijepa_trl.world_model import PredictorConfig
+        >>> cfg = PredictorConfig(num_tokens=2, token_dim=4, width=8, depth=1, heads=2, window=2, action_hidden=8)
+        >>> env = JEPAWorldModelEnv(predictor=FrameCausalPredictor(config=cfg))
+        >>> obs = TensorDict({"latent_context": torch.randn(5, 2, 2, 4), "action_context": torch.zeros(5, 2, 4),
+        ...                   "goal_latent": torch.randn(5, 2, 4)}, [5])
+        >>> td = env.reset(obs)
+        >>> env.rollout(3, auto_reset=False, tensordict=td)["next", "reward"].shape
+        torch.Size([5, 3, 1])
+        >>> env.candidate_costs(td, torch.zeros(5, 7, 3, 4)).shape
+        torch.Size([5, 7])
+    """
+
+    def __init__(
+        self,
+        *,
+        predictor: FrameCausalPredictor,
+        missing_action_context: str = "error",
+        device: torch.device | str | None = None,
+    ) -> None:
+        if not isinstance(predictor, FrameCausalPredictor):
+            raise TypeError(
+                f"predictor: expected a FrameCausalPredictor, found {type(predictor).__name__}"
+            )
+        if missing_action_context not in MISSING_ACTION_CONTEXT:
+            raise ValueError(
+                f"missing_action_context: expected one of {MISSING_ACTION_CONTEXT}, found {missing_action_context!r}"
+            )
+        if device is None:
+            device = next(predictor.parameters()).device
+        super().__init__(predictor, device=device, batch_size=torch.Size([]))
+        self.missing_action_context = missing_action_context
+        cfg = predictor.config
+        w, n, d, A = cfg.window, cfg.num_tokens, cfg.token_dim, cfg.action_dim
+        state = Composite(
+            {
+                keys.LATENT_CONTEXT: Unbounded((w, n, d)),
+                keys.ACTION_CONTEXT: Unbounded((w, A)),
+                keys.GOAL_LATENT: Unbounded((n, d)),
+                keys.WM_CACHE: Unbounded(cfg.cache_shape),
+            },
+            device=self.device,
+        )
+        self.observation_spec = state
+        self.state_spec = state.clone()
+        self.action_spec = Bounded(-1.0, 1.0, (A,), device=self.device)
+        self.reward_spec = Unbounded((1,), device=self.device)
+        self.done_spec = Composite(
+            {
+                keys.DONE: Categorical(2, (1,), dtype=torch.bool, device=self.device),
+                keys.TERMINATED: Categorical(2, (1,), dtype=torch.bool, device=self.device),
+            },
+            device=self.device,
+        )
+
+    @property
+    def predictor(self) -> FrameCausalPredictor:
+        """The wrapped predictor."""
+        return self.world_model
+
+    # ---------------------------------------------------------------- checks
+    def _get(
+        self, td: TensorDictBase, key: str, trailing: tuple[int, ...], layout: str
+    ) -> torch.Tensor:
+        if key not in td.keys():  # noqa: SIM118 (TensorDict.__contains__ is not key lookup)
+            raise ValueError(
+                f"expected {key!r} {layout} in the TensorDict, found keys {sorted(map(str, td.keys()))}"
+            )
+        x = td.get(key)
+        batch = tuple(td.batch_size)
+        if tuple(x.shape) != (*batch, *trailing):
+            raise ValueError(
+                f"{key}: expected shape {(*batch, *trailing)} {layout}, found {tuple(x.shape)}"
+            )
+        check_finite(x, key)
+        return x
+
+    # ---------------------------------------------------------------- env API
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        cfg = self.predictor.config
+        w, n, d, A = cfg.window, cfg.num_tokens, cfg.token_dim, cfg.action_dim
+        if tensordict is None or keys.LATENT_CONTEXT not in tensordict.keys():  # noqa: SIM118
+            raise ValueError(
+                "JEPAWorldModelEnv.reset: expected an observation TensorDict with "
+                f"{keys.LATENT_CONTEXT!r} (*B, w={w}, n={n}, d={d}), {keys.GOAL_LATENT!r} (*B, n, d) "
+                f"and {keys.ACTION_CONTEXT!r} (*B, w, A={A}); it never invents a state"
+            )
+        batch = tensordict.batch_size
+        lc = self._get(tensordict, keys.LATENT_CONTEXT, (w, n, d), "(*B, w, n, d)").to(self.device)
+        goal = self._get(tensordict, keys.GOAL_LATENT, (n, d), "(*B, n, d)").to(self.device)
+        if keys.ACTION_CONTEXT in tensordict.keys():  # noqa: SIM118
+            ac = self._get(tensordict, keys.ACTION_CONTEXT, (w, A), "(*B, w, A)").to(self.device)
+        elif self.missing_action_context == "zeros":
+            ac = lc.new_zeros(*batch, w, A)
+        else:
+            raise ValueError(
+                f"JEPAWorldModelEnv.reset: expected {keys.ACTION_CONTEXT!r} (*B, w={w}, A={A}) (the actions that "
+                "led to the context frames); pass it, or build the env with missing_action_context='zeros'"
+            )
+        flat_lc = lc.reshape(-1, w, n, d)  # (B, w, n, d)
+        flat_ac = ac.reshape(-1, w, A)  # (B, w, A)
+        # Frame j < w-1 was followed by action_context[j + 1]: those are the actions taken at the cached frames.
+        cache = self.predictor.prefill(flat_lc, flat_ac[:, 1:])  # (B, depth, 2, h, (w-1)*n, Dh)
+        return TensorDict(
+            {
+                keys.LATENT_CONTEXT: lc,
+                keys.ACTION_CONTEXT: ac,
+                keys.GOAL_LATENT: goal,
+                keys.WM_CACHE: cache.reshape(*batch, *cache.shape[1:]),
+                keys.DONE: torch.zeros(*batch, 1, dtype=torch.bool, device=self.device),
+                keys.TERMINATED: torch.zeros(*batch, 1, dtype=torch.bool, device=self.device),
+            },
+            batch,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        cfg = self.predictor.config
+        w, n, d, A = cfg.window, cfg.num_tokens, cfg.token_dim, cfg.action_dim
+        batch = tensordict.batch_size
+        action = self._get(tensordict, self.action_key, (A,), "(*B, A) normalised local action")
+        lc = tensordict.get(keys.LATENT_CONTEXT)  # (*B, w, n, d)
+        ac = tensordict.get(keys.ACTION_CONTEXT)  # (*B, w, A)
+        goal = tensordict.get(keys.GOAL_LATENT)  # (*B, n, d)
+        cache = self._get(
+            tensordict, keys.WM_CACHE, cfg.cache_shape, "(*B, depth, 2, heads, (w-1)*n, Dh)"
+        )
+        pred, new_cache = self.predictor.step(
+            lc.reshape(-1, w, n, d)[:, -1],
+            action.reshape(-1, A),
+            cache.reshape(-1, *cfg.cache_shape),
+        )  # (B, n, d), (B, depth, 2, h, (w-1)*n, Dh)
+        pred = pred.reshape(*batch, n, d)
+        reward = (
+            -(pred - goal).square().sum(-1).mean(-1, keepdim=True)
+        )  # (*B, 1): -(1/n) sum_i ||.||^2
+        done = torch.zeros(*batch, 1, dtype=torch.bool, device=pred.device)
+        return TensorDict(
+            {
+                keys.LATENT_CONTEXT: torch.cat((lc[..., 1:, :, :], pred[..., None, :, :]), dim=-3),
+                keys.ACTION_CONTEXT: torch.cat((ac[..., 1:, :], action[..., None, :]), dim=-2),
+                keys.GOAL_LATENT: goal,
+                keys.WM_CACHE: new_cache.reshape(*batch, *cfg.cache_shape),
+                keys.REWARD: reward,
+                keys.DONE: done,
+                keys.TERMINATED: done.clone(),
+            },
+            batch,
+            device=pred.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        return None  # deterministic: nothing to seed
+
+    # ---------------------------------------------------------------- planner fast path
+    def final_latents(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
+        """Predicted latents (*B, N, n, d) after the H actions of each candidate (*B, N, H, A)."""
+        cfg = self.predictor.config
+        w, n, d, A = cfg.window, cfg.num_tokens, cfg.token_dim, cfg.action_dim
+        batch = tuple(state.batch_size)
+        if (
+            actions.ndim != len(batch) + 3
+            or tuple(actions.shape[: len(batch)]) != batch
+            or actions.shape[-1] != A
+        ):
+            raise ValueError(
+                f"actions: expected shape (*B, N, H, A) with *B={batch} and A={A}, found {tuple(actions.shape)}"
+            )
+        check_finite(actions, "actions")
+        N, H = actions.shape[-3], actions.shape[-2]
+        if H < 1 or N < 1:
+            raise ValueError(
+                f"actions: expected at least one candidate and one step, found shape {tuple(actions.shape)}"
+            )
+        lc = self._get(state, keys.LATENT_CONTEXT, (w, n, d), "(*B, w, n, d)")
+        cache = self._get(
+            state, keys.WM_CACHE, cfg.cache_shape, "(*B, depth, 2, heads, (w-1)*n, Dh)"
+        )
+        last = (
+            lc[..., -1, :, :].reshape(-1, 1, n, d).expand(-1, N, n, d).reshape(-1, n, d)
+        )  # (B*N, n, d)
+        cache = cache.reshape(-1, 1, *cfg.cache_shape).expand(-1, N, *cfg.cache_shape)
+        cache = cache.reshape(-1, *cfg.cache_shape)  # (B*N, depth, 2, h, (w-1)*n, Dh)
+        (z,) = deque(self.predictor.iter_rollout(last, actions.reshape(-1, H, A), cache), maxlen=1)
+        return z.reshape(*batch, N, n, d)  # the last prediction
+
+    def candidate_costs(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
+        """Eq. plan_cost (*B, N): ``(1/n) sum_i ||z_hat_{t+H,i} - z_g,i||^2`` for candidates (*B, N, H, A).
+
+        ``state`` is a TensorDict written by :meth:`reset` (or a later step);
+        ``actions`` are normalised local-frame actions. One batched KV-cached
+        rollout; equal to minus the last reward of ``env.rollout`` with the same
+        actions. Runs in the caller's grad mode (planners call it under no_grad).
+        """
+        n, d = self.predictor.config.num_tokens, self.predictor.config.token_dim
+        goal = self._get(state, keys.GOAL_LATENT, (n, d), "(*B, n, d)")
+        final = self.final_latents(state, actions)  # (*B, N, n, d)
+        return (final - goal.unsqueeze(-3)).square().sum(-1).mean(-1)  # (*B, N)

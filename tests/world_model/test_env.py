@@ -1,0 +1,134 @@
+import pytest
+import torch
+from conftest import make_predictor
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+from torchrl.modules import CEMPlanner, MPPIPlanner, ValueOperator
+from torchrl.objectives.value import TDLambdaEstimator
+
+from pijepa_trl import keys
+from pijepa_trl.world_model import JEPAWorldModelEnv
+
+BATCHES = [(), (3,), (2, 3)]
+
+
+def _obs(batch, w=3, n=3, d=4, seed=0, with_actions=True):
+    g = torch.Generator().manual_seed(seed)
+    td = TensorDict(
+        {
+            keys.LATENT_CONTEXT: torch.randn(*batch, w, n, d, generator=g),
+            keys.GOAL_LATENT: torch.randn(*batch, n, d, generator=g),
+        },
+        batch,
+    )
+    if with_actions:
+        td[keys.ACTION_CONTEXT] = torch.rand(*batch, w, 4, generator=g) * 2 - 1
+    return td
+
+
+@pytest.fixture
+def env():
+    return JEPAWorldModelEnv(predictor=make_predictor(window=3, depth=2))
+
+
+@pytest.mark.parametrize("batch", BATCHES)
+def test_check_env_specs(env, batch):
+    check_env_specs(env, tensordict=env.reset(_obs(batch)))
+
+
+@pytest.mark.parametrize("batch", BATCHES)
+def test_rollout_with_a_policy(env, batch):
+    td = env.reset(_obs(batch))
+
+    def policy(tensordict):
+        return tensordict.set(keys.ACTION, torch.full((*tensordict.batch_size, 4), 0.3))
+
+    out = env.rollout(4, policy, auto_reset=False, tensordict=td)
+    assert out.batch_size == (*batch, 4)
+    assert out["next", keys.REWARD].shape == (*batch, 4, 1)
+    assert (out["next", keys.REWARD] <= 0).all()
+
+
+@pytest.mark.parametrize("batch", BATCHES)
+def test_step_equals_predictor_called_directly(env, batch):
+    obs = _obs(batch)
+    td = env.reset(obs)
+    action = torch.rand(*batch, 4) * 2 - 1
+    nxt = env.step(td.set(keys.ACTION, action))["next"]
+    pred = env.predictor
+    acts = torch.cat((obs[keys.ACTION_CONTEXT][..., 1:, :], action[..., None, :]), dim=-2)
+    direct = pred.predict(obs[keys.LATENT_CONTEXT], acts)
+    torch.testing.assert_close(
+        nxt[keys.LATENT_CONTEXT][..., -1, :, :], direct, rtol=1e-5, atol=1e-5
+    )
+    torch.testing.assert_close(
+        nxt[keys.LATENT_CONTEXT][..., :-1, :, :], obs[keys.LATENT_CONTEXT][..., 1:, :, :]
+    )
+    torch.testing.assert_close(nxt[keys.ACTION_CONTEXT][..., -1, :], action)
+    cost = (direct - obs[keys.GOAL_LATENT]).square().sum(-1).mean(-1, keepdim=True)
+    torch.testing.assert_close(nxt[keys.REWARD], -cost)
+
+
+@pytest.mark.parametrize("batch", BATCHES)
+def test_candidate_costs_equal_env_rollout_and_predictor_rollout(env, batch):
+    obs = _obs(batch)
+    state = env.reset(obs)
+    N, H = 5, 4
+    actions = torch.rand(*batch, N, H, 4) * 2 - 1
+    costs = env.candidate_costs(state, actions)
+    assert costs.shape == (*batch, N)
+    # env.rollout over the expanded state with the same actions
+    expanded = state.unsqueeze(-1).expand(*batch, N).clone()
+    step = iter(range(H))
+    out = env.rollout(
+        H,
+        lambda tensordict: tensordict.set(keys.ACTION, actions[..., next(step), :]),
+        auto_reset=False,
+        tensordict=expanded,
+    )
+    torch.testing.assert_close(costs, -out["next", keys.REWARD][..., -1, 0], rtol=1e-5, atol=1e-5)
+    # and the predictor's own rollout from the context
+    lc = obs[keys.LATENT_CONTEXT].unsqueeze(-4).expand(*batch, N, 3, 3, 4)
+    past = obs[keys.ACTION_CONTEXT][..., 1:, :].unsqueeze(-3).expand(*batch, N, 2, 4)
+    final = env.predictor.rollout(lc, actions, past_actions=past)[..., -1, :, :]
+    goal = obs[keys.GOAL_LATENT].unsqueeze(-3)
+    torch.testing.assert_close(
+        costs, (final - goal).square().sum(-1).mean(-1), rtol=1e-5, atol=1e-5
+    )
+
+
+@pytest.mark.parametrize("batch", [(), (2,)])
+def test_torchrl_planners_run_unchanged(env, batch):
+    td = env.reset(_obs(batch))
+    torch.manual_seed(0)
+    cem = CEMPlanner(env, planning_horizon=3, optim_steps=2, num_candidates=6, top_k=2)
+    assert cem(td.clone())[keys.ACTION].shape == (*batch, 4)
+    value = ValueOperator(lambda z: torch.zeros(*z.shape[:-2], 1), in_keys=[keys.GOAL_LATENT])
+    adv = TDLambdaEstimator(gamma=0.99, lmbda=0.95, value_network=value)
+    mppi = MPPIPlanner(
+        env, adv, temperature=1.0, planning_horizon=3, optim_steps=2, num_candidates=6, top_k=2
+    )
+    action = mppi(td.clone())[keys.ACTION]
+    assert action.shape == (*batch, 4) and torch.isfinite(action).all()
+    out = env.rollout(2, cem, auto_reset=False, tensordict=td)
+    assert out.batch_size == (*batch, 2)
+
+
+def test_bad_inputs(env):
+    with pytest.raises(ValueError, match="never invents a state"):
+        env.reset()
+    with pytest.raises(ValueError, match=r"latent_context: expected shape \(2, 3, 3, 4\)"):
+        obs = _obs((2,))
+        obs[keys.LATENT_CONTEXT] = torch.randn(2, 3, 5, 4)
+        env.reset(obs)
+    with pytest.raises(ValueError, match="action_context"):
+        env.reset(_obs((2,), with_actions=False))
+    zeros_env = JEPAWorldModelEnv(predictor=env.predictor, missing_action_context="zeros")
+    assert (zeros_env.reset(_obs((2,), with_actions=False))[keys.ACTION_CONTEXT] == 0).all()
+    td = env.reset(_obs((2,)))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(td.set(keys.ACTION, torch.full((2, 4), float("nan"))))
+    with pytest.raises(ValueError, match="NaN"):
+        env.candidate_costs(td, torch.full((2, 3, 2, 4), float("nan")))
+    with pytest.raises(ValueError, match=r"\(\*B, N, H, A\)"):
+        env.candidate_costs(td, torch.zeros(3, 2, 4))
