@@ -1,6 +1,7 @@
 """Planners over a model-based env: PiJEPA's policy-guided MPPI, its priors and baselines."""
 
 from pijepa_trl.planners.baselines import OctoBaseline, OctoWMBaseline
+from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
 from pijepa_trl.planners.config import MPPIConfig
 from pijepa_trl.planners.gaussian_prior import GaussianPrior
 from pijepa_trl.planners.mppi import PolicyPriorMPPIPlanner
@@ -11,6 +12,7 @@ from pijepa_trl.planners.warm_start_prior import WarmStartPrior
 
 __all__ = [
     "ActionPrior",
+    "ClosedLoopPlanner",
     "GaussianPrior",
     "MPPIConfig",
     "OctoBaseline",
