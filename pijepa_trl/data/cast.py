@@ -218,7 +218,10 @@ def iter_cast_episodes(
             if splits is not None and split not in splits:
                 continue
             for k, td in enumerate(ds.episodes(split, verify=verify)):
-                yield cast_episode(td, dataset=ds.name, split=split, config=config, index=k)
+                episode = cast_episode(td, dataset=ds.name, split=split, config=config, index=k)
+                del td
+                yield episode
+                del episode  # release before the next episode is read
 
 
 def count_cast_episodes(

@@ -25,6 +25,8 @@ _POLY = 0x82F63B78  # reflected Castagnoli polynomial
 _MASK_DELTA = 0xA282EAD8
 #: Below this many bytes the scalar loop is faster than the lane method.
 _SCALAR_MAX = 2048
+#: Long inputs are processed in blocks of this many bytes.
+_BLOCK = 1 << 22
 
 
 def _make_table() -> np.ndarray:
@@ -84,23 +86,34 @@ def _zeros_operator(n_bytes: int) -> np.ndarray:
 def _raw_lanes(reg: int, buf: np.ndarray) -> int:
     """Raw register update over a long buffer, with numpy lanes."""
     n = len(buf)
-    lane = 1 << max(6, (int(np.sqrt(n)) - 1).bit_length())  # power of 2, about sqrt(n)
+    # Bytes per lane: a power of 2 giving ~8k lanes (numpy works on wide rows, few Python steps).
+    lane = 1 << min(12, max(6, (n // 8192).bit_length()))
     lanes = -(-n // lane)
-    lanes_p2 = 1 << (lanes - 1).bit_length()
     # Fold the initial register into the first 4 bytes (valid for reflected CRCs), then
     # prepend zeros: leading zeros do not change a raw CRC started from 0.
     head = np.frombuffer(int(reg).to_bytes(4, "little"), dtype=np.uint8)
-    padded = np.zeros(lanes_p2 * lane, dtype=np.uint8)
+    padded = np.zeros(lanes * lane, dtype=np.uint8)
     padded[-n:] = buf
     padded[-n : -n + 4] ^= head
-    cols = np.ascontiguousarray(padded.reshape(lanes_p2, lane).T)  # (lane, lanes)
-    crc = np.zeros(lanes_p2, dtype=np.uint32)
+    cols = np.ascontiguousarray(
+        padded.reshape(lanes, lane).T
+    )  # (lane, lanes), one row per lane byte
+    del padded
+    crc = np.zeros(lanes, dtype=np.uint32)
+    idx = np.empty(lanes, dtype=np.uint32)
     table = _TABLE
-    for j in range(lane):
-        crc = table[(crc ^ cols[j]) & 0xFF] ^ (crc >> 8)
-    # Binary tree: crc(A || B) = zeros_|B|(crc(A)) ^ crc(B), |A| = |B| = span.
+    for j in range(lane):  # crc = table[(crc ^ byte) & 0xFF] ^ (crc >> 8)
+        np.bitwise_xor(crc, cols[j], out=idx)
+        np.bitwise_and(idx, 0xFF, out=idx)
+        look = table[idx]
+        np.right_shift(crc, 8, out=crc)
+        np.bitwise_xor(crc, look, out=crc)
+    # Binary tree: crc(A || B) = zeros_|B|(crc(A)) ^ crc(B), |A| = |B| = span; an odd
+    # count gets a zero lane in front (leading zeros again).
     span = lane
     while len(crc) > 1:
+        if len(crc) % 2:
+            crc = np.concatenate((np.zeros(1, dtype=np.uint32), crc))
         crc = _apply(_zeros_operator(span), crc[0::2]) ^ crc[1::2]
         span *= 2
     return int(crc[0])
@@ -117,7 +130,14 @@ def crc32c(data: bytes | bytearray | memoryview | np.ndarray, crc: int = 0) -> i
     if len(buf) <= _SCALAR_MAX:
         reg = _raw_scalar(reg, buf.tobytes())
     else:
-        reg = _raw_lanes(reg, buf)
+        # Blocks bound the lane method's temporary copies to ~2 blocks.
+        for start in range(0, len(buf), _BLOCK):
+            block = buf[start : start + _BLOCK]
+            reg = (
+                _raw_scalar(reg, block.tobytes())
+                if len(block) <= _SCALAR_MAX
+                else _raw_lanes(reg, block)
+            )
     return reg ^ 0xFFFFFFFF
 
 

@@ -37,7 +37,7 @@ class ProtoError(ValueError):
 class Feature:
     """One decoded feature: ``kind`` in ``KINDS`` and its values.
 
-    ``value`` is a list of ``bytes`` for ``"bytes"``, a float32 array for
+    ``value`` is a list of ``bytes`` (or ``memoryview``, see :func:`parse_example`) for ``"bytes"``, a float32 array for
     ``"float"`` and an int64 array for ``"int64"``.
     """
 
@@ -110,9 +110,9 @@ def decode_packed_varints(data: bytes | memoryview) -> np.ndarray:
     return np.add.reduceat(parts, starts).view(np.int64)
 
 
-def _parse_list(kind: str, buf: memoryview) -> list | np.ndarray:
+def _parse_list(kind: str, buf: memoryview, copy: bool = True) -> list | np.ndarray:
     if kind == "bytes":
-        return [bytes(v) for f, w, v in _fields(buf) if f == 1 and w == _WIRE_LEN]
+        return [bytes(v) if copy else v for f, w, v in _fields(buf) if f == 1 and w == _WIRE_LEN]
     chunks = []
     for f, w, v in _fields(buf):
         if f != 1:
@@ -137,16 +137,20 @@ def _parse_list(kind: str, buf: memoryview) -> list | np.ndarray:
     return np.concatenate(chunks).astype(dtype, copy=False) if chunks else np.zeros(0, dtype=dtype)
 
 
-def _parse_feature(buf: memoryview) -> Feature:
+def _parse_feature(buf: memoryview, copy: bool) -> Feature:
     found = None
     for f, w, v in _fields(buf):
         if w == _WIRE_LEN and f in (1, 2, 3):
-            found = Feature(KINDS[f - 1], _parse_list(KINDS[f - 1], v))  # the last oneof wins
+            found = Feature(KINDS[f - 1], _parse_list(KINDS[f - 1], v, copy))  # the last oneof wins
     return found if found is not None else Feature("bytes", [])
 
 
-def parse_example(data: bytes | memoryview) -> dict[str, Feature]:
-    """Decode a serialised ``tf.train.Example`` into ``{name: Feature}``."""
+def parse_example(data: bytes | memoryview, *, copy: bool = True) -> dict[str, Feature]:
+    """Decode a serialised ``tf.train.Example`` into ``{name: Feature}``.
+
+    With ``copy=False`` bytes values are ``memoryview`` slices of ``data`` (no
+    copy of large encoded images; they keep ``data`` alive).
+    """
     buf = memoryview(data)
     out: dict[str, Feature] = {}
     for f, w, features in _fields(buf):
@@ -160,7 +164,7 @@ def parse_example(data: bytes | memoryview) -> dict[str, Feature]:
                 if h == 1 and y == _WIRE_LEN:
                     key = bytes(v).decode("utf-8")
                 elif h == 2 and y == _WIRE_LEN:
-                    value = _parse_feature(v)
+                    value = _parse_feature(v, copy)
             out[key] = value if value is not None else Feature("bytes", [])
     return out
 

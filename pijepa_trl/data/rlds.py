@@ -144,10 +144,12 @@ class RLDSDataset:
         spec = self.features
         for path, offset, flat in self.examples(split, verify=verify):
             try:
-                decoded = decode_example(spec, flat)
+                td = to_tensordict(decode_example(spec, flat))
             except ValueError as e:
                 raise ValueError(f"{path}: record at byte offset {offset}: {e}") from None
-            yield to_tensordict(decoded)
+            del flat
+            yield td
+            del td  # release before the next episode is decoded
 
 
 def read_episodes(dataset_dir: str | os.PathLike, split: str, *, verify: bool = True) -> Iterator:

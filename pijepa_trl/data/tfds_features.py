@@ -18,9 +18,11 @@ Decoded values, as placed in TensorDicts by :func:`to_tensordict`:
 * numbers and images: ``torch.Tensor`` of the declared dtype (``float64``
   features are stored by TFDS as float32 and widened back, as TFDS does);
 * strings (``Text`` and string ``Tensor``): Python ``str`` (UTF-8; invalid
-  bytes kept as ``bytes``), inside ``NonTensorData`` when per episode and
-  ``NonTensorStack`` when per step (``td["steps", "language_instruction"]`` gives a
-  list of T lists of str);
+  bytes kept as ``bytes``), nested lists of ``str`` for shaped string tensors,
+  inside ``NonTensorData`` when per episode and a ``NonTensorStack`` of batch
+  size ``[T]`` when per step (one ``NonTensorData`` per step):
+  ``td["steps", "language_instruction"]`` gives a list of T lists of 10 str and
+  ``td["steps"][t]["language_instruction"]`` the 10 slots of step t;
 * ragged nested sequences: a ``NonTensorStack`` of per-step numpy arrays.
 """
 
@@ -264,15 +266,18 @@ def _decode_leaf(spec: FeatureSpec, feat: Feature, count: int | None):
             )
 
     if spec.kind == "image":
-        imgs = [decode_image(b, spec) for b in values]
-        if imgs:
-            shapes = {im.shape for im in imgs}
-            if len(shapes) > 1:
+        arr = None
+        for t, data in enumerate(values):
+            img = decode_image(data, spec)
+            if arr is None:
+                arr = np.empty((len(values), *img.shape), dtype=img.dtype)  # (T, H, W, C)
+            elif img.shape != arr.shape[1:]:
                 raise ValueError(
-                    f"feature {spec.name!r}: images of different shapes {sorted(shapes)} in one sequence"
+                    f"feature {spec.name!r}: step {t} has an image of shape {img.shape}, "
+                    f"step 0 one of shape {arr.shape[1:]}"
                 )
-            arr = np.stack(imgs)  # (T, H, W, C)
-        else:
+            arr[t] = img
+        if arr is None:
             arr = np.zeros((0, *(d or 0 for d in spec.shape)), dtype=_NUMPY_DTYPES[spec.dtype])
         return (arr if in_seq else arr[0]), n_elems
     if spec.kind == "text" or spec.dtype == "string":
@@ -280,7 +285,7 @@ def _decode_leaf(spec: FeatureSpec, feat: Feature, count: int | None):
             raise ValueError(
                 f"feature {spec.name!r}: expected a bytes list for strings, found {feat.kind}"
             )
-        strs = [_text(b) for b in values]
+        strs = [_text(bytes(b)) for b in values]
         shape = spec.shape if spec.kind == "tensor" else ()
         if not in_seq:
             if per is None:
@@ -428,9 +433,9 @@ def _to_value(value, batch: list[int]):
     if batch:
         if len(value) == 0:
             return NonTensorData([], batch_size=batch)
-        if isinstance(value[0], np.ndarray):
-            return NonTensorStack(*(NonTensorData(v) for v in value))
-        return NonTensorStack.from_list(list(value))
+        # One NonTensorData per step (each holding that step's str / nested list of str):
+        # ~10x cheaper than a NonTensorStack over every string.
+        return NonTensorStack(*(NonTensorData(v) for v in value))
     return NonTensorData(value)
 
 

@@ -88,6 +88,7 @@ def read_records(path: str | os.PathLike, *, verify: bool = True) -> Iterator[tu
                     f"data checksum mismatch over {length} bytes; the file is corrupted",
                 )
             yield offset, data
+            del data  # release before the next record is read
             offset += _HEADER.size + length + _FOOTER.size
 
 

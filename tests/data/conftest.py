@@ -55,3 +55,119 @@ def cast_mini() -> Path:
             f"CAST fixture folder not found at {CAST_MINI} (expected beside the repository)"
         )
     return CAST_MINI
+
+
+def write_tfds_dataset(folder, name: str, features: dict, splits: dict, *, shards: int = 1) -> Path:
+    """Write a TFDS-layout dataset: ``splits[split]`` is a list of flat example dicts.
+
+    Each flat dict maps TFDS's flattened names to values accepted by
+    :func:`pijepa_trl.data.example_proto.encode_feature`.
+    """
+    import json
+
+    from pijepa_trl.data.example_proto import encode_example
+    from pijepa_trl.data.tfrecord import write_records
+
+    folder = Path(folder) / name / "1.0.0"
+    folder.mkdir(parents=True)
+    (folder / "features.json").write_text(json.dumps(features))
+    info = {"name": name, "version": "1.0.0", "fileFormat": "tfrecord", "splits": []}
+    for split, examples in splits.items():
+        n = min(shards, max(1, len(examples)))
+        parts = [examples[k::n] for k in range(n)]
+        for k, part in enumerate(parts):
+            path = folder / f"{name}-{split}.tfrecord-{k:05d}-of-{n:05d}"
+            write_records(path, [encode_example(ex) for ex in part])
+        info["splits"].append(
+            {
+                "name": split,
+                "filepathTemplate": "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}",
+                "shardLengths": [str(len(p)) for p in parts],
+            }
+        )
+    (folder / "dataset_info.json").write_text(json.dumps(info))
+    return folder
+
+
+def tensor_feature(dtype: str, shape=()) -> dict:
+    return {
+        "pythonClassName": "tensorflow_datasets.core.features.tensor_feature.Tensor",
+        "tensor": {
+            "dtype": dtype,
+            "encoding": "none",
+            "shape": {"dimensions": [str(d) for d in shape]},
+        },
+    }
+
+
+def dict_feature(**features) -> dict:
+    return {
+        "pythonClassName": "tensorflow_datasets.core.features.features_dict.FeaturesDict",
+        "featuresDict": {"features": features},
+    }
+
+
+def image_feature(shape, fmt="png", dtype="uint8") -> dict:
+    return {
+        "pythonClassName": "tensorflow_datasets.core.features.image_feature.Image",
+        "image": {
+            "dtype": dtype,
+            "encodingFormat": fmt,
+            "shape": {"dimensions": [str(d) for d in shape]},
+        },
+    }
+
+
+def dataset_feature(feature: dict) -> dict:
+    return {
+        "pythonClassName": "tensorflow_datasets.core.features.dataset_feature.Dataset",
+        "sequence": {"feature": feature, "length": "-1"},
+    }
+
+
+TEXT = {"pythonClassName": "tensorflow_datasets.core.features.text_feature.Text", "text": {}}
+
+
+def cast_like_dataset(
+    folder, name: str, episodes: dict, *, image: int = 16, shards: int = 1, seed: int = 0
+):
+    """A CAST-schema RLDS dataset; ``episodes[split]`` is a list of episode lengths."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    features = dict_feature(
+        episode_metadata=dict_feature(
+            episode_id=TEXT, normalization_factor=tensor_feature("float64")
+        ),
+        steps=dataset_feature(
+            dict_feature(
+                observation=dict_feature(
+                    image=image_feature((image, image, 3)), state=tensor_feature("float64", (3,))
+                ),
+                language_instruction=tensor_feature("string", (10,)),
+                is_first=tensor_feature("bool"),
+            )
+        ),
+    )
+    splits = {}
+    for split, lengths in episodes.items():
+        examples = []
+        for k, n in enumerate(lengths):
+            frames = rng.integers(0, 256, (n, image, image, 3), dtype=np.uint8)
+            pngs = [
+                cv2.imencode(".png", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes()
+                for f in frames
+            ]
+            slots = ["go forward", f"episode {k}"] + [""] * 8
+            examples.append(
+                {
+                    "episode_metadata/episode_id": [f"{split}_{k}"],
+                    "episode_metadata/normalization_factor": np.array([0.25]),
+                    "steps/observation/image": pngs,
+                    "steps/observation/state": random_walk(rng, n).reshape(-1),
+                    "steps/language_instruction": slots * n,
+                    "steps/is_first": np.arange(n) == 0,
+                }
+            )
+        splits[split] = examples
+    return write_tfds_dataset(folder, name, features, splits, shards=shards)
