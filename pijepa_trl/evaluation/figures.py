@@ -1,0 +1,73 @@
+"""Trajectory figures like the paper's Figure 3."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+
+from pijepa_trl.io import atomic_path
+
+#: Colours of the paper's Figure 3.
+METHOD_COLOURS = {
+    "Ground truth": "black",
+    "MPPI": "tab:red",
+    "Octo": "tab:blue",
+    "Octo-WM": "tab:orange",
+    "PiJEPA": "tab:green",
+}
+
+
+def plot_trajectories(
+    path: str | os.PathLike,
+    gt_poses: torch.Tensor,
+    method_poses: Mapping[str, torch.Tensor],
+    *,
+    titles: Sequence[str] | None = None,
+    columns: int = 4,
+) -> None:
+    """One panel per window: ground truth in black, each method in its colour, stars at the end.
+
+    Args:
+        path: PNG file to write (atomically).
+        gt_poses: (W, H, 3) ground-truth poses 1..H in the start frame.
+        method_poses: ``{method: (W, H, 3)}`` predicted poses in the same frame.
+        titles: one title per window (e.g. the instruction).
+        columns: panels per row.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = gt_poses.shape[0]
+    rows = (n + columns - 1) // columns
+    fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 3.2 * rows), squeeze=False)
+    curves = {"Ground truth": gt_poses, **method_poses}
+    for w in range(rows * columns):
+        ax = axes[w // columns][w % columns]
+        if w >= n:
+            ax.axis("off")
+            continue
+        for name, poses in curves.items():
+            # Plot with x forward pointing up, y (left) pointing left, as seen from above.
+            xy = np.concatenate([np.zeros((1, 2)), poses[w, :, :2].detach().cpu().numpy()], 0)
+            colour = METHOD_COLOURS.get(name)
+            width = 2.2 if name == "Ground truth" else 1.5
+            ax.plot(-xy[:, 1], xy[:, 0], color=colour, lw=width, label=name)
+            ax.plot(-xy[-1, 1], xy[-1, 0], marker="*", ms=10, color=colour)
+        ax.plot(0, 0, marker="o", color="grey", ms=5)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+        if titles is not None:
+            ax.set_title(titles[w], fontsize=8, wrap=True)
+        ax.tick_params(labelsize=7)
+    axes[0][0].legend(fontsize=7, loc="best")
+    fig.supxlabel("lateral (m, left <- -> right)", fontsize=9)
+    fig.supylabel("forward (m)", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)

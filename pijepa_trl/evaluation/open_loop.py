@@ -1,0 +1,194 @@
+"""The open-loop protocol (DESIGN.md, section 6) for any planner or baseline.
+
+A window of a validation episode gives the context frames ``o_{t-w+1..t}``,
+the goal frame ``o_{t+H}`` and the episode's instruction. A method (any
+TensorDictModule that writes ``keys.PLAN``, (..., H, 4) normalised
+world-model actions) plans H actions; they are unnormalised with the world
+model's statistics, integrated from ``(0, 0, 0)`` and compared with the
+ground-truth poses ``p_{t+1..t+H}`` expressed in the frame of ``p_t``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import NonTensorStack, TensorDict, TensorDictBase
+from tqdm.auto import tqdm
+
+from pijepa_trl import keys
+from pijepa_trl.data.episodes import EpisodeStore
+from pijepa_trl.data.windows import sample_instructions, window_actions, window_poses
+from pijepa_trl.geometry import actions_to_poses, relative_poses
+from pijepa_trl.metrics import ERROR_KEYS, aggregate, trajectory_errors
+from pijepa_trl.normalization import BoundsNormalizer
+from pijepa_trl.planners.closed_loop import REST_ACTION
+
+Method = Callable[[TensorDictBase], TensorDictBase]
+
+
+@dataclass
+class OpenLoopBatch:
+    """Everything the protocol needs for a set of windows.
+
+    Attributes:
+        observations: TensorDict [N] with ``keys.LATENT_CONTEXT`` (N, w, n, d),
+            ``keys.LATENT`` (N, n, d) (the start frame), ``keys.ACTION_CONTEXT``
+            (N, w, 4) the normalised local actions that led to each context frame
+            (the first, which no model reads, is the rest action), ``keys.GOAL_LATENT``
+            (N, n, d) and ``keys.INSTRUCTION``.
+        gt_poses: (N, H, 3) ground-truth poses 1..H in the start frame.
+        windows: (N, 2) ``(episode_index, start)``.
+        instructions: the N instructions.
+    """
+
+    observations: TensorDict
+    gt_poses: torch.Tensor
+    windows: torch.Tensor
+    instructions: list[str]
+
+
+def build_open_loop_batch(
+    store: EpisodeStore,
+    latents,
+    windows: torch.Tensor,
+    *,
+    context: int,
+    horizon: int,
+    wm_normalizer: BoundsNormalizer,
+    instruction_seed: int = 0,
+    dtype: torch.dtype = torch.float32,
+) -> OpenLoopBatch:
+    """Gather latents, goals, action context, instructions and ground truth for ``windows``.
+
+    Args:
+        store: the episode store the windows index.
+        latents: a feature cache aligned with ``store`` (``.latents(i, start, stop)``).
+        windows: (N, 2) windows of ``context + horizon`` frames.
+        context: w, frames of latent context.
+        horizon: H.
+        wm_normalizer: the world model's local-frame action statistics.
+        instruction_seed: seed of the draw among each episode's instruction alternatives.
+    """
+    windows = torch.as_tensor(windows, dtype=torch.long)
+    if context < 1 or horizon < 1:
+        raise ValueError(f"context and horizon must be >= 1, found {context} and {horizon}")
+    lat_ctx, goal = [], []
+    for ep, start in windows.tolist():
+        frames = latents.latents(ep, start, start + context + horizon)  # (w+H, n, d)
+        lat_ctx.append(torch.as_tensor(np.asarray(frames[:context]), dtype=dtype))
+        goal.append(torch.as_tensor(np.asarray(frames[-1]), dtype=dtype))
+    lat_ctx = torch.stack(lat_ctx)  # (N, w, n, d)
+    poses = window_poses(store, windows, context + horizon)  # (N, w+H, 3) world frame
+    gt = relative_poses(poses[:, context:], poses[:, context - 1])  # (N, H, 3) start frame
+    rest = torch.tensor(REST_ACTION, dtype=dtype).expand(len(windows), 1, 4)  # (N, 1, 4)
+    if context > 1:
+        led_to = window_actions(store, windows, context, "local").to(dtype)  # (N, w-1, 4)
+        past = torch.cat((rest, led_to), dim=1)  # (N, w, 4)
+    else:
+        past = rest
+    past = wm_normalizer.normalize(past).values
+    instructions = sample_instructions(
+        store, windows[:, 0], generator=torch.Generator().manual_seed(instruction_seed)
+    )
+    n = len(windows)
+    obs = TensorDict(
+        {
+            keys.LATENT_CONTEXT: lat_ctx,
+            keys.LATENT: lat_ctx[:, -1],
+            keys.ACTION_CONTEXT: past,
+            keys.GOAL_LATENT: torch.stack(goal),
+            keys.INSTRUCTION: NonTensorStack(*instructions, batch_size=[n]),
+        },
+        batch_size=[n],
+    )
+    return OpenLoopBatch(obs, gt.to(dtype), windows, instructions)
+
+
+def plan_to_poses(plan: torch.Tensor, wm_normalizer: BoundsNormalizer) -> torch.Tensor:
+    """(..., H, 4) normalised local actions -> (..., H, 3) poses 1..H from the origin."""
+    metric = wm_normalizer.unnormalize(plan)
+    return actions_to_poses(metric, "local", circle_tol=None)[..., 1:, :]
+
+
+@dataclass
+class OpenLoopResult:
+    """Per-method errors and trajectories.
+
+    Attributes:
+        errors: ``{method: {error_key: (N, S)}}`` over windows and seeds.
+        poses: ``{method: (S, N, H, 3)}`` predicted poses.
+        gt_poses: (N, H, 3).
+    """
+
+    errors: dict[str, dict[str, torch.Tensor]]
+    poses: dict[str, torch.Tensor]
+    gt_poses: torch.Tensor
+
+    def summary(
+        self, *, generator: torch.Generator | None = None, n_resamples: int = 1000
+    ) -> dict[str, dict[str, dict[str, float]]]:
+        """Mean and 95% bootstrap interval over windows of the per-window mean over seeds."""
+        return {
+            method: aggregate(
+                {k: v.mean(dim=1) for k, v in errs.items()},
+                generator=generator,
+                n_resamples=n_resamples,
+            )
+            for method, errs in self.errors.items()
+        }
+
+
+def run_open_loop(
+    methods: Mapping[str, Method],
+    batch: OpenLoopBatch,
+    *,
+    wm_normalizer: BoundsNormalizer,
+    generator: torch.Generator,
+    seeds: Sequence[int] = (0, 1, 2),
+    batch_size: int = 64,
+    prepare: Callable[[TensorDictBase], TensorDictBase] | None = None,
+    progress: bool = True,
+) -> OpenLoopResult:
+    """Run every method on every window for every seed and score its plans.
+
+    Args:
+        methods: ``{name: module}``; each reads an observation TensorDict and writes ``keys.PLAN``.
+        batch: from :func:`build_open_loop_batch`.
+        wm_normalizer: to unnormalise the plans.
+        generator: the generator the methods sample with; re-seeded with each seed
+            before each method, so every method sees the same seeds.
+        seeds: planner seeds.
+        batch_size: windows planned per call (all planners plan a batch in one call).
+        prepare: maps an observation TensorDict to the methods' input (e.g. ``env.reset``).
+    """
+    if not methods:
+        raise ValueError("methods: expected at least one method, found none")
+    n = batch.observations.shape[0]
+    errors: dict[str, dict[str, torch.Tensor]] = {}
+    poses: dict[str, torch.Tensor] = {}
+    chunks = [slice(i, min(i + batch_size, n)) for i in range(0, n, batch_size)]
+    total = len(methods) * len(seeds) * len(chunks)
+    bar = tqdm(total=total, desc="open-loop", disable=not progress, leave=False)
+    for name, method in methods.items():
+        per_seed = []
+        for seed in seeds:
+            generator.manual_seed(int(seed))
+            plans = []
+            for sl in chunks:
+                td = batch.observations[sl].clone()
+                if prepare is not None:
+                    td = prepare(td)
+                with torch.no_grad():
+                    out = method(td)
+                plans.append(out[keys.PLAN].detach().to(batch.gt_poses.dtype))
+                bar.update()
+            per_seed.append(plan_to_poses(torch.cat(plans), wm_normalizer))  # (N, H, 3)
+        stacked = torch.stack(per_seed)  # (S, N, H, 3)
+        poses[name] = stacked
+        errs = trajectory_errors(stacked, batch.gt_poses.expand_as(stacked))  # key -> (S, N)
+        errors[name] = {k: errs[k].transpose(0, 1) for k in ERROR_KEYS}  # (N, S)
+    bar.close()
+    return OpenLoopResult(errors=errors, poses=poses, gt_poses=batch.gt_poses)

@@ -1,0 +1,120 @@
+"""The paper's results table (Tables 1-2 layout) as Markdown and CSV."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from collections.abc import Mapping, Sequence
+
+from pijepa_trl.io import atomic_write_text
+from pijepa_trl.metrics import ERROR_KEYS
+
+#: Column groups of the paper's table: (title, unit, [(column, key), ...]).
+TABLE_GROUPS = (
+    ("ATE XY", "m", (("RMSE", "ate_xy_rmse"), ("Mean", "ate_xy_mean"), ("Final", "ate_xy_final"))),
+    (
+        "ATE Hdg",
+        "deg",
+        (("RMSE", "ate_hdg_rmse"), ("Mean", "ate_hdg_mean"), ("Final", "ate_hdg_final")),
+    ),
+    ("RPE XY", "m", (("RMSE", "rpe_xy_rmse"), ("Mean", "rpe_xy_mean"))),
+    ("RPE Hdg", "deg", (("RMSE", "rpe_hdg_rmse"), ("Mean", "rpe_hdg_mean"))),
+)
+
+#: Latency columns, milliseconds per plan.
+LATENCY_KEYS = ("latency_encode_ms", "latency_policy_ms", "latency_mppi_ms", "latency_total_ms")
+
+Summary = Mapping[str, Mapping[str, float]]  # key -> {"mean", "low", "high", "n"}
+
+
+def best_methods(results: Mapping[str, Summary]) -> dict[str, str]:
+    """For each error key, the method with the lowest mean (all metrics are lower-is-better)."""
+    return {
+        key: min(results, key=lambda m: results[m][key]["mean"])
+        for key in ERROR_KEYS
+        if all(key in r for r in results.values())
+    }
+
+
+def markdown_table(
+    results: Mapping[str, Summary],
+    *,
+    intervals: bool = True,
+    digits: Mapping[str, int] | None = None,
+) -> str:
+    """Markdown table with one row per method; the best of each column in bold.
+
+    Args:
+        results: ``{method: aggregate(errors)}`` as returned by :func:`pijepa_trl.metrics.aggregate`.
+        intervals: append the 95% interval ``[low, high]`` below each mean.
+        digits: decimals per unit (default 2 for metres and degrees).
+    """
+    digits = {"m": 2, "deg": 2, **(digits or {})}
+    best = best_methods(results)
+    head1 = ["Method"]
+    head2 = [""]
+    for title, unit, cols in TABLE_GROUPS:
+        for i, (col, _) in enumerate(cols):
+            head1.append(f"{title} ({unit})" if i == 0 else "")
+            head2.append(col)
+    lines = ["| " + " | ".join(head1) + " |", "|" + "---|" * len(head1)]
+    lines.append("| " + " | ".join(head2) + " |")
+    for method, summary in results.items():
+        cells = [method]
+        for _, unit, cols in TABLE_GROUPS:
+            for _, key in cols:
+                s = summary[key]
+                d = digits[unit]
+                text = f"{s['mean']:.{d}f}"
+                if best.get(key) == method:
+                    text = f"**{text}**"
+                if intervals:
+                    text += f" [{s['low']:.{d}f}, {s['high']:.{d}f}]"
+                cells.append(text)
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def csv_rows(
+    results: Mapping[str, Summary], latency: Mapping[str, Mapping[str, float]] | None = None
+) -> list[dict[str, float | str]]:
+    """One row per method: ``method``, each error key (mean), ``<key>_low``/``_high``, latencies."""
+    rows = []
+    for method, summary in results.items():
+        row: dict[str, float | str] = {"method": method}
+        for key in ERROR_KEYS:
+            row[key] = summary[key]["mean"]
+        for key in ERROR_KEYS:
+            row[f"{key}_low"] = summary[key]["low"]
+            row[f"{key}_high"] = summary[key]["high"]
+        row["n_windows"] = summary[ERROR_KEYS[0]]["n"]
+        if latency is not None:
+            for key in LATENCY_KEYS:
+                row[key] = latency.get(method, {}).get(key, float("nan"))
+        rows.append(row)
+    return rows
+
+
+def write_csv(path: str | os.PathLike, rows: Sequence[Mapping[str, object]]) -> None:
+    """Write dict rows (same keys) to ``path`` as CSV, atomically."""
+    if not rows:
+        raise ValueError("write_csv: expected at least one row, found none")
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    atomic_write_text(path, buf.getvalue())
+
+
+def latency_table(latency: Mapping[str, Mapping[str, float]]) -> str:
+    """Markdown table of per-method latency (ms per plan: encoding, policy, MPPI, total)."""
+    lines = [
+        "| Method | Encode (ms) | Policy (ms) | MPPI (ms) | Total (ms) |",
+        "|---|---|---|---|---|",
+    ]
+    for method, lat in latency.items():
+        cells = [f"{lat.get(k, float('nan')):.1f}" for k in LATENCY_KEYS]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

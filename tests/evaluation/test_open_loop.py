@@ -1,0 +1,136 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+from pijepa_trl import keys
+from pijepa_trl.data.episodes import Episode, EpisodeStore, write_episode
+from pijepa_trl.data.windows import eval_windows, fit_action_normalizer, window_actions
+from pijepa_trl.evaluation.figures import plot_trajectories
+from pijepa_trl.evaluation.open_loop import build_open_loop_batch, run_open_loop
+from pijepa_trl.evaluation.tables import csv_rows, markdown_table, write_csv
+from pijepa_trl.metrics import ERROR_KEYS
+from pijepa_trl.normalization import BoundsNormalizer
+
+CONTEXT, HORIZON = 2, 4
+
+
+class PoseLatents:
+    """A stand-in feature cache whose latent of a frame is its pose, (T, 1, 3)."""
+
+    def __init__(self, store):
+        self.store = store
+
+    def latents(self, index, start, stop):
+        return np.asarray(self.store.pose(index)[start:stop], dtype=np.float32)[:, None, :]
+
+
+def arc_poses(length, turn, speed=0.25, yaw0=0.0):
+    pose = np.zeros((length, 3))
+    pose[0, 2] = yaw0
+    for t in range(1, length):
+        yaw = pose[t - 1, 2]
+        pose[t] = pose[t - 1] + [speed * math.cos(yaw), speed * math.sin(yaw), turn]
+    return pose
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("store")
+    for k in range(6):
+        split = "val" if k >= 4 else "train"
+        pose = arc_poses(12, turn=0.1 * (k - 3), yaw0=0.3 * k)
+        px = np.zeros((12, 4, 4, 3), np.uint8)
+        write_episode(root, Episode(f"e{k}", px, pose, [f"instruction {k}"], split=split))
+    return EpisodeStore(root)
+
+
+class Oracle(TensorDictModuleBase):
+    """Plans the ground-truth actions of the window it is told about."""
+
+    in_keys = ["window"]
+    out_keys = [keys.PLAN]
+
+    def __init__(self, store, normalizer):
+        super().__init__()
+        self.store, self.normalizer = store, normalizer
+
+    def forward(self, td):
+        win = td["window"].clone()
+        win[:, 1] += CONTEXT - 1  # actions from the start frame on
+        acts = window_actions(self.store, win, HORIZON + 1, "local").float()
+        td.set(keys.PLAN, self.normalizer.normalize(acts).values)
+        return td
+
+
+class Still(TensorDictModuleBase):
+    """Plans the normalised 'do not move' action (a constant baseline)."""
+
+    in_keys = [keys.LATENT]
+    out_keys = [keys.PLAN]
+
+    def __init__(self, normalizer):
+        super().__init__()
+        self.normalizer = normalizer
+
+    def forward(self, td):
+        rest = torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(*td.batch_size, HORIZON, 4)
+        td.set(keys.PLAN, self.normalizer.normalize(rest).values)
+        return td
+
+
+def test_open_loop_scores_oracle_at_zero_and_still_at_the_path_length(store, tmp_path):
+    # Bounds wide enough that no ground-truth action is clipped: the oracle must be exact.
+    norm = BoundsNormalizer(low=torch.full((4,), -1.5), high=torch.full((4,), 1.5))
+    windows = eval_windows(store, split="val", context=CONTEXT, horizon=HORIZON, count=10, seed=0)
+    batch = build_open_loop_batch(
+        store, PoseLatents(store), windows, context=CONTEXT, horizon=HORIZON, wm_normalizer=norm
+    )
+    obs = batch.observations
+    assert obs[keys.LATENT_CONTEXT].shape == (len(windows), CONTEXT, 1, 3)
+    assert obs[keys.ACTION_CONTEXT].shape == (len(windows), CONTEXT, 4)
+    assert batch.gt_poses.shape == (len(windows), HORIZON, 3)
+    # Ground truth starts one step (0.25 m) ahead of the start pose, in its frame.
+    assert torch.allclose(batch.gt_poses[:, 0, 0], torch.full((len(windows),), 0.25), atol=1e-2)
+    obs.set("window", batch.windows)
+    result = run_open_loop(
+        {"Oracle": Oracle(store, norm), "Still": Still(norm)},
+        batch,
+        wm_normalizer=norm,
+        generator=torch.Generator(),
+        seeds=(0, 1),
+        batch_size=4,
+        progress=False,
+    )
+    for k in ERROR_KEYS:
+        assert result.errors["Oracle"][k].shape == (len(windows), 2)
+        assert result.errors["Oracle"][k].abs().max() < 1e-4, k
+    still_final = result.errors["Still"]["ate_xy_final"]
+    expected = torch.linalg.vector_norm(batch.gt_poses[:, -1, :2], dim=-1)
+    torch.testing.assert_close(still_final[:, 0], expected, atol=1e-5, rtol=0)
+
+    summary = result.summary(generator=torch.Generator().manual_seed(0), n_resamples=200)
+    table = markdown_table(summary)
+    assert "**0.00**" in table and "Still" in table
+    write_csv(tmp_path / "results.csv", csv_rows(summary))
+    header = (tmp_path / "results.csv").read_text().splitlines()[0].split(",")
+    assert header[0] == "method" and set(ERROR_KEYS) <= set(header)
+    plot_trajectories(
+        tmp_path / "traj.png",
+        batch.gt_poses[:4],
+        {"Octo": result.poses["Still"][0, :4], "PiJEPA": result.poses["Oracle"][0, :4]},
+        titles=batch.instructions[:4],
+    )
+    assert (tmp_path / "traj.png").stat().st_size > 1000
+
+
+def test_run_open_loop_needs_methods(store):
+    norm = fit_action_normalizer(store, frame="local")
+    windows = eval_windows(store, split="val", context=CONTEXT, horizon=HORIZON, count=2, seed=0)
+    batch = build_open_loop_batch(
+        store, PoseLatents(store), windows, context=CONTEXT, horizon=HORIZON, wm_normalizer=norm
+    )
+    with pytest.raises(ValueError, match="at least one method"):
+        run_open_loop({}, batch, wm_normalizer=norm, generator=torch.Generator())
