@@ -47,6 +47,20 @@ def dataset_of(info: Mapping) -> str:
     return ORIGINAL
 
 
+def instruction_start(info: Mapping) -> int:
+    """First frame an episode's instruction describes (NavWorld metadata ``instruction_start``; 0 otherwise).
+
+    NavWorld counterfactual episodes share a short prefix before the instructed
+    segment; chunks starting inside the prefix do not show the instruction.
+
+    Example:
+        >>> instruction_start({"metadata": {"instruction_start": 3}}), instruction_start({})
+        (3, 0)
+    """
+    meta = info.get("metadata", {}) or {}
+    return int(meta.get("instruction_start", 0) or 0)
+
+
 def observation_latents(
     store: EpisodeStore,
     latent_of: Callable[[int], torch.Tensor | np.ndarray],
@@ -97,6 +111,7 @@ class PolicyBatchSampler:
             dataset absent from the split is dropped.
         batch_size: default batch size of :meth:`__call__`.
         preload: copy every latent into memory as float32 once (fast for small stores).
+        skip_prefix: draw only starts at or after each episode's :func:`instruction_start`.
 
     Example (see tests/policy/test_training.py for a full run).
     """
@@ -114,6 +129,7 @@ class PolicyBatchSampler:
         weights: Mapping[str, float] | None = None,
         batch_size: int = 64,
         preload: bool = True,
+        skip_prefix: bool = True,
     ):
         if len(cache) != len(store):
             raise ValueError(
@@ -134,6 +150,9 @@ class PolicyBatchSampler:
         windows = valid_windows(
             store, split=split, context=1, horizon=self.horizon, image_frames="context"
         )
+        if skip_prefix and len(windows):
+            first = torch.tensor([instruction_start(store.info(e)) for e in windows[:, 0].tolist()])
+            windows = windows[windows[:, 1] >= first]
         if len(windows) == 0:
             raise ValueError(
                 f"{store.root}: no window of 1 + {horizon} steps in split {split!r}; "

@@ -33,7 +33,7 @@ from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.geometry import actions_to_poses, relative_poses
 from pijepa_trl.io import atomic_write_text
 from pijepa_trl.metrics import aggregate, trajectory_errors
-from pijepa_trl.policy.data import observation_latents
+from pijepa_trl.policy.data import instruction_start, observation_latents
 
 #: Columns of ``instruction_following.csv``.
 CSV_COLUMNS = ("behaviour", "n", "accuracy")
@@ -125,7 +125,7 @@ def instruction_following_report(
     *,
     split: str = "val",
     episodes: Sequence[int] | None = None,
-    start_frame: int = 0,
+    start_frame: int | None = None,
     batch_size: int = 64,
     generator: torch.Generator | None = None,
     checker: Callable | None = None,
@@ -139,8 +139,9 @@ def instruction_following_report(
         cache: its feature cache.
         split: where the starts come from.
         episodes: evaluate these episodes (default :func:`counterfactual_starts`).
-        start_frame: the frame of each episode the chunk starts from (0: the
-            shared start of a counterfactual group).
+        start_frame: the frame of each episode the chunk starts from; default
+            each episode's :func:`~pijepa_trl.policy.data.instruction_start`, the
+            start pose shared by its counterfactual group.
         batch_size: starts per policy call.
         generator: noise source (default: seeded 0, so the report is reproducible).
         checker: ``(info, start_pose, poses) -> bool``; default the NavWorld checker.
@@ -169,24 +170,26 @@ def instruction_following_report(
     per_mean: dict[str, list[float]] = defaultdict(list)
     for lo in range(0, len(chosen), batch_size):
         batch = chosen[lo : lo + batch_size]
-        valid = []
+        valid, starts = [], []
         for ep in batch:
             info = store.info(ep)
+            t = instruction_start(info) if start_frame is None else int(start_frame)
             if not info["instructions"]:
                 raise ValueError(f"episode {info['episode_id']!r}: empty instruction list")
-            if info["length"] < start_frame + 1:
+            if not 0 <= t < info["length"]:
                 raise ValueError(
-                    f"episode {info['episode_id']!r}: shorter than start_frame {start_frame}"
+                    f"episode {info['episode_id']!r}: start frame {t} outside its {info['length']} steps"
                 )
             valid.append(ep)
-        windows = torch.tensor([[ep, start_frame] for ep in valid], dtype=torch.long)
+            starts.append(t)
+        windows = torch.tensor([[ep, t] for ep, t in zip(valid, starts)], dtype=torch.long)
         texts = [store.info(ep)["instructions"][0] for ep in valid]
         out = policy(_observation_td(policy, store, cache, windows, texts), generator=generator)
         chunks = out.get(keys.ACTION_CHUNKS).detach().cpu().double()  # (b, N, H, 4)
         mean = out.get(keys.ACTION_CHUNK_MEAN).detach().cpu().double()  # (b, H, 4)
         for row, ep in enumerate(valid):
             info = store.info(ep)
-            start = torch.from_numpy(np.array(store.pose(ep)[start_frame], dtype=np.float64))
+            start = torch.from_numpy(np.array(store.pose(ep)[starts[row]], dtype=np.float64))
             samples = actions_to_poses(
                 chunks[row], "start", start=start, circle_tol=None
             )  # (N, H+1, 3)
@@ -246,6 +249,7 @@ def open_loop_ate(
     forward_step: float | None = None,
     batch_size: int = 64,
     generator: torch.Generator | None = None,
+    skip_prefix: bool = True,
 ) -> dict[str, dict[str, dict[str, float]]]:
     """Open-loop errors of the policy's mean chunk and of a constant "go straight" chunk.
 
@@ -253,7 +257,9 @@ def open_loop_ate(
     spread across episodes, no placeholder frames); each window's instruction
     is its episode's first. The straight baseline moves ``forward_step``
     metres per step (default: the checkpoint's ``mean_forward_step``, the
-    train split's mean).
+    train split's mean). With ``skip_prefix`` windows starting inside an
+    episode's shared prefix (before ``instruction_start``) are dropped, so
+    fewer than ``count`` windows may remain.
 
     Returns:
         ``{"policy": aggregate(errors), "straight": aggregate(errors)}``, each
@@ -270,6 +276,11 @@ def open_loop_ate(
         forward_step = mean_forward_step(store, "train")
     generator = generator if generator is not None else torch.Generator().manual_seed(seed)
     windows = eval_windows(store, split=split, context=1, horizon=horizon, count=count, seed=seed)
+    if skip_prefix:  # only windows whose chunk shows the episode's instruction
+        first = torch.tensor([instruction_start(store.info(e)) for e in windows[:, 0].tolist()])
+        windows = windows[windows[:, 1] >= first]
+        if len(windows) == 0:
+            raise ValueError(f"{store.root}: no {split!r} window starts after an instruction start")
     pred, gt = [], []
     for lo in range(0, len(windows), batch_size):
         w = windows[lo : lo + batch_size]
