@@ -7,7 +7,12 @@ from pijepa_trl.planners.gaussian_prior import GaussianPrior
 from pijepa_trl.planners.mppi import PolicyPriorMPPIPlanner
 from pijepa_trl.planners.policy_prior import PolicyPrior, tolerant_start_to_local
 from pijepa_trl.planners.prior_base import ActionPrior, PriorOutput
-from pijepa_trl.planners.scoring import candidate_costs, generic_candidate_costs, has_fast_path
+from pijepa_trl.planners.scoring import (
+    candidate_costs,
+    generic_candidate_costs,
+    has_fast_path,
+    model_state,
+)
 from pijepa_trl.planners.warm_start_prior import WarmStartPrior
 
 __all__ = [
@@ -24,5 +29,6 @@ __all__ = [
     "candidate_costs",
     "generic_candidate_costs",
     "has_fast_path",
+    "model_state",
     "tolerant_start_to_local",
 ]

@@ -25,7 +25,7 @@ from torchrl.envs import EnvBase
 from pijepa_trl import keys
 from pijepa_trl.planners.outputs import write_plan_outputs
 from pijepa_trl.planners.policy_prior import PolicyPrior
-from pijepa_trl.planners.scoring import candidate_costs
+from pijepa_trl.planners.scoring import candidate_costs, model_state
 
 _DIAGNOSTICS = [keys.PLAN, keys.PLAN_MEAN, keys.PLAN_STD]
 _COSTS = [keys.PLAN_COSTS, keys.PLAN_COST]
@@ -85,7 +85,9 @@ class OctoWMBaseline(TensorDictModuleBase):
         samples = self.prior.samples(td, horizon=self.horizon, generator=self.generator)
         samples = samples.to(self.env.action_spec.dtype)  # (*B, N_pi, H, A)
         actions = samples.reshape(*samples.shape[:-1], *self.action_shape)
-        costs = candidate_costs(self.env, td, actions, generic_cost=self.generic_cost)
+        costs = candidate_costs(
+            self.env, model_state(self.env, td), actions, generic_cost=self.generic_cost
+        )
         costs = torch.nan_to_num(costs, nan=math.inf, posinf=math.inf)  # (*B, N_pi)
         best = costs.argmin(-1)  # (*B,)
         gather = best[..., None, None, None].expand(*batch, 1, *samples.shape[-2:])
@@ -148,7 +150,9 @@ class OctoBaseline(TensorDictModuleBase):
         if self.env is not None:
             mean = mean.to(self.env.action_spec.dtype)
             actions = mean.unsqueeze(-3).reshape(*mean.shape[:-2], 1, mean.shape[-2], *action_shape)
-            costs = candidate_costs(self.env, td, actions, generic_cost=self.generic_cost)
+            costs = candidate_costs(
+                self.env, model_state(self.env, td), actions, generic_cost=self.generic_cost
+            )
             costs = costs.unsqueeze(-2)  # (*B, 1, 1)
             cost = costs[..., 0, 0]
         return write_plan_outputs(

@@ -14,7 +14,7 @@ from pijepa_trl.planners.config import MPPIConfig
 from pijepa_trl.planners.gaussian_prior import GaussianPrior
 from pijepa_trl.planners.outputs import write_plan_outputs
 from pijepa_trl.planners.prior_base import ActionPrior, PriorOutput, check_prior_output
-from pijepa_trl.planners.scoring import candidate_costs
+from pijepa_trl.planners.scoring import candidate_costs, model_state
 
 
 class PolicyPriorMPPIPlanner(MPCPlannerBase):
@@ -39,6 +39,12 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
     ``keys.PLAN`` (*B, H, *S), ``keys.PLAN_MEAN``, ``keys.PLAN_STD``,
     ``keys.PLAN_COSTS`` (*B, J, N), ``keys.PLAN_COST`` (*B,),
     ``keys.PRIOR_MEAN`` and ``keys.PRIOR_STD`` (*B, H, *S).
+
+    ``td`` may be an observation rather than an env state: when it lacks some of
+    the env's state keys (e.g. ``JEPAWorldModelEnv``'s KV cache), the state is
+    built once per call with ``env.reset(td)`` (see
+    :func:`~pijepa_trl.planners.scoring.model_state`); ``td`` is not modified
+    except for the outputs.
 
     Scoring uses ``env.candidate_costs(td, actions)`` when the env has it (the
     batched, KV-cached fast path of ``JEPAWorldModelEnv``), else rolls the
@@ -180,16 +186,17 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
     def planning(self, td: TensorDictBase) -> torch.Tensor:
         """Algorithm 1 for every row of ``td``; returns the first action (*B, *S)."""
         batch = td.batch_size
+        state = model_state(self.env, td)
         prior = self.init_distribution(td)
         mean, std = prior.mean, prior.std
         all_costs = []
         for _ in range(self.config.iterations):
             candidates = self.sample(mean, std)
-            costs = self.score(td, candidates)
+            costs = self.score(state, candidates)
             all_costs.append(costs)
             elite_actions, elite_costs, weights = self.elites(candidates, costs)
             mean, std = self.update(elite_actions, weights)
-        plan, cost = self.select(td, elite_actions, elite_costs, weights, mean)
+        plan, cost = self.select(state, elite_actions, elite_costs, weights, mean)
         write_plan_outputs(
             td,
             plan=plan,

@@ -40,6 +40,28 @@ def _state_keys(env: EnvBase, td: TensorDictBase) -> list:
     return [k for k in td.keys(True, True) if k in wanted]
 
 
+def model_state(env: EnvBase, td: TensorDictBase) -> TensorDictBase:
+    """The env state to plan from: ``td`` itself, or ``td`` plus ``env.reset(td)``.
+
+    When ``td`` already holds every key of ``env.state_spec`` it is returned
+    unchanged; otherwise (an observation, e.g. ``latent_context``,
+    ``action_context`` and ``goal_latent`` without ``JEPAWorldModelEnv``'s KV
+    cache) the env is reset from it once and the reset entries are added to a
+    shallow copy, so the other keys (latent, instruction) stay for the prior.
+    """
+    present = set(td.keys(True, True))
+    missing = [k for k in env.state_spec.keys(True, True) if k not in present]
+    if not missing:
+        return td
+    state = env.reset(td.copy())
+    out = td.copy()
+    done_keys = set(env.done_keys)
+    for key in state.keys(True, True):
+        if key not in done_keys:
+            out.set(key, state.get(key))
+    return out
+
+
 def generic_candidate_costs(
     env: EnvBase,
     td: TensorDictBase,

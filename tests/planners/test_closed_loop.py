@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from context_env import PredictorCostEnv
 from torchrl.envs.utils import step_mdp
 
 from pijepa_trl import keys
@@ -12,6 +11,15 @@ from pijepa_trl.encoders import load_encoder
 from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig, expert_action_normalizer
 from pijepa_trl.planners import MPPIConfig, PolicyPriorMPPIPlanner, WarmStartPrior
 from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
+from pijepa_trl.world_model import FrameCausalPredictor, JEPAWorldModelEnv, PredictorConfig
+
+
+class CountingEnv(JEPAWorldModelEnv):
+    calls = 0
+
+    def candidate_costs(self, state, actions):
+        self.calls += 1
+        return super().candidate_costs(state, actions)
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +33,11 @@ def make(normalizer, batch=2, prior=None):
         batch_size=batch,
         config=NavWorldEnvConfig(resolution=32, world_pool=2, max_steps=4),
     )
-    model_env = PredictorCostEnv(n=4, d=8, w=3)
+    torch.manual_seed(0)
+    cfg = PredictorConfig(
+        num_tokens=4, token_dim=8, width=8, depth=1, heads=2, window=3, action_hidden=8
+    )
+    model_env = CountingEnv(predictor=FrameCausalPredictor(config=cfg))
     planner = PolicyPriorMPPIPlanner(
         model_env,
         prior=prior,
