@@ -1,0 +1,126 @@
+"""The closed-loop protocol on :class:`pijepa_trl.navworld.NavWorldEnv` (DESIGN.md, section 6).
+
+Every method drives the same tasks (the env is re-seeded before each method):
+start at a pose, goal = the pose the expert reaches H steps later, replan
+every step, stop at success (within the env's radius and heading tolerance of
+the goal) or after ``max_steps``. Reported per method: the success rate and
+the final distance to the goal, with 95% bootstrap intervals.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from tqdm.auto import tqdm
+
+from pijepa_trl import keys
+from pijepa_trl.metrics import bootstrap_interval
+
+#: Keys NavWorldEnv writes beside the standard ones.
+SUCCESS_KEY = "success"
+GOAL_DISTANCE_KEY = "goal_distance"
+
+
+@dataclass
+class ClosedLoopResult:
+    """Per-episode outcomes of one method: success (E,) bool, final distance (E,) m, steps (E,)."""
+
+    success: torch.Tensor
+    final_distance: torch.Tensor
+    steps: torch.Tensor
+
+    def summary(self, *, generator: torch.Generator | None = None) -> dict[str, float]:
+        """Success rate and mean final distance with 95% bootstrap intervals."""
+        rate, rate_lo, rate_hi = bootstrap_interval(self.success.float(), generator=generator)
+        dist, dist_lo, dist_hi = bootstrap_interval(self.final_distance, generator=generator)
+        return {
+            "success_rate": rate,
+            "success_rate_low": rate_lo,
+            "success_rate_high": rate_hi,
+            "final_distance": dist,
+            "final_distance_low": dist_lo,
+            "final_distance_high": dist_hi,
+            "mean_steps": float(self.steps.float().mean()),
+            "episodes": int(self.success.numel()),
+        }
+
+
+def first_episode_outcome(rollout) -> ClosedLoopResult:
+    """Outcome of the first episode of every env of a ``(B, T)`` rollout TensorDict.
+
+    torchrl resets finished sub-envs inside a rollout; only the steps up to
+    each env's first ``done`` belong to the task that was drawn first.
+    """
+    done = rollout.get((keys.NEXT, keys.DONE)).reshape(*rollout.batch_size)  # (B, T)
+    if not bool(done.any(-1).all()):
+        raise ValueError(
+            "closed-loop rollout: every env must finish within the rollout (truncation at the "
+            "env's max_steps); roll out at least max_steps steps"
+        )
+    first = done.float().argmax(-1)  # (B,) index of the first done step
+    rows = torch.arange(done.shape[0])
+    success = rollout.get((keys.NEXT, SUCCESS_KEY)).reshape(*rollout.batch_size)[rows, first]
+    dist = rollout.get((keys.NEXT, GOAL_DISTANCE_KEY)).reshape(*rollout.batch_size)[rows, first]
+    return ClosedLoopResult(success=success.bool(), final_distance=dist.float(), steps=first + 1)
+
+
+def run_closed_loop(
+    env,
+    policies: Mapping[str, TensorDictModuleBase],
+    *,
+    rounds: int = 1,
+    seed: int = 0,
+    generator: torch.Generator | None = None,
+    progress: bool = True,
+) -> dict[str, ClosedLoopResult]:
+    """Drive ``env`` (B parallel tasks) with every policy for ``rounds`` batches of tasks.
+
+    Args:
+        env: a :class:`~pijepa_trl.navworld.NavWorldEnv` (or any env writing
+            ``success`` and ``goal_distance`` and truncating at ``config.max_steps``).
+        policies: ``{name: module}`` writing ``keys.ACTION`` (e.g. a ``ClosedLoopPlanner``).
+        rounds: batches of B tasks per method; E = rounds * B episodes.
+        seed: task seed; every method sees the same tasks.
+        generator: the generator the policies sample with, re-seeded per round.
+    """
+    if rounds < 1:
+        raise ValueError(f"rounds: expected >= 1, found {rounds}")
+    max_steps = int(env.config.max_steps)
+    results = {}
+    bar = tqdm(total=len(policies) * rounds, desc="closed-loop", disable=not progress, leave=False)
+    for name, policy in policies.items():
+        outcomes = []
+        env.set_seed(seed)
+        for r in range(rounds):
+            if generator is not None:
+                generator.manual_seed(seed * 1000 + r)
+            with torch.no_grad():
+                rollout = env.rollout(max_steps, policy, break_when_any_done=False)
+            outcomes.append(first_episode_outcome(rollout))
+            bar.update()
+        results[name] = ClosedLoopResult(
+            success=torch.cat([o.success for o in outcomes]),
+            final_distance=torch.cat([o.final_distance for o in outcomes]),
+            steps=torch.cat([o.steps for o in outcomes]),
+        )
+    bar.close()
+    return results
+
+
+def closed_loop_table(summaries: Mapping[str, Mapping[str, float]]) -> str:
+    """Markdown table: success rate and final distance per method, with intervals."""
+    lines = [
+        "| Method | Success rate | Final distance (m) | Steps |",
+        "|---|---|---|---|",
+    ]
+    for name, s in summaries.items():
+        lines.append(
+            f"| {name} | {s['success_rate']:.2f} [{s['success_rate_low']:.2f}, "
+            f"{s['success_rate_high']:.2f}] | {s['final_distance']:.2f} "
+            f"[{s['final_distance_low']:.2f}, {s['final_distance_high']:.2f}] | "
+            f"{s['mean_steps']:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
