@@ -25,7 +25,7 @@ _MAX_ACTIONS = 200_000
 
 
 def _action_stats(store: EpisodeStore, frame: str, seed: int = 0) -> dict | None:
-    windows = valid_windows(store, split="train", context=1, horizon=1, image_frames="context")
+    windows = valid_windows(store, split="train", context=1, horizon=1, image_frames="none")
     if len(windows) == 0:
         return None
     if len(windows) > _MAX_ACTIONS:

@@ -10,7 +10,8 @@ image is needed:
 * ``image_frames="all"``: every frame of the window needs an image (world
   model training, open-loop evaluation with a goal image);
 * ``image_frames="context"``: only the context frames need an image; the
-  horizon frames contribute poses only (policy action chunks).
+  horizon frames contribute poses only (policy action chunks);
+* ``image_frames="none"``: poses only (action statistics).
 
 Actions are never stored: they are derived from poses with
 :func:`pijepa_trl.geometry.poses_to_actions`, in the frame each consumer
@@ -46,8 +47,8 @@ from pijepa_trl.data.episodes import SPLITS, EpisodeStore
 from pijepa_trl.geometry import FRAMES, Frame, poses_to_actions
 from pijepa_trl.normalization import BoundsNormalizer
 
-ImageFrames = Literal["all", "context"]
-IMAGE_FRAMES = ("all", "context")
+ImageFrames = Literal["all", "context", "none"]
+IMAGE_FRAMES = ("all", "context", "none")
 
 
 @dataclass
@@ -59,7 +60,7 @@ class WindowConfig:
     horizon: int = 8
     """Number of future steps H (>= 0); the last frame is the goal o_{t+H}."""
     image_frames: str = "all"
-    """Which frames need a real (non-placeholder) image: ``"all"`` or ``"context"``."""
+    """Which frames need a real (non-placeholder) image: ``"all"``, ``"context"`` or ``"none"``."""
 
     def __post_init__(self) -> None:
         if int(self.context) < 1:
@@ -80,7 +81,7 @@ class WindowConfig:
     @property
     def image_length(self) -> int:
         """Leading frames of a window that need an image."""
-        return self.length if self.image_frames == "all" else self.context
+        return {"all": self.length, "context": self.context, "none": 0}[self.image_frames]
 
 
 def _check_split(split: str | None) -> None:
@@ -417,6 +418,7 @@ def fit_action_normalizer(
     max_windows: int = 200_000,
     seed: int = 0,
     sources: Sequence[str] | None = None,
+    image_frames: ImageFrames = "none",
 ) -> BoundsNormalizer:
     """Fit the 1st/99th-percentile bounds of one action space on the train split.
 
@@ -430,6 +432,10 @@ def fit_action_normalizer(
         max_windows: at most this many chunks (a seeded subsample) enter the fit.
         seed: seed of that subsample.
         sources: restrict to episodes of these sources.
+        image_frames: which chunks count: ``"none"`` (default) every chunk of poses,
+            including those over placeholder frames (poses are real there);
+            ``"context"`` only chunks starting at a real image, as a policy
+            trained with ``WindowSampler(..., context=1, image_frames="context")`` sees.
 
     Returns:
         A :class:`~pijepa_trl.normalization.BoundsNormalizer` with ``action_space=frame``.
@@ -447,9 +453,8 @@ def fit_action_normalizer(
     steps = 1 if horizon is None else int(horizon)
     if steps < 1:
         raise ValueError(f"horizon: expected an integer >= 1 or None, found {horizon!r}")
-    # Actions only need poses: placeholder frames are fine here.
     windows = valid_windows(
-        store, split=split, context=1, horizon=steps, image_frames="context", sources=sources
+        store, split=split, context=1, horizon=steps, image_frames=image_frames, sources=sources
     )
     if len(windows) == 0:
         raise ValueError(

@@ -138,7 +138,7 @@ def test_fit_action_normalizer_train_only(store, frame):
     from pijepa_trl.data.windows import valid_windows
     from pijepa_trl.normalization import BoundsNormalizer
 
-    w = valid_windows(store, split="train", context=1, horizon=4, image_frames="context")
+    w = valid_windows(store, split="train", context=1, horizon=4, image_frames="none")
     ref = BoundsNormalizer.fit(window_actions(store, w, 5, frame).float().reshape(-1, 4))
     assert torch.allclose(norm.low, ref.low) and torch.allclose(norm.high, ref.high)
     per = fit_action_normalizer(store, frame=frame, horizon=4, per_step=True)

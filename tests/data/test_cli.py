@@ -1,0 +1,64 @@
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from conftest import random_walk
+
+from pijepa_trl.cli import main
+from pijepa_trl.data.gnm import write_gnm_trajectory
+
+
+def test_data_import_and_info_cast(cast_mini, tmp_path, capsys):
+    out = tmp_path / "store"
+    assert (
+        main(["data", "import", "--format", "cast", str(cast_mini), "--out", str(out), "--quiet"])
+        == 0
+    )
+    assert "wrote 10 episodes (229 steps)" in capsys.readouterr().out
+    assert main(["data", "info", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["episodes"] == 10 and info["steps"] == 229
+    assert info["splits"]["train"] == {
+        "episodes": 8,
+        "steps": 5 * 0 + 22 + 24 + 18 + 31 + 27 + 26 + 20 + 16,
+        "placeholder_frames": 18,
+        "instructions": 3 + 3 + 2 + 2 + 3 + 2 + 1 + 3,
+        "episodes_without_instruction": 0,
+        "unique_instructions": 7,
+    }
+    assert info["splits"]["val"]["episodes"] == 2 and info["splits"]["val"]["steps"] == 45
+    stats = info["actions"]["local"]
+    assert stats["count"] == 184 - 8 and stats["p01"][0] > 0 and len(stats["p99"]) == 4
+    assert main(["data", "info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "train" in text and "placeholder" in text and "p99" in text
+
+
+def test_data_import_gnm_and_errors(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    for k in range(2):
+        pose = random_walk(rng, 5)
+        write_gnm_trajectory(
+            tmp_path / "gnm",
+            f"t{k}",
+            np.full((5, 10, 12, 3), 90, np.uint8),
+            pose[:, :2],
+            pose[:, 2],
+        )
+    args = [
+        "data",
+        "import",
+        "--format",
+        "gnm",
+        str(tmp_path / "gnm"),
+        "--out",
+        str(tmp_path / "s"),
+    ]
+    assert main([*args, "--dataset", "recon", "--image-size", "8", "8", "--quiet"]) == 0
+    assert "wrote 2 episodes (10 steps)" in capsys.readouterr().out
+    assert main(["data", "info", str(tmp_path / "s"), "--json", "--no-actions"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["image_shapes"] == [[8, 8, 3]] and info["sources"] == {"recon": 2}
+    assert main(["data", "info", str(tmp_path / "nothing")]) == 1
+    assert "not an episode store" in capsys.readouterr().err
