@@ -141,12 +141,25 @@ class EpisodePlan:
     metadata: dict
 
 
+def _distinct(a: Segment, b: Segment, tol: float = 0.3) -> bool:
+    """Whether two segments from one start differ enough to teach the instruction's role."""
+    gap = np.hypot(*(a.poses[:, :2] - b.poses[:, :2]).T).max()
+    heading = np.abs((a.poses[:, 2] - b.poses[:, 2] + np.pi) % (2 * np.pi) - np.pi).max()
+    return bool(gap > tol or heading > np.radians(20))
+
+
 def _choose(feasible: dict[str, Segment], counts: dict[str, int], k: int, rng) -> list[str]:
-    """Pick up to ``k`` behaviours, favouring those this world has produced least."""
+    """Pick up to ``k`` mutually distinct behaviours, favouring those this world has made least."""
     names = sorted(feasible)
     chosen: list[str] = []
-    for _ in range(min(k, len(names))):
-        left = [b for b in names if b not in chosen]
+    while len(chosen) < k:
+        left = [
+            b
+            for b in names
+            if b not in chosen and all(_distinct(feasible[b], feasible[c]) for c in chosen)
+        ]
+        if not left:
+            break
         weights = np.array([1.0 / (1 + counts.get(b, 0)) ** 2 for b in left])
         chosen.append(left[int(rng.choice(len(left), p=weights / weights.sum()))])
         counts[chosen[-1]] = counts.get(chosen[-1], 0) + 1
@@ -178,7 +191,11 @@ def plan_world(
         # Insist on full groups for a while, then accept what the world allows.
         if len(feasible) < want and attempts < 200:
             continue
-        chosen = _choose(feasible, counts, want, rng)
+        trial = dict(counts)
+        chosen = _choose(feasible, trial, want, rng)
+        if len(chosen) < want and attempts < 200:
+            continue
+        counts = trial
         group_id = f"{split}-w{world_index:05d}-g{group:02d}"
         for k, behaviour in enumerate(chosen):
             seg = feasible[behaviour]

@@ -28,6 +28,7 @@ from pijepa_trl.navworld.world import World
 
 #: Image sides the renderer (and the generator) accepts.
 SUPPORTED_RESOLUTIONS = (32, 48, 64, 96, 128, 160, 224, 256)
+_CHUNK_PIXELS = 64 * 64 * 64
 
 
 @dataclass
@@ -109,7 +110,11 @@ class Renderer:
         flat = poses.reshape(-1, 3)  # (B, 3)
         if flat.shape[0] == 0:
             return np.zeros((*lead, self.height, self.width, 3), np.uint8)
-        img = self._render_flat(world, flat)
+        # Chunks of ~256k pixels keep the temporaries in cache (faster for big batches).
+        chunk = max(1, _CHUNK_PIXELS // (self.height * self.width))
+        img = np.concatenate(
+            [self._render_flat(world, flat[i : i + chunk]) for i in range(0, len(flat), chunk)]
+        )
         return img.reshape(*lead, self.height, self.width, 3)
 
     def _render_flat(self, world: World, poses: np.ndarray) -> np.ndarray:
