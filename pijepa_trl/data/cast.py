@@ -28,14 +28,14 @@ Example:
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from pijepa_trl.data.episodes import SPLITS, Episode
-from pijepa_trl.data.importer import ImportReport, import_episodes
+from pijepa_trl.data.episodes import SPLITS, Episode, safe_episode_id
+from pijepa_trl.data.importer import ImportReport, SkippedEpisode, import_episodes
 from pijepa_trl.data.rlds import RLDSDataset, resolve_dataset_dir
 
 #: The two main CAST datasets; atomic ones are found by their ``atomic_`` prefix.
@@ -210,14 +210,31 @@ def iter_cast_episodes(
     splits: Sequence[str] | None = None,
     config: CastConfig | None = None,
     verify: bool = True,
-) -> Iterator[Episode]:
-    """Stream CAST episodes of every dataset and split under ``root``, one at a time."""
+    exists: Callable[[str], bool] | None = None,
+) -> Iterator[Episode | SkippedEpisode]:
+    """Stream CAST episodes of every dataset and split under ``root``, one at a time.
+
+    ``exists(episode_id)`` (optional) tells which episodes are already stored:
+    those are not decoded, a :class:`~pijepa_trl.data.importer.SkippedEpisode` is
+    yielded instead (fast resume).
+    """
     for folder in find_cast_datasets(root, datasets):
         ds = RLDSDataset(folder)
         for split in ds.splits:
             if splits is not None and split not in splits:
                 continue
-            for k, td in enumerate(ds.episodes(split, verify=verify)):
+            for k, (path, offset, flat) in enumerate(ds.examples(split, verify=verify)):
+                if exists is not None:
+                    ids = flat.get("episode_metadata/episode_id")
+                    raw = (
+                        bytes(ids.value[0]).decode("utf-8", "replace") if ids and len(ids) else None
+                    )
+                    episode_id = f"{ds.name}/{raw if raw else f'{split}_{k:07d}'}"
+                    if exists(episode_id):
+                        yield SkippedEpisode(episode_id)
+                        continue
+                td = ds.decode(flat, path=path, offset=offset)
+                del flat
                 episode = cast_episode(td, dataset=ds.name, split=split, config=config, index=k)
                 del td
                 yield episode
@@ -251,8 +268,19 @@ def import_cast(
 ) -> ImportReport:
     """Import CAST datasets under ``root`` into the episode store ``out``, streaming."""
     config = config or CastConfig()
+    out = Path(out)
+
+    def exists(episode_id: str) -> bool:
+        return (out / "episodes" / safe_episode_id(episode_id) / "episode.json").exists()
+
     return import_episodes(
-        iter_cast_episodes(root, datasets=datasets, splits=splits, config=config),
+        iter_cast_episodes(
+            root,
+            datasets=datasets,
+            splits=splits,
+            config=config,
+            exists=None if overwrite else exists,
+        ),
         out,
         total=count_cast_episodes(root, datasets=datasets, splits=splits),
         overwrite=overwrite,

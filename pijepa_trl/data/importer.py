@@ -29,6 +29,13 @@ from pijepa_trl.data.episodes import Episode, _init_store, safe_episode_id, writ
 from pijepa_trl.io import atomic_write_json
 
 
+@dataclass(frozen=True)
+class SkippedEpisode:
+    """Yielded by a reader instead of an episode it did not decode because it is already stored."""
+
+    episode_id: str
+
+
 @dataclass
 class ImportReport:
     """What an import did."""
@@ -57,7 +64,7 @@ def episode_nbytes(episode: Episode) -> int:
 
 
 def import_episodes(
-    episodes: Iterable[Episode],
+    episodes: Iterable[Episode | SkippedEpisode],
     out: str | os.PathLike,
     *,
     total: int | None = None,
@@ -71,7 +78,8 @@ def import_episodes(
     """Write every episode of ``episodes`` into the store at ``out``, one at a time.
 
     Args:
-        episodes: an iterable (ideally a generator) of episodes.
+        episodes: an iterable (ideally a generator) of episodes; a reader may yield a
+            :class:`SkippedEpisode` for one it knows is stored (resume without decoding).
         out: the store folder (created if needed).
         total: number of episodes, for the progress bar.
         overwrite: rewrite episodes that exist; otherwise they are skipped (resume).
@@ -94,6 +102,10 @@ def import_episodes(
     bar = tqdm(total=total, desc=desc, unit="ep", disable=not progress)
     try:
         for episode in episodes:
+            if isinstance(episode, SkippedEpisode):
+                report.skipped += 1
+                bar.update(1)
+                continue
             nbytes = episode_nbytes(episode)
             report.peak_episode_bytes = max(report.peak_episode_bytes, nbytes)
             if memory_budget_bytes is not None and nbytes > memory_budget_bytes:

@@ -139,14 +139,17 @@ class RLDSDataset:
                         path, offset, f"not a valid tf.train.Example ({e})"
                     ) from None
 
+    def decode(self, flat: dict[str, Feature], *, path: str | os.PathLike = "?", offset: int = -1):
+        """The TensorDict of one flat example from :meth:`examples` (errors name file and offset)."""
+        try:
+            return to_tensordict(decode_example(self.features, flat))
+        except ValueError as e:
+            raise ValueError(f"{path}: record at byte offset {offset}: {e}") from None
+
     def episodes(self, split: str, *, verify: bool = True) -> Iterator:
         """Yield one TensorDict per episode of ``split`` (see :func:`read_episodes`)."""
-        spec = self.features
         for path, offset, flat in self.examples(split, verify=verify):
-            try:
-                td = to_tensordict(decode_example(spec, flat))
-            except ValueError as e:
-                raise ValueError(f"{path}: record at byte offset {offset}: {e}") from None
+            td = self.decode(flat, path=path, offset=offset)
             del flat
             yield td
             del td  # release before the next episode is decoded

@@ -55,16 +55,28 @@ def test_import_matches_expected(cast_store):
                     assert ph[-exp["num_all_white_frames"] :].all()
 
 
-def test_resume_skips_and_overwrite(cast_store, tmp_path):
+def test_resume_skips_and_overwrite(cast_store, tmp_path, monkeypatch):
     from conftest import CAST_MINI
 
-    first = import_cast(
-        CAST_MINI, tmp_path, datasets=["cast_counterfactual_dataset"], progress=False
-    )
+    from pijepa_trl.data.rlds import RLDSDataset
+
+    cf = ["cast_counterfactual_dataset"]
+    first = import_cast(CAST_MINI, tmp_path, datasets=cf, progress=False)
+    decoded = []
+    original = RLDSDataset.decode
+
+    def counting(self, *args, **kwargs):
+        decoded.append(1)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(RLDSDataset, "decode", counting)
     again = import_cast(CAST_MINI, tmp_path, progress=False)
     assert (first.written, again.written, again.skipped) == (3, 7, 3)
+    assert len(decoded) == 7  # stored episodes are skipped before decoding
+    redo = import_cast(CAST_MINI, tmp_path, datasets=cf, overwrite=True, progress=False)
+    assert redo.written == 3 and len(EpisodeStore(tmp_path)) == 10
     log = json.loads((tmp_path / "import.json").read_text())
-    assert [e["written"] for e in log["imports"]] == [3, 7]
+    assert [e["written"] for e in log["imports"]] == [3, 7, 3]
     with pytest.raises(FileNotFoundError, match="not found"):
         import_cast(CAST_MINI, tmp_path, datasets=["atomic_forward_dataset"], progress=False)
 
