@@ -47,6 +47,8 @@ DEFAULT_EPISODES = 512
 _SEED_STRIDE = 100_000
 _SPLIT_CODE = {"train": 0, "val": 1}
 _META_FILE = "navworld.json"
+#: Relative preference of behaviours in groups ("stop" is always feasible: damp it).
+_PRIOR = {"stop": 0.4}
 _FORMAT = "pijepa_trl.navworld/1"
 
 
@@ -160,7 +162,7 @@ def _choose(feasible: dict[str, Segment], counts: dict[str, int], k: int, rng) -
         ]
         if not left:
             break
-        weights = np.array([1.0 / (1 + counts.get(b, 0)) ** 2 for b in left])
+        weights = np.array([_PRIOR.get(b, 1.0) / (1 + counts.get(b, 0)) ** 2 for b in left])
         chosen.append(left[int(rng.choice(len(left), p=weights / weights.sum()))])
         counts[chosen[-1]] = counts.get(chosen[-1], 0) + 1
     return chosen
