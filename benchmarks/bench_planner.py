@@ -1,0 +1,311 @@
+"""Planner benchmark: ratios measured side by side in one process.
+
+For the embedded default (NavWorld encoder tokens n=16, d=64; the default
+``PredictorConfig``, context w=3; the embedded policy preset) at the paper's
+J=4, N=32, K=4, H=8, it prints:
+
+* ``vs_torchrl``: torchrl's ``MPPIPlanner`` time / ours, same env (the
+  ``JEPAWorldModelEnv``), same state, same J, N, K, H (target >= 2.5);
+* ``vs_floor``: our MPPI stage / the compute floor, i.e. the J x H batched
+  predictor forwards alone (KV cache prefilled outside the timer) (target <= 1.25);
+* ``kv_speedup``: an uncached rollout (every step re-runs the w-frame window) /
+  the KV-cached rollout, both for N candidates from the same context;
+* ``batch_speedup``: 16 calls planning one episode each / one call planning 16
+  (target >= 3; ``--episodes`` changes 16);
+* ``prior_over_mppi``: the policy prior (N_pi=4 diffusion samples, transform T,
+  world-model normalisation) / the MPPI stage (target <= 1; the paper's ~6).
+
+Models are untrained (timing does not need weights). Every time is the median of
+``--repeats`` runs after ``--warmup`` runs; on CUDA the device is synchronised
+around each run.
+
+Usage:
+    python benchmarks/bench_planner.py [--json PATH] [--repeats 5] [--threads N] [--device cpu] [--tiny]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict
+from torchrl.modules import MPPIPlanner
+
+from pijepa_trl import keys
+from pijepa_trl.io import atomic_write_json
+from pijepa_trl.normalization import BoundsNormalizer
+from pijepa_trl.planners import GaussianPrior, MPPIConfig, PolicyPrior, PolicyPriorMPPIPlanner
+from pijepa_trl.planners.testing import RolloutAdvantage
+from pijepa_trl.policy import OctoPolicy, OctoPolicyModule
+from pijepa_trl.policy.diffusion import DiffusionHeadConfig
+from pijepa_trl.policy.model import OctoPolicyConfig
+from pijepa_trl.policy.train import PolicyTrainingConfig
+from pijepa_trl.policy.transformer import TransformerConfig
+from pijepa_trl.world_model import FrameCausalPredictor, JEPAWorldModelEnv, PredictorConfig
+
+TARGETS = {
+    "vs_torchrl": (">=", 2.5),
+    "vs_floor": ("<=", 1.25),
+    "batch_speedup": (">=", 3.0),
+    "prior_over_mppi": ("<=", 1.0),
+}
+
+
+def median_time(
+    fn: Callable[[], object], *, repeats: int, warmup: int, device: torch.device
+) -> float:
+    """Median wall time (s) of ``fn()`` over ``repeats`` runs after ``warmup`` runs."""
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        sync()
+        start = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def build(args: argparse.Namespace):
+    """Untrained world-model env, policy module and normalisers for the benchmark."""
+    torch.manual_seed(0)
+    device = torch.device(args.device)
+    n, d, text_dim, text_tokens = 16, 64, 64, 16
+    if args.tiny:
+        n, d, text_dim, text_tokens = 4, 8, 8, 4
+        wm_cfg = PredictorConfig(
+            num_tokens=n,
+            token_dim=d,
+            width=8,
+            depth=1,
+            heads=2,
+            window=args.context,
+            action_hidden=8,
+        )
+        pol_cfg = OctoPolicyConfig(
+            latent_tokens=n,
+            latent_dim=d,
+            text_dim=text_dim,
+            text_tokens=text_tokens,
+            horizon=8,
+            transformer=TransformerConfig(dim=8, depth=1, heads=2),
+            head=DiffusionHeadConfig(hidden_dim=8, num_blocks=1, diffusion_steps=4),
+        )
+    else:
+        wm_cfg = PredictorConfig(num_tokens=n, token_dim=d, window=args.context)
+        pol_cfg = PolicyTrainingConfig().model_config(
+            latent_tokens=n, latent_dim=d, text_dim=text_dim, text_tokens=text_tokens
+        )
+    predictor = FrameCausalPredictor(config=wm_cfg).to(device).eval()
+    env = JEPAWorldModelEnv(predictor=predictor, device=device)
+    policy_norm = BoundsNormalizer(
+        low=-torch.ones(8, 4) * 0.5, high=torch.ones(8, 4) * 0.5, per_step=True
+    )
+    wm_norm = BoundsNormalizer(
+        low=torch.tensor([0.0, -0.2, -0.3, 0.9]), high=torch.tensor([0.4, 0.2, 0.3, 1.0])
+    )
+    policy = OctoPolicyModule(
+        policy=OctoPolicy(config=pol_cfg).to(device).eval(), normalizer=policy_norm, num_samples=4
+    )
+    return env, policy, wm_norm, (n, d, text_dim, text_tokens)
+
+
+def observation(batch: int, dims, w: int, device: torch.device, seed: int = 0) -> TensorDict:
+    n, d, text_dim, text_tokens = dims
+    g = torch.Generator().manual_seed(seed)
+    ctx = torch.randn(batch, w, n, d, generator=g)
+    return TensorDict(
+        {
+            keys.LATENT_CONTEXT: ctx,
+            keys.ACTION_CONTEXT: torch.rand(batch, w, 4, generator=g) * 2 - 1,
+            keys.GOAL_LATENT: torch.randn(batch, n, d, generator=g),
+            keys.LATENT: ctx[:, -1],
+            keys.INSTRUCTION_TOKENS: torch.randn(batch, text_tokens, text_dim, generator=g),
+        },
+        [batch],
+        device=device,
+    )
+
+
+def uncached_rollout(predictor: FrameCausalPredictor, ctx, act_ctx, actions) -> torch.Tensor:
+    """Rollout without a KV cache: every step re-runs the whole w-frame window (B, n, d)."""
+    z, a = ctx, act_ctx  # (B, w, n, d), (B, w, A): a[:, j] led to frame j
+    for h in range(actions.shape[1]):
+        taken = torch.cat((a[:, 1:], actions[:, h : h + 1]), dim=1)  # actions taken at the frames
+        nxt = predictor.predict(z, taken)  # (B, n, d)
+        z = torch.cat((z[:, 1:], nxt[:, None]), dim=1)
+        a = taken
+    return z[:, -1]
+
+
+@torch.no_grad()
+def run(args: argparse.Namespace) -> dict:
+    device = torch.device(args.device)
+    env, policy, wm_norm, dims = build(args)
+    cfg = MPPIConfig()  # the paper's J, N, K, H, lambda, sigma bounds
+    J, N, H = cfg.iterations, cfg.num_samples, cfg.horizon
+    w = env.predictor.config.window
+    timer = dict(repeats=args.repeats, warmup=args.warmup, device=device)
+
+    obs1 = observation(1, dims, w, device)
+    state1 = env.reset(obs1.select(keys.LATENT_CONTEXT, keys.ACTION_CONTEXT, keys.GOAL_LATENT))
+    episodes = args.episodes
+    obs16 = observation(episodes, dims, w, device, seed=1)
+    state16 = env.reset(obs16.select(keys.LATENT_CONTEXT, keys.ACTION_CONTEXT, keys.GOAL_LATENT))
+    states = [state16[i : i + 1] for i in range(episodes)]
+
+    ours = PolicyPriorMPPIPlanner(
+        env, prior=GaussianPrior(), config=cfg, generator=torch.Generator(device).manual_seed(0)
+    )
+    theirs = MPPIPlanner(
+        env,
+        RolloutAdvantage(terminal=True),
+        temperature=cfg.temperature,
+        planning_horizon=H,
+        optim_steps=J,
+        num_candidates=N,
+        top_k=cfg.num_elites,
+    )
+    t_ours = median_time(lambda: ours(state1.clone(False)), **timer)
+    t_torchrl = median_time(lambda: theirs(state1.clone()), **timer)
+
+    # compute floor: J x H batched predictor steps on N candidates, cache prefilled outside
+    pc = env.predictor.config
+    last = state1[keys.LATENT_CONTEXT][:, -1].expand(N, pc.num_tokens, pc.token_dim).contiguous()
+    cache = state1[keys.WM_CACHE].expand(N, *pc.cache_shape).contiguous()
+    cand = torch.rand(N, H, 4, generator=torch.Generator().manual_seed(0)).to(device) * 2 - 1
+
+    def floor():
+        for _ in range(J):
+            z, c = last, cache
+            for h in range(H):
+                z, c = env.predictor.step(z, cand[:, h], c)
+
+    t_floor = median_time(floor, **timer)
+
+    ctx = obs1[keys.LATENT_CONTEXT].expand(N, *obs1[keys.LATENT_CONTEXT].shape[1:]).contiguous()
+    act = obs1[keys.ACTION_CONTEXT].expand(N, w, 4).contiguous()
+    t_cached = median_time(
+        lambda: env.predictor.rollout(ctx, cand, past_actions=act[:, 1:]), **timer
+    )
+    t_uncached = median_time(lambda: uncached_rollout(env.predictor, ctx, act, cand), **timer)
+
+    few = dict(timer, repeats=max(1, min(3, args.repeats)), warmup=min(1, args.warmup))
+    t_16_calls = median_time(lambda: [ours(s.clone(False)) for s in states], **few)
+    t_one_call = median_time(lambda: ours(state16.clone(False)), **few)
+
+    prior = PolicyPrior(policy, normalizer=wm_norm, num_samples=4)
+    gen = torch.Generator(device).manual_seed(0)
+    t_prior = median_time(
+        lambda: prior(obs1, horizon=H, action_dim=4, dtype=torch.float32, generator=gen), **timer
+    )
+
+    # a sanity check that the kv and uncached rollouts agree
+    diff = (
+        (
+            env.predictor.rollout(ctx, cand, past_actions=act[:, 1:])[:, -1]
+            - uncached_rollout(env.predictor, ctx, act, cand)
+        )
+        .abs()
+        .max()
+    )
+
+    ratios = {
+        "vs_torchrl": t_torchrl / t_ours,
+        "vs_floor": t_ours / t_floor,
+        "kv_speedup": t_uncached / t_cached,
+        "batch_speedup": t_16_calls / t_one_call,
+        "prior_over_mppi": t_prior / t_ours,
+    }
+    return {
+        "ratios": ratios,
+        "times_ms": {
+            "ours_mppi": 1e3 * t_ours,
+            "torchrl_mppi": 1e3 * t_torchrl,
+            "floor_JxH_forwards": 1e3 * t_floor,
+            "rollout_kv_cached": 1e3 * t_cached,
+            "rollout_uncached": 1e3 * t_uncached,
+            "ours_16_calls": 1e3 * t_16_calls,
+            "ours_one_call_16": 1e3 * t_one_call,
+            "policy_prior": 1e3 * t_prior,
+        },
+        "setup": {
+            "J": J,
+            "N": N,
+            "K": cfg.num_elites,
+            "H": H,
+            "context_w": w,
+            "tokens": list(dims[:2]),
+            "predictor": {"width": pc.width, "depth": pc.depth, "heads": pc.heads},
+            "policy_diffusion_steps": policy.policy.config.head.diffusion_steps,
+            "device": str(device),
+            "threads": torch.get_num_threads(),
+            "repeats": args.repeats,
+            "warmup": args.warmup,
+            "tiny": args.tiny,
+            "episodes": episodes,
+            "kv_vs_uncached_max_abs_diff": float(diff),
+        },
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", help="also write the results as JSON to this path")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=5,
+        help="timed runs per measurement (median; at most 3 for the 16-episode ones)",
+    )
+    parser.add_argument("--warmup", type=int, default=1, help="untimed runs before timing")
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: torch's own)"
+    )
+    parser.add_argument(
+        "--episodes",
+        type=int,
+        default=16,
+        help="episodes for batch_speedup (one call vs this many)",
+    )
+    parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    parser.add_argument(
+        "--context", type=int, default=3, help="world-model context w (>= 3 for the target)"
+    )
+    parser.add_argument(
+        "--tiny", action="store_true", help="tiny models (smoke test), not the embedded default"
+    )
+    args = parser.parse_args(argv)
+    if args.repeats < 1 or args.warmup < 0 or args.context < 1 or args.episodes < 1:
+        parser.error("expected --repeats >= 1, --warmup >= 0, --context >= 1, --episodes >= 1")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    result = run(args)
+    print(
+        f"planner benchmark ({result['setup']['device']}, {result['setup']['threads']} threads, "
+        f"J={result['setup']['J']} N={result['setup']['N']} K={result['setup']['K']} "
+        f"H={result['setup']['H']} w={result['setup']['context_w']})"
+    )
+    for name, value in result["ratios"].items():
+        target = TARGETS.get(name)
+        note = ""
+        if target is not None:
+            op, bound = target
+            ok = value >= bound if op == ">=" else value <= bound
+            note = f"  (target {op} {bound}: {'met' if ok else 'MISSED'})"
+        print(f"  {name:16s} {value:8.2f}{note}")
+    for name, value in result["times_ms"].items():
+        print(f"  {name:20s} {value:9.2f} ms")
+    if args.json:
+        atomic_write_json(args.json, result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

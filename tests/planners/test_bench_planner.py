@@ -1,0 +1,48 @@
+"""Smoke test: the planner benchmark runs end to end with tiny models and a tiny budget."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_bench_planner_tiny(tmp_path):
+    out = tmp_path / "bench.json"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "bench_planner.py"),
+            "--tiny",
+            "--repeats",
+            "1",
+            "--warmup",
+            "0",
+            "--threads",
+            "1",
+            "--episodes",
+            "2",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert set(result["ratios"]) == {
+        "vs_torchrl",
+        "vs_floor",
+        "kv_speedup",
+        "batch_speedup",
+        "prior_over_mppi",
+    }
+    assert all(v > 0 for v in result["ratios"].values())
+    assert result["setup"]["J"] == 4 and result["setup"]["N"] == 32 and result["setup"]["H"] == 8
+    assert result["setup"]["kv_vs_uncached_max_abs_diff"] < 1e-4  # both rollouts agree
+    assert "vs_torchrl" in proc.stdout
