@@ -5,11 +5,11 @@ never trained, nothing downloaded):
 
 1. the frame, resized to ``image_size`` (64x64) and ImageNet-normalised, goes
    through ``len(channels)`` stride-2 5x5 convolutions with ReLU (He-normal
-   weights, so activations keep their scale), then a 3x3 convolution to
-   ``dim`` channels;
-2. the feature map is average-pooled onto a ``grid`` (4x4) of cells; each cell
-   is one token, giving ``grid[0] * grid[1]`` tokens of ``dim`` values
-   (16 x 64 by default).
+   weights, so activations keep their scale; (16, 32) channels by default);
+2. the feature map is average-pooled onto a ``grid`` (4x4) of cells and a
+   random 1x1 projection maps each cell to ``dim`` channels; each cell is one
+   token, giving ``grid[0] * grid[1]`` tokens of ``dim`` values (16 x 64 by
+   default). (Pooling first is exact: a 1x1 projection commutes with it.)
 
 Why it serves planning: a random ReLU network is Lipschitz and, like a random
 projection, roughly preserves distances between its inputs; the pooling makes
@@ -18,9 +18,13 @@ with the camera pose (a small step or turn moves edges and colours a little),
 while the 4x4 grid keeps *where* things are in view, so a turn (content moving
 sideways) and a step forward (content growing) both move the tokens. The world
 model then has a smooth target to predict, and the planning cost (squared
-token distance to the goal) decreases as the pose approaches the goal's. That
-is measured by ``benchmarks/bench_encoder.py --spearman`` (latent distance vs.
-pose distance on NavWorld frames). It is not a semantic encoder: two places
+token distance to the goal) decreases as the pose approaches the goal's.
+Measured (``benchmarks/bench_encoder.py``, tests/encoders/test_pose_metric.py):
+over frame pairs of the same NavWorld episode < 2 m apart, Spearman(latent
+distance, pose distance) is about 0.8 (raw 8x8-pooled pixels: the same). Over
+random pose pairs from anywhere in a world with arbitrary turns it is only
+about 0.2 (raw pixels too): what is in view dominates the size of the change.
+It is not a semantic encoder: two places
 that look alike get close latents, which is also true of a frozen DINOv2.
 """
 
@@ -44,7 +48,7 @@ class NavWorldEncoderConfig:
     """Token grid (rows, cols): the output has grid[0] * grid[1] tokens."""
     dim: int = 64
     """Channels per token."""
-    channels: tuple[int, ...] = (24, 48)
+    channels: tuple[int, ...] = (16, 32)
     """Channels of the stride-2 5x5 convolutions, in order."""
     seed: int = 0
     """Seed of the weights; a different seed is a different encoder."""
@@ -92,7 +96,7 @@ class RandomConvBackbone(nn.Module):
             layers.append(self._conv(c_in, c_out, 5, 2, gen))
             c_in = c_out
         self.convs = nn.ModuleList(layers)
-        self.head = self._conv(c_in, config.dim, 3, 1, gen)
+        self.head = self._conv(c_in, config.dim, 1, 1, gen)
 
     @staticmethod
     def _conv(c_in: int, c_out: int, k: int, stride: int, gen: torch.Generator) -> nn.Conv2d:
@@ -112,6 +116,6 @@ class RandomConvBackbone(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for conv in self.convs:
             x = F.relu(conv(x))  # (B, C, H / 2^k, W / 2^k)
-        x = self.head(x)  # (B, dim, h, w)
-        x = F.adaptive_avg_pool2d(x, self.config.grid)  # (B, dim, gh, gw)
+        x = F.adaptive_avg_pool2d(x, self.config.grid)  # (B, C, gh, gw)
+        x = self.head(x)  # (B, dim, gh, gw): a 1x1 conv commutes with the average pooling
         return x.flatten(2).transpose(1, 2)  # (B, gh * gw, dim)
