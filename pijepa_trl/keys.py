@@ -51,3 +51,6 @@ HISTORY_MASK = (POLICY, "history_mask")  # (..., w) bool, False for padded histo
 
 # World-model env state: the predictor's KV cache of the context frames before the last
 WM_CACHE = "wm_cache"  # (..., depth, 2, heads, (w-1)*n, head_dim)
+
+# NavWorld env: the last w egocentric frames (the current one last)
+PIXELS_CONTEXT = "pixels_context"  # (..., w, H, W, 3) uint8
