@@ -207,6 +207,9 @@ class EpisodeStore:
         self._by_id = {info["episode_id"]: i for i, info in enumerate(self._infos)}
         # A few recently used memmaps stay open (each holds a file descriptor).
         self._open: OrderedDict[tuple[int, str], np.ndarray] = OrderedDict()
+        self._all_poses: np.ndarray | None = None
+        self._lengths = np.array([info["length"] for info in self._infos], dtype=np.int64)
+        self._offsets = np.concatenate(([0], np.cumsum(self._lengths))).astype(np.int64)
 
     def __len__(self) -> int:
         return len(self._folders)
@@ -239,7 +242,23 @@ class EpisodeStore:
 
     def lengths(self) -> np.ndarray:
         """(E,) number of steps of every episode."""
-        return np.array([info["length"] for info in self._infos], dtype=np.int64)
+        return self._lengths.copy()
+
+    def offsets(self) -> np.ndarray:
+        """(E+1,) start of every episode in the concatenation of all steps (``offsets[-1]`` = total)."""
+        return self._offsets.copy()
+
+    def all_poses(self) -> np.ndarray:
+        """(N, 3) float64 poses of every step of every episode, concatenated in store order.
+
+        Read once and kept in memory (24 bytes a step, thousands of times less than
+        the frames), so that window poses are gathered without opening files.
+        Slice episode ``i`` with ``offsets()[i]:offsets()[i+1]``.
+        """
+        if self._all_poses is None:
+            parts = [np.asarray(self.pose(i), dtype=np.float64) for i in range(len(self))]
+            self._all_poses = np.concatenate(parts) if parts else np.zeros((0, 3))
+        return self._all_poses
 
     def _array(self, index: int, name: str) -> np.ndarray:
         key = (index, name)

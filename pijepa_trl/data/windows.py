@@ -305,24 +305,27 @@ def eval_windows(
 def _check_windows(
     store: EpisodeStore, windows: torch.Tensor, length: int, offset: int
 ) -> torch.Tensor:
-    windows = torch.as_tensor(windows)
+    windows = torch.as_tensor(windows, dtype=torch.long)
     if windows.ndim != 2 or windows.shape[1] != 2:
         raise ValueError(
             f"windows: expected (B, 2) as (episode_index, start), found {tuple(windows.shape)}"
         )
     if int(length) < 1:
         raise ValueError(f"length: expected an integer >= 1, found {length!r}")
-    lengths = store.lengths()
-    for ep, start in windows.tolist():
-        if not 0 <= ep < len(store):
-            raise IndexError(
-                f"windows: episode index {ep} outside the store's {len(store)} episodes"
-            )
-        if start + offset < 0 or start + offset + length > lengths[ep]:
-            raise IndexError(
-                f"windows: frames [{start + offset}, {start + offset + length}) outside episode "
-                f"{store.info(ep)['episode_id']!r} of {lengths[ep]} steps"
-            )
+    lengths = torch.from_numpy(store.lengths())
+    ep, first = windows[:, 0], windows[:, 1] + offset
+    bad_ep = (ep < 0) | (ep >= len(store))
+    if bad_ep.any():
+        e = int(ep[bad_ep][0])
+        raise IndexError(f"windows: episode index {e} outside the store's {len(store)} episodes")
+    bad = (first < 0) | (first + length > lengths[ep])
+    if bad.any():
+        b = int(torch.nonzero(bad)[0])
+        e, f = int(ep[b]), int(first[b])
+        raise IndexError(
+            f"windows: frames [{f}, {f + length}) outside episode "
+            f"{store.info(e)['episode_id']!r} of {int(lengths[e])} steps"
+        )
     return windows
 
 
@@ -335,11 +338,9 @@ def window_poses(
     :func:`pijepa_trl.geometry.relative_poses` to express them in the start frame.
     """
     windows = _check_windows(store, windows, length, offset)
-    out = np.empty((len(windows), int(length), 3), dtype=np.float64)  # (B, L, 3)
-    for b, (ep, start) in enumerate(windows.tolist()):
-        s = start + offset
-        out[b] = store.pose(ep)[s : s + length]
-    return torch.from_numpy(out)
+    first = store.offsets()[windows[:, 0].numpy()] + windows[:, 1].numpy() + offset  # (B,)
+    idx = first[:, None] + np.arange(int(length))[None, :]  # (B, L) rows of all_poses
+    return torch.from_numpy(store.all_poses()[idx])  # (B, L, 3)
 
 
 def window_actions(

@@ -3,13 +3,17 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from conftest import random_walk
+from datahelpers import (
+    cast_mini_dir,
+    random_walk,
+)
 
 from pijepa_trl.cli import main
 from pijepa_trl.data.gnm import write_gnm_trajectory
 
 
-def test_data_import_and_info_cast(cast_mini, tmp_path, capsys):
+def test_data_import_and_info_cast(tmp_path, capsys):
+    cast_mini = cast_mini_dir()
     out = tmp_path / "store"
     assert (
         main(["data", "import", "--format", "cast", str(cast_mini), "--out", str(out), "--quiet"])

@@ -6,6 +6,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from datahelpers import cast_mini_dir
 
 from pijepa_trl.data.crc32c import _raw_scalar, crc32c, masked_crc32c
 from pijepa_trl.data.example_proto import decode_packed_varints, encode_example, parse_example
@@ -59,7 +60,8 @@ def _stats(td):
     }
 
 
-def test_reader_reproduces_tfds_numbers(cast_mini):
+def test_reader_reproduces_tfds_numbers():
+    cast_mini = cast_mini_dir()
     expected = json.loads((cast_mini / "expected.json").read_text())
     checked = 0
     for dataset, splits in expected.items():
@@ -83,7 +85,8 @@ def test_reader_reproduces_tfds_numbers(cast_mini):
     assert checked == 10
 
 
-def test_tensordict_layout(cast_mini):
+def test_tensordict_layout():
+    cast_mini = cast_mini_dir()
     td = next(read_episodes(cast_mini / "cast_filtered_dataset" / "1.0.0", "val"))
     assert td.batch_size == torch.Size([])
     steps = td["steps"]
@@ -107,7 +110,8 @@ def _copy_dataset(cast_mini, tmp_path):
     return dst, dst / "cast_filtered_dataset-train.tfrecord-00000-of-00001"
 
 
-def test_truncated_shard_names_file_and_offset(cast_mini, tmp_path):
+def test_truncated_shard_names_file_and_offset(tmp_path):
+    cast_mini = cast_mini_dir()
     root, shard = _copy_dataset(cast_mini, tmp_path)
     offsets = [off for off, _ in read_records(shard)]
     data = shard.read_bytes()
@@ -122,7 +126,8 @@ def test_truncated_shard_names_file_and_offset(cast_mini, tmp_path):
         list(read_records(shard))
 
 
-def test_corrupted_shard_names_file_and_offset(cast_mini, tmp_path):
+def test_corrupted_shard_names_file_and_offset(tmp_path):
+    cast_mini = cast_mini_dir()
     root, shard = _copy_dataset(cast_mini, tmp_path)
     offsets = [off for off, _ in read_records(shard)]
     data = bytearray(shard.read_bytes())

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import (
+from datahelpers import (
     TEXT,
     dataset_feature,
     dict_feature,

@@ -1,4 +1,8 @@
-"""Shared helpers of the data tests: tiny stores and the CAST fixture path."""
+"""Helpers of the data tests: tiny stores, TFDS-layout writers, the CAST fixture path.
+
+A uniquely named module (not ``conftest``): several test folders have a
+``conftest.py``, and ``from conftest import`` would pick whichever came first.
+"""
 
 from __future__ import annotations
 
@@ -46,15 +50,6 @@ def build_store(
             ),
         )
     return EpisodeStore(root)
-
-
-@pytest.fixture
-def cast_mini() -> Path:
-    if not CAST_MINI.is_dir():
-        pytest.skip(
-            f"CAST fixture folder not found at {CAST_MINI} (expected beside the repository)"
-        )
-    return CAST_MINI
 
 
 def write_tfds_dataset(folder, name: str, features: dict, splits: dict, *, shards: int = 1) -> Path:
@@ -171,3 +166,12 @@ def cast_like_dataset(
             )
         splits[split] = examples
     return write_tfds_dataset(folder, name, features, splits, shards=shards)
+
+
+def cast_mini_dir() -> Path:
+    """The CAST fixture folder; skips the calling test when it is absent."""
+    if not CAST_MINI.is_dir():
+        pytest.skip(
+            f"CAST fixture folder not found at {CAST_MINI} (expected beside the repository)"
+        )
+    return CAST_MINI
