@@ -12,6 +12,13 @@ when it is within ``success_radius`` of the goal position and
 
 Reward per step: the decrease of the distance to the goal (m), plus 1 on success.
 
+With ``context_frames=w`` the env also keeps a frame history for world models:
+``keys.PIXELS_CONTEXT`` (B, w, H, W, 3), the current frame last (at reset, the
+expert's own frames before the start; frames before the episode repeat its
+first frame) and ``keys.ACTION_CONTEXT`` (B, w, 4), the normalised local
+actions that led to each context frame, from the motion actually realised
+(after collisions and clipping; zeros before the episode).
+
 Example:
     >>> from torchrl.envs.utils import check_env_specs
     >>> env = NavWorldEnv(normalizer=expert_action_normalizer(episodes=12), batch_size=2,
@@ -36,7 +43,7 @@ from torchrl.envs import EnvBase
 
 from pijepa_trl import keys
 from pijepa_trl.geometry import poses_to_actions
-from pijepa_trl.navworld.expert import ExpertConfig, feasible_segments, sample_start
+from pijepa_trl.navworld.expert import ExpertConfig, feasible_segments, prefix_poses, sample_start
 from pijepa_trl.navworld.generator import GeneratorConfig, plan_world, world_seed
 from pijepa_trl.navworld.instructions import paraphrases
 from pijepa_trl.navworld.renderer import Renderer, RendererConfig
@@ -76,6 +83,10 @@ class NavWorldEnvConfig:
     """Displacements longer than this (m) are shortened."""
     behaviours: tuple[str, ...] | None = None
     """Restrict tasks to these behaviours (None: all)."""
+    context_frames: int = 0
+    """If w > 0, also observe ``keys.PIXELS_CONTEXT`` (B, w, H, W, 3), the last w frames
+    (current last; at reset the expert's frames before the start), and ``keys.ACTION_CONTEXT``
+    (B, w, 4), the normalised local actions that led to them (zeros before the episode)."""
 
     def __post_init__(self) -> None:
         RendererConfig(resolution=self.resolution, fov_deg=self.fov_deg)
@@ -94,6 +105,10 @@ class NavWorldEnvConfig:
             raise ValueError(f"split: expected 'train' or 'val', found {self.split!r}")
         if self.world_pool < 1:
             raise ValueError(f"world_pool: expected >= 1, found {self.world_pool}")
+        if not 0 <= self.context_frames <= ExpertConfig().prefix_steps + 1:
+            raise ValueError(
+                f"context_frames: expected in [0, {ExpertConfig().prefix_steps + 1}], found {self.context_frames}"
+            )
         if self.max_step_length <= 0:
             raise ValueError(f"max_step_length: expected > 0, found {self.max_step_length}")
 
@@ -102,6 +117,7 @@ class NavWorldEnvConfig:
 class _Task:
     world: World
     reference: np.ndarray  # (H+1, 3) expert poses, start to goal
+    history: np.ndarray  # (w+1, 3) expert poses before and at the start (NaN where none)
     behaviour: str
     instruction: str
 
@@ -181,6 +197,9 @@ class NavWorldEnv(EnvBase):
         self._steps = np.zeros(b, np.int64)
         self._pixels = np.zeros((b, res, res, 3), np.uint8)
         self._goal_pixels = np.zeros((b, res, res, 3), np.uint8)
+        w = self.config.context_frames
+        self._ctx_pixels = np.zeros((b, w, res, res, 3), np.uint8)
+        self._ctx_actions = np.zeros((b, w, 4), np.float32)
         self._rng = np.random.default_rng(seed)
         self._make_specs(b, res)
 
@@ -205,6 +224,14 @@ class NavWorldEnv(EnvBase):
             },
             shape=(b,),
         )
+        w = self.config.context_frames
+        if w:
+            self.observation_spec[keys.PIXELS_CONTEXT] = Bounded(
+                low=0, high=255, shape=(b, w, res, res, 3), dtype=torch.uint8, device=self.device
+            )
+            self.observation_spec[keys.ACTION_CONTEXT] = Bounded(
+                low=-1.0, high=1.0, shape=(b, w, 4), dtype=torch.float32, device=self.device
+            )
         self.action_spec = Bounded(
             low=-1.0, high=1.0, shape=(b, 4), dtype=torch.float32, device=self.device
         )
@@ -229,6 +256,9 @@ class NavWorldEnv(EnvBase):
             start = sample_start(world, self._rng, config=self._expert_cfg)
             if start is None:
                 continue
+            prefix = prefix_poses(world, start, rng=self._rng, config=self._expert_cfg)
+            if prefix is None:
+                continue
             segs = feasible_segments(world, start, rng=self._rng, config=self._expert_cfg)
             if cfg.behaviours is not None:
                 segs = {k: v for k, v in segs.items() if k in cfg.behaviours}
@@ -240,7 +270,13 @@ class NavWorldEnv(EnvBase):
             text = paraphrases(
                 seg.behaviour, seg.landmark.name if seg.landmark else None, rng=self._rng, count=1
             )[0]
-            return _Task(world, seg.poses[t0 : t0 + h + 1].copy(), seg.behaviour, text)
+            full = np.concatenate((prefix[:-1], seg.poses))  # (P + S + 1, 3)
+            now = t0 + len(prefix) - 1  # index of the start pose in ``full``
+            w = cfg.context_frames
+            history = np.full((w + 1, 3), np.nan)
+            lo = max(now - w, 0)
+            history[w + 1 - (now + 1 - lo) :] = full[lo : now + 1]
+            return _Task(world, seg.poses[t0 : t0 + h + 1].copy(), history, seg.behaviour, text)
         raise RuntimeError(f"could not draw a NavWorld task with behaviours {cfg.behaviours}")
 
     @property
@@ -278,7 +314,39 @@ class NavWorldEnv(EnvBase):
             batch_size=[b],
         )
         td.set(keys.INSTRUCTION, NonTensorStack.from_list([t.instruction for t in self._tasks]))
+        if self.config.context_frames:
+            td.set(keys.PIXELS_CONTEXT, torch.from_numpy(self._ctx_pixels.copy()))
+            td.set(keys.ACTION_CONTEXT, torch.from_numpy(self._ctx_actions.copy()))
         return td.to(dev)
+
+    def _normalised_action(self, prev: np.ndarray, nxt: np.ndarray) -> np.ndarray:
+        dx, dy, dpsi = local_action(prev, nxt)
+        raw = torch.tensor([[dx, dy, math.sin(dpsi), math.cos(dpsi)]], dtype=torch.float32)
+        return self.normalizer.normalize(raw).values[0].numpy()
+
+    def _reset_context(self, i: int, task: _Task) -> None:
+        w = self.config.context_frames
+        if not w:
+            return
+        hist = task.history  # (w+1, 3), NaN rows before the episode
+        known = ~np.isnan(hist[:, 0])
+        frames = self.renderer.render(task.world, np.where(known[:, None], hist, hist[-1])[1:])
+        first_known = int(np.argmax(known[1:]))
+        # frames before the episode repeat its first frame
+        frames[:first_known] = frames[first_known]
+        self._ctx_pixels[i] = frames
+        self._ctx_actions[i] = 0.0
+        for j in range(w):
+            if known[j] and known[j + 1]:
+                self._ctx_actions[i, j] = self._normalised_action(hist[j], hist[j + 1])
+
+    def _push_context(self, i: int, prev: np.ndarray, action: np.ndarray) -> None:
+        if not self.config.context_frames:
+            return
+        self._ctx_pixels[i] = np.roll(self._ctx_pixels[i], -1, axis=0)
+        self._ctx_pixels[i, -1] = self._pixels[i]
+        self._ctx_actions[i] = np.roll(self._ctx_actions[i], -1, axis=0)
+        self._ctx_actions[i, -1] = self._normalised_action(prev, self._pose[i])
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = np.ones(self._b, bool)
@@ -293,6 +361,7 @@ class NavWorldEnv(EnvBase):
                 task.world, np.stack((task.reference[0], task.reference[-1]))
             )
             self._pixels[i], self._goal_pixels[i] = frames[0], frames[1]
+            self._reset_context(i, task)
         td = self._observation()
         flag = torch.zeros(self._b, 1, dtype=torch.bool, device=self.device)
         td.update({keys.DONE: flag, keys.TERMINATED: flag.clone(), keys.TRUNCATED: flag.clone()})
@@ -313,8 +382,10 @@ class NavWorldEnv(EnvBase):
                     dy * self.config.max_step_length / length,
                 )
             dpsi = math.atan2(raw[i, 2], raw[i, 3])
+            prev = self._pose[i].copy()
             self._pose[i], _ = move(self._tasks[i].world, self._pose[i], (dx, dy, dpsi))
             self._pixels[i] = self.renderer.render(self._tasks[i].world, self._pose[i])
+            self._push_context(i, prev, raw[i])
         self._steps += 1
         td = self._observation()
         after = td.get(GOAL_DISTANCE).cpu().numpy()[:, 0]

@@ -84,3 +84,18 @@ def test_bad_arguments(normalizer):
         NavWorldEnv(normalizer=bad)
     with pytest.raises(ValueError, match="resolution"):
         NavWorldEnvConfig(resolution=70)
+
+
+def test_context_frames(normalizer):
+    env = _env(normalizer, 2, context_frames=3)
+    check_env_specs(env, seed=0)
+    td = env.reset()
+    assert td[keys.PIXELS_CONTEXT].shape == (2, 3, 32, 32, 3)
+    assert torch.equal(td[keys.PIXELS_CONTEXT][:, -1], td[keys.PIXELS])
+    out = env.rollout(2, env.expert_policy(), break_when_any_done=False)
+    ctx = out["next", keys.PIXELS_CONTEXT]  # (B, T, w, H, W, 3)
+    assert torch.equal(ctx[:, 0, -1], out["next", keys.PIXELS][:, 0])
+    assert torch.equal(ctx[:, 0, :-1], out[keys.PIXELS_CONTEXT][:, 0, 1:])  # shifted by one
+    assert out["next", keys.ACTION_CONTEXT].shape == (2, 2, 3, 4)
+    with pytest.raises(ValueError, match="context_frames"):
+        NavWorldEnvConfig(context_frames=9)
