@@ -9,6 +9,8 @@ For the embedded ``navworld`` encoder (or any ``--encoder``/``--weights``) it pr
   cost) and pose distance ``||dxy|| + 1 m/rad * |dyaw|`` over all frame pairs of
   the same NavWorld episode that are < 2 m apart (target >= 0.6); see
   :mod:`pijepa_trl.encoders.pose_metric`.
+* ``same_world``: the same over pairs of frames of any episodes of one world
+  (< 2 m apart; adds pairs seen from unrelated headings).
 * ``random_pose``: the same over random pose pairs < 2 m apart anywhere in the
   free space of a world, headings differing by up to ``--max-dyaw`` degrees
   (a harder test, reported with the raw-pixel baseline for scale).
@@ -114,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         traj = trajectory_pair_spearman(encoder, data)
         traj_px = trajectory_pair_spearman(_PixelBaseline(), data)
+        world = trajectory_pair_spearman(encoder, data, group="world")
+        world_px = trajectory_pair_spearman(_PixelBaseline(), data, group="world")
         cfg = PoseMetricConfig(
             worlds=args.worlds,
             pairs_per_world=args.pairs_per_world,
@@ -122,10 +126,14 @@ def main(argv: list[str] | None = None) -> int:
         )
         rand = random_pose_spearman(encoder, cfg)
         rand_px = random_pose_spearman(_PixelBaseline(), cfg)
-        result.update(
-            trajectory=traj, trajectory_pixels=traj_px, random_pose=rand, random_pose_pixels=rand_px
+        result.update(trajectory=traj, trajectory_pixels=traj_px, same_world=world)
+        result.update(same_world_pixels=world_px, random_pose=rand, random_pose_pixels=rand_px)
+        rows = (
+            ("trajectory", traj, traj_px),
+            ("same_world", world, world_px),
+            ("random_pose", rand, rand_px),
         )
-        for name, r, px in (("trajectory", traj, traj_px), ("random_pose", rand, rand_px)):
+        for name, r, px in rows:
             print(
                 f"{name:12s} Spearman(latent, pose) = {r['spearman']:.3f} (xy {r['spearman_xy']:.3f}, "
                 f"heading {r['spearman_heading']:.3f}; {r['pairs']} pairs) | pixels 8x8: {px['spearman']:.3f}"

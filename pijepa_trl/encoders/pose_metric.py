@@ -15,6 +15,7 @@ heading terms alone). Two ways to draw the pairs:
 - :func:`trajectory_pair_spearman`: every pair of frames of the same NavWorld
   episode whose positions are < 2 m apart (what the planner faces: a start
   frame and a goal frame a few steps later on a trajectory);
+  ``group="world"`` pairs frames of any episodes of the same world instead;
 - :func:`random_pose_spearman`: an anchor pose uniform in the free space of a
   world, a second pose uniform in the 2 m disc around it (free, in line of
   sight), headings differing by a uniform draw in ``[-max_dyaw, max_dyaw]``.
@@ -155,8 +156,11 @@ def trajectory_pair_spearman(
     heading_weight: float = 1.0,
     episodes: int | None = None,
     split: str | None = None,
+    group: str = "episode",
+    max_pairs_per_group: int = 20000,
+    seed: int = 0,
 ) -> dict:
-    """Spearman correlation of latent vs. pose distance over frame pairs of the same episode.
+    """Spearman correlation of latent vs. pose distance over frame pairs of a NavWorld store.
 
     Args:
         encoder: a frozen encoder (``encode(uint8 (B, H, W, 3)) -> (B, n, d)``).
@@ -165,26 +169,48 @@ def trajectory_pair_spearman(
         heading_weight: metres per radian in the pose distance.
         episodes: use the first ``episodes`` episodes of the split (all when None).
         split: ``"train"``, ``"val"``, ``"test"`` or None (all).
+        group: ``"episode"``: pairs of frames of the same episode; ``"world"``: pairs of
+            frames of any episodes of the same world (``metadata["world_seed"]``),
+            which adds pairs seen from unrelated headings.
+        max_pairs_per_group: pairs kept per group (a uniform subsample beyond it).
+        seed: seed of that subsample.
 
     Returns:
         dict with ``spearman``, ``spearman_xy``, ``spearman_heading``, ``pairs``, ``episodes``.
     """
     from pijepa_trl.data.episodes import EpisodeStore
 
+    if group not in ("episode", "world"):
+        raise ValueError(f"group must be 'episode' or 'world', found {group!r}")
     if not isinstance(store, EpisodeStore):
         store = EpisodeStore(store)
+    rng = np.random.default_rng(seed)
     indices = store.indices(split)[:episodes]
-    cols = {"pose": [], "xy": [], "heading": [], "latent": []}
+    groups: dict = {}
     for i in indices:
-        placeholder = np.asarray(store.placeholder(i))
-        keep = np.nonzero(~placeholder)[0]
-        poses = np.asarray(store.pose(i))[keep]  # (T, 3)
-        a, b = np.triu_indices(len(keep), 1)
+        key = (
+            i
+            if group == "episode"
+            else store.info(i).get("metadata", {}).get("world_seed", f"episode-{i}")
+        )
+        groups.setdefault(key, []).append(i)
+    cols = {"pose": [], "xy": [], "heading": [], "latent": []}
+    for members in groups.values():
+        poses, frames = [], []
+        for i in members:
+            keep = np.nonzero(~np.asarray(store.placeholder(i)))[0]
+            poses.append(np.asarray(store.pose(i))[keep])  # (T, 3)
+            frames.append(np.array(store.pixels(i))[keep])  # (T, H, W, 3)
+        poses = np.concatenate(poses)
+        a, b = np.triu_indices(len(poses), 1)
         close = np.linalg.norm(poses[b, :2] - poses[a, :2], axis=-1) < max_xy
         a, b = a[close], b[close]
+        if len(a) > max_pairs_per_group:
+            pick = rng.choice(len(a), max_pairs_per_group, replace=False)
+            a, b = a[pick], b[pick]
         if len(a) == 0:
             continue
-        z = encoder.encode(torch.from_numpy(np.array(store.pixels(i))[keep])).float()  # (T, n, d)
+        z = encoder.encode(torch.from_numpy(np.concatenate(frames))).float()  # (T, n, d)
         cols["latent"].append(((z[b] - z[a]) ** 2).sum(-1).mean(-1).cpu().numpy())
         dxy, dyaw, dpose = _pair_distances(poses, a, b, heading_weight)
         cols["pose"].append(dpose)
@@ -203,6 +229,7 @@ def trajectory_pair_spearman(
         "spearman_heading": spearman(heading, latent),
         "pairs": int(len(pose)),
         "episodes": len(indices),
+        "group": group,
         "max_xy": max_xy,
         "heading_weight": heading_weight,
     }
