@@ -15,9 +15,11 @@ J=4, N=32, K=4, H=8, it prints:
 * ``prior_over_mppi``: the policy prior (N_pi=4 diffusion samples, transform T,
   world-model normalisation) / the MPPI stage (target <= 1; the paper's ~6).
 
-Models are untrained (timing does not need weights). Every time is the median of
-``--repeats`` runs after ``--warmup`` runs; on CUDA the device is synchronised
-around each run.
+Models are untrained (timing does not need weights). Every time is the best of
+``--repeats`` rounds after ``--warmup`` rounds, the measured functions run
+round-robin within each round so that background load hits them alike; on CUDA
+the device is synchronised around each run. ``--clock cpu`` uses process CPU
+time (meaningful with ``--threads 1``), for shared machines.
 
 Usage:
     python benchmarks/bench_planner.py [--json PATH] [--repeats 5] [--threads N] [--device cpu] [--tiny]
@@ -26,7 +28,6 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -55,21 +56,35 @@ TARGETS = {
 }
 
 
-def median_time(
-    fn: Callable[[], object], *, repeats: int, warmup: int, device: torch.device
-) -> float:
-    """Median wall time (s) of ``fn()`` over ``repeats`` runs after ``warmup`` runs."""
+def interleaved_times(
+    fns: dict[str, Callable[[], object]],
+    *,
+    repeats: int,
+    warmup: int,
+    device: torch.device,
+    clock: str,
+) -> dict[str, float]:
+    """Best time (s) of each function over ``repeats`` rounds, run round-robin.
+
+    Interleaving exposes every function to the same background load, and the
+    minimum discards the runs other processes slowed down. ``clock="cpu"``
+    measures this process's CPU time (robust on a shared machine with
+    ``--threads 1``); ``"wall"`` the elapsed time (synchronised on CUDA).
+    """
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    now = time.process_time if clock == "cpu" else time.perf_counter
     for _ in range(warmup):
-        fn()
-    times = []
+        for fn in fns.values():
+            fn()
+    best = dict.fromkeys(fns, float("inf"))
     for _ in range(repeats):
-        sync()
-        start = time.perf_counter()
-        fn()
-        sync()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for name, fn in fns.items():
+            sync()
+            start = now()
+            fn()
+            sync()
+            best[name] = min(best[name], now() - start)
+    return best
 
 
 def build(args: argparse.Namespace):
@@ -151,7 +166,7 @@ def run(args: argparse.Namespace) -> dict:
     cfg = MPPIConfig()  # the paper's J, N, K, H, lambda, sigma bounds
     J, N, H = cfg.iterations, cfg.num_samples, cfg.horizon
     w = env.predictor.config.window
-    timer = dict(repeats=args.repeats, warmup=args.warmup, device=device)
+    timer = dict(repeats=args.repeats, warmup=args.warmup, device=device, clock=args.clock)
 
     obs1 = observation(1, dims, w, device)
     state1 = env.reset(obs1.select(keys.LATENT_CONTEXT, keys.ACTION_CONTEXT, keys.GOAL_LATENT))
@@ -172,9 +187,6 @@ def run(args: argparse.Namespace) -> dict:
         num_candidates=N,
         top_k=cfg.num_elites,
     )
-    t_ours = median_time(lambda: ours(state1.clone(False)), **timer)
-    t_torchrl = median_time(lambda: theirs(state1.clone()), **timer)
-
     # compute floor: J x H batched predictor steps on N candidates, cache prefilled outside
     pc = env.predictor.config
     last = state1[keys.LATENT_CONTEXT][:, -1].expand(N, pc.num_tokens, pc.token_dim).contiguous()
@@ -187,24 +199,36 @@ def run(args: argparse.Namespace) -> dict:
             for h in range(H):
                 z, c = env.predictor.step(z, cand[:, h], c)
 
-    t_floor = median_time(floor, **timer)
-
     ctx = obs1[keys.LATENT_CONTEXT].expand(N, *obs1[keys.LATENT_CONTEXT].shape[1:]).contiguous()
     act = obs1[keys.ACTION_CONTEXT].expand(N, w, 4).contiguous()
-    t_cached = median_time(
-        lambda: env.predictor.rollout(ctx, cand, past_actions=act[:, 1:]), **timer
-    )
-    t_uncached = median_time(lambda: uncached_rollout(env.predictor, ctx, act, cand), **timer)
-
-    few = dict(timer, repeats=max(1, min(3, args.repeats)), warmup=min(1, args.warmup))
-    t_16_calls = median_time(lambda: [ours(s.clone(False)) for s in states], **few)
-    t_one_call = median_time(lambda: ours(state16.clone(False)), **few)
-
     prior = PolicyPrior(policy, normalizer=wm_norm, num_samples=4)
     gen = torch.Generator(device).manual_seed(0)
-    t_prior = median_time(
-        lambda: prior(obs1, horizon=H, action_dim=4, dtype=torch.float32, generator=gen), **timer
+    t = interleaved_times(
+        {
+            "ours": lambda: ours(state1.clone(False)),
+            "torchrl": lambda: theirs(state1.clone()),
+            "floor": floor,
+            "cached": lambda: env.predictor.rollout(ctx, cand, past_actions=act[:, 1:]),
+            "uncached": lambda: uncached_rollout(env.predictor, ctx, act, cand),
+            "prior": lambda: prior(
+                obs1, horizon=H, action_dim=4, dtype=torch.float32, generator=gen
+            ),
+        },
+        **timer,
     )
+    few = dict(timer, repeats=max(1, min(3, args.repeats)), warmup=min(1, args.warmup))
+    t.update(
+        interleaved_times(
+            {
+                "calls": lambda: [ours(s.clone(False)) for s in states],
+                "one_call": lambda: ours(state16.clone(False)),
+            },
+            **few,
+        )
+    )
+    t_ours, t_torchrl, t_floor = t["ours"], t["torchrl"], t["floor"]
+    t_cached, t_uncached, t_prior = t["cached"], t["uncached"], t["prior"]
+    t_16_calls, t_one_call = t["calls"], t["one_call"]
 
     # a sanity check that the kv and uncached rollouts agree
     diff = (
@@ -247,6 +271,7 @@ def run(args: argparse.Namespace) -> dict:
             "device": str(device),
             "threads": torch.get_num_threads(),
             "repeats": args.repeats,
+            "clock": args.clock,
             "warmup": args.warmup,
             "tiny": args.tiny,
             "episodes": episodes,
@@ -274,6 +299,12 @@ def main(argv: list[str] | None = None) -> int:
         default=16,
         help="episodes for batch_speedup (one call vs this many)",
     )
+    parser.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="wall time, or this process's CPU time (for a shared machine, with --threads 1)",
+    )
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     parser.add_argument(
         "--context", type=int, default=3, help="world-model context w (>= 3 for the target)"
@@ -289,6 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     result = run(args)
     print(
         f"planner benchmark ({result['setup']['device']}, {result['setup']['threads']} threads, "
+        f"{result['setup']['clock']} clock, "
         f"J={result['setup']['J']} N={result['setup']['N']} K={result['setup']['K']} "
         f"H={result['setup']['H']} w={result['setup']['context_w']})"
     )
