@@ -28,6 +28,7 @@ Example:
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -235,6 +236,12 @@ def iter_cast_episodes(
                         continue
                 td = ds.decode(flat, path=path, offset=offset)
                 del flat
+                if td.get("steps").batch_size[0] == 0:
+                    warnings.warn(
+                        f"{path}: record at byte offset {offset}: episode without steps, skipped",
+                        stacklevel=2,
+                    )
+                    continue
                 episode = cast_episode(td, dataset=ds.name, split=split, config=config, index=k)
                 del td
                 yield episode

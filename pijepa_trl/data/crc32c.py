@@ -95,19 +95,25 @@ def _raw_lanes(reg: int, buf: np.ndarray) -> int:
     padded = np.zeros(lanes * lane, dtype=np.uint8)
     padded[-n:] = buf
     padded[-n : -n + 4] ^= head
-    cols = np.ascontiguousarray(
-        padded.reshape(lanes, lane).T
-    )  # (lane, lanes), one row per lane byte
+    # Four bytes at a time: raw(r, b0 b1 b2 b3) = Z4(r ^ le32(b0..b3)), Z4 = "append 4 zero bytes".
+    words = np.ascontiguousarray(padded.view("<u4").reshape(lanes, lane // 4).T)  # (lane/4, lanes)
     del padded
+    t0, t1, t2, t3 = _zeros_operator(4)
     crc = np.zeros(lanes, dtype=np.uint32)
+    reg = np.empty(lanes, dtype=np.uint32)
     idx = np.empty(lanes, dtype=np.uint32)
-    table = _TABLE
-    for j in range(lane):  # crc = table[(crc ^ byte) & 0xFF] ^ (crc >> 8)
-        np.bitwise_xor(crc, cols[j], out=idx)
+    for j in range(lane // 4):
+        np.bitwise_xor(crc, words[j], out=reg)
+        np.bitwise_and(reg, 0xFF, out=idx)
+        crc = t0[idx]
+        np.right_shift(reg, 8, out=idx)
         np.bitwise_and(idx, 0xFF, out=idx)
-        look = table[idx]
-        np.right_shift(crc, 8, out=crc)
-        np.bitwise_xor(crc, look, out=crc)
+        crc ^= t1[idx]
+        np.right_shift(reg, 16, out=idx)
+        np.bitwise_and(idx, 0xFF, out=idx)
+        crc ^= t2[idx]
+        np.right_shift(reg, 24, out=idx)
+        crc ^= t3[idx]
     # Binary tree: crc(A || B) = zeros_|B|(crc(A)) ^ crc(B), |A| = |B| = span; an odd
     # count gets a zero lane in front (leading zeros again).
     span = lane

@@ -141,3 +141,14 @@ def test_mixture_over_sources(cast_store):
         MixtureSampler.from_sources(store, {"nope": 1.0}, split="train", context=1, horizon=1)
     with pytest.raises(ValueError, match="positive weight"):
         MixtureSampler([(mix.samplers[0], 0.0)])
+
+
+def test_empty_episode_is_skipped_with_a_warning(tmp_path):
+    from datahelpers import cast_like_dataset
+
+    src = cast_like_dataset(tmp_path / "src", "d", {"train": [3, 0, 2]}, image=8)
+    with pytest.warns(UserWarning, match="without steps"):
+        eps = list(iter_cast_episodes(src))
+    assert [len(e) for e in eps] == [3, 2]
+    assert eps[0].instructions == ["go forward", "episode 0"]
+    assert eps[0].metadata["normalization_factor"] == 0.25
