@@ -1,14 +1,23 @@
 """JEPA world model: frame-causal AdaLN predictor, rollout loss, TorchRL model-based env."""
 
 from pijepa_trl.world_model.config import PredictorConfig
+from pijepa_trl.world_model.data import LatentWindows
 from pijepa_trl.world_model.env import JEPAWorldModelEnv
+from pijepa_trl.world_model.evaluate import rollout_errors, rollout_metrics
 from pijepa_trl.world_model.loss import WorldModelLoss, WorldModelLossConfig
 from pijepa_trl.world_model.predictor import FrameCausalPredictor
+from pijepa_trl.world_model.train import WorldModelEvalConfig, load_world_model, train_world_model
 
 __all__ = [
     "FrameCausalPredictor",
     "JEPAWorldModelEnv",
+    "LatentWindows",
     "PredictorConfig",
+    "WorldModelEvalConfig",
     "WorldModelLoss",
     "WorldModelLossConfig",
+    "load_world_model",
+    "rollout_errors",
+    "rollout_metrics",
+    "train_world_model",
 ]

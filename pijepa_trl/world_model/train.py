@@ -1,0 +1,163 @@
+"""Train a world model on a feature cache with the shared trainer; load it back."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import torch
+
+from pijepa_trl.data.episodes import EpisodeStore
+from pijepa_trl.data.windows import eval_windows, fit_action_normalizer
+from pijepa_trl.normalization import BoundsNormalizer
+from pijepa_trl.training import Trainer, TrainerConfig, load_checkpoint
+from pijepa_trl.world_model.config import PredictorConfig
+from pijepa_trl.world_model.data import LatentWindows
+from pijepa_trl.world_model.evaluate import rollout_errors, rollout_metrics
+from pijepa_trl.world_model.loss import WorldModelLoss, WorldModelLossConfig
+from pijepa_trl.world_model.predictor import FrameCausalPredictor
+
+#: ``kind`` of world-model checkpoints.
+CHECKPOINT_KIND = "world_model"
+#: The world model's action normaliser, written beside its checkpoint.
+NORMALIZER_NAME = "action_normalizer.json"
+
+
+@dataclasses.dataclass
+class WorldModelEvalConfig:
+    """The validation run during and after training."""
+
+    split: str = "val"
+    """Split the validation windows come from (never the train split's statistics)."""
+    horizon: int = 8
+    """Rollout steps evaluated (the planner's H)."""
+    count: int = 256
+    """Number of deterministic validation windows (spread across episodes)."""
+    seed: int = 0
+    """Seed of the window choice."""
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.count < 1:
+            raise ValueError(
+                f"horizon and count: expected >= 1, found {self.horizon}, {self.count}"
+            )
+
+
+def train_world_model(
+    *,
+    data: str | os.PathLike,
+    cache: str | os.PathLike,
+    predictor_config: PredictorConfig,
+    loss_config: WorldModelLossConfig,
+    trainer_config: TrainerConfig,
+    eval_config: WorldModelEvalConfig | None = None,
+) -> dict:
+    """Train :class:`FrameCausalPredictor` on cached latents of an episode store.
+
+    Fits the local-frame action normaliser and the latent statistics on the
+    train split, trains with :class:`~pijepa_trl.training.Trainer` (resumable
+    under ``trainer_config.out_dir``), evaluates the rollout error per horizon
+    step on the validation split against the copy-last-frame baseline, and
+    writes ``checkpoint.pt`` (config, weights, normaliser, statistics) plus
+    ``action_normalizer.json`` into ``out_dir``.
+
+    Returns:
+        The trainer's summary (``step``, ``train``, ``eval``, ``elapsed_s``).
+    """
+    from pijepa_trl.encoders.cache import FeatureCache
+
+    eval_config = eval_config or WorldModelEvalConfig()
+    store = EpisodeStore(data)
+    features = FeatureCache(cache, store=store)
+    if tuple(features.tokens_shape) != (predictor_config.num_tokens, predictor_config.token_dim):
+        raise ValueError(
+            f"predictor_config: num_tokens, token_dim = {(predictor_config.num_tokens, predictor_config.token_dim)} "
+            f"do not match the cache's tokens_shape {features.tokens_shape}"
+        )
+    normalizer = fit_action_normalizer(store, frame="local", split="train")
+    train = LatentWindows(
+        store=store,
+        cache=features,
+        split="train",
+        context=loss_config.context,
+        horizon=loss_config.rollout_steps,
+        normalizer=normalizer,
+        batch_size=trainer_config.batch_size,
+    )
+    torch.manual_seed(trainer_config.seed)  # same initial weights for the same seed (resume, DDP)
+    predictor = FrameCausalPredictor(config=predictor_config)
+    mean, std = train.latent_stats()
+    predictor.set_latent_stats(mean, std)
+    loss = WorldModelLoss(predictor=predictor, config=loss_config)
+
+    val = LatentWindows(
+        store=store,
+        cache=features,
+        split=eval_config.split,
+        context=loss_config.context,
+        horizon=eval_config.horizon,
+        normalizer=normalizer,
+    )
+    val_batch = val.gather(
+        eval_windows(
+            store,
+            split=eval_config.split,
+            context=loss_config.context,
+            horizon=eval_config.horizon,
+            count=eval_config.count,
+            seed=eval_config.seed,
+        )
+    )
+
+    def evaluate(model: FrameCausalPredictor) -> dict[str, float]:
+        return rollout_metrics(rollout_errors(model, val_batch, context=loss_config.context))
+
+    extras = {
+        "action_normalizer": normalizer.state_dict(),
+        "loss_config": dataclasses.asdict(loss_config),
+        "eval_config": dataclasses.asdict(eval_config),
+        "encoder": features.encoder,
+        "tokens_shape": list(features.tokens_shape),
+        "data": str(Path(data).resolve()),
+        "cache": str(Path(cache).resolve()),
+        "train_windows": len(train),
+        "val_windows": int(val_batch.batch_size[0]),
+    }
+    trainer = Trainer(
+        model=predictor,
+        loss_module=loss,
+        sample_batch=train,
+        config=trainer_config,
+        evaluate=evaluate,
+        checkpoint_extras=extras,
+        model_config=predictor_config,
+        kind=CHECKPOINT_KIND,
+    )
+    summary = trainer.fit()
+    if trainer_config.out_dir is not None and trainer.info.is_main:
+        normalizer.save(Path(trainer_config.out_dir) / NORMALIZER_NAME)
+    return summary
+
+
+def load_world_model(
+    path: str | os.PathLike,
+    *,
+    expected_config: PredictorConfig | None = None,
+    map_location: str | torch.device = "cpu",
+) -> tuple[FrameCausalPredictor, BoundsNormalizer, dict]:
+    """Load a trained world model: (predictor in eval mode, action normaliser, checkpoint extras).
+
+    ``path`` is a checkpoint file or the training ``out_dir``. With
+    ``expected_config``, a checkpoint trained with another config raises a
+    ``ValueError`` naming every differing field.
+    """
+    state = load_checkpoint(
+        path, expected_config, expected_kind=CHECKPOINT_KIND, map_location=map_location
+    )
+    config = PredictorConfig(**state["model_config"])
+    predictor = FrameCausalPredictor(config=config)
+    predictor.load_state_dict(state["model"])
+    predictor.eval()
+    normalizer = BoundsNormalizer.from_state_dict(state["extras"]["action_normalizer"])
+    return predictor, normalizer, dict(state["extras"])

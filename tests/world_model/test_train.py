@@ -1,0 +1,138 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pijepa_trl.cli import main as cli_main
+from pijepa_trl.data.episodes import Episode, write_episode
+from pijepa_trl.training import TrainerConfig
+from pijepa_trl.world_model import (
+    JEPAWorldModelEnv,
+    PredictorConfig,
+    WorldModelLossConfig,
+    load_world_model,
+    train_world_model,
+)
+from pijepa_trl.world_model.train import WorldModelEvalConfig
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """8 episodes of 12 frames whose images shift with the robot's motion, encoded with a tiny encoder."""
+    from pijepa_trl.encoders import load_encoder
+    from pijepa_trl.encoders.cache import encode_store
+
+    root = tmp_path_factory.mktemp("wm_data")
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 255, (32, 96, 3), dtype=np.uint8)
+    for e in range(8):
+        T = 12
+        turn = rng.uniform(-0.2, 0.2)
+        yaw = np.cumsum(np.full(T, turn)) - turn
+        step = rng.uniform(0.1, 0.3)
+        x = np.cumsum(step * np.cos(yaw))
+        y = np.cumsum(step * np.sin(yaw))
+        pose = np.stack([x, y, yaw], 1)
+        cols = (np.round(yaw * 20).astype(int) + 32) % 64
+        pixels = np.stack(
+            [base[:, c : c + 32] for c in cols]
+        )  # (T, 32, 32, 3) the view pans with yaw
+        split = "val" if e >= 6 else "train"
+        write_episode(root / "data", Episode(f"ep{e}", pixels, pose, ["go"], split=split))
+    encode_store(
+        root / "data", load_encoder("navworld", grid=(2, 2), dim=8), root / "cache", progress=False
+    )
+    return root
+
+
+def _configs(out, steps, stop_after=None):
+    pcfg = PredictorConfig(
+        num_tokens=4, token_dim=8, width=16, depth=1, heads=2, window=2, action_hidden=16
+    )
+    lcfg = WorldModelLossConfig(context=2, rollout_steps=3, bptt=2)
+    tcfg = TrainerConfig(
+        steps=steps,
+        batch_size=8,
+        lr=3e-3,
+        out_dir=str(out),
+        progress=False,
+        logger="csv",
+        stop_after=stop_after,
+    )
+    return pcfg, lcfg, tcfg
+
+
+def test_train_evaluate_load_and_plan(tiny_data, tmp_path):
+    pcfg, lcfg, tcfg = _configs(tmp_path / "run", 15)
+    summary = train_world_model(
+        data=tiny_data / "data",
+        cache=tiny_data / "cache",
+        predictor_config=pcfg,
+        loss_config=lcfg,
+        trainer_config=tcfg,
+        eval_config=WorldModelEvalConfig(horizon=4, count=16),
+    )
+    ev = summary["eval"]
+    assert {"rollout_mse_h1", "copy_mse_h4", "final_ratio_to_copy"} <= set(ev)
+    assert all(np.isfinite(v) for v in ev.values())
+    predictor, normalizer, extras = load_world_model(tmp_path / "run", expected_config=pcfg)
+    assert normalizer.action_space == "local" and normalizer.split == "train"
+    assert (tmp_path / "run" / "action_normalizer.json").is_file()
+    assert extras["tokens_shape"] == [4, 8]
+    assert not torch.equal(predictor.latent_std, torch.ones(8))  # statistics fitted and saved
+    env = JEPAWorldModelEnv(predictor=predictor)
+    assert env.predictor.config == pcfg
+    with pytest.raises(ValueError, match="another config.*width: checkpoint=16 expected=32"):
+        load_world_model(
+            tmp_path / "run", expected_config=PredictorConfig(**{**pcfg.__dict__, "width": 32})
+        )
+
+
+def test_short_windows_raise(tiny_data, tmp_path):
+    pcfg, _, tcfg = _configs(tmp_path / "run", 2)
+    with pytest.raises(ValueError, match="no valid window"):
+        train_world_model(
+            data=tiny_data / "data",
+            cache=tiny_data / "cache",
+            predictor_config=pcfg,
+            loss_config=WorldModelLossConfig(context=2, rollout_steps=20),
+            trainer_config=tcfg,
+        )
+
+
+def test_cli_train_wm_and_resume(tiny_data, tmp_path, capsys):
+    args = [
+        "train-wm",
+        "--data",
+        str(tiny_data / "data"),
+        "--cache",
+        str(tiny_data / "cache"),
+        "--width",
+        "16",
+        "--depth",
+        "1",
+        "--heads",
+        "2",
+        "--window",
+        "2",
+        "--action-hidden",
+        "16",
+        "--rollout-steps",
+        "2",
+        "--batch-size",
+        "4",
+        "--eval-horizon",
+        "3",
+        "--eval-count",
+        "8",
+        "--quiet",
+    ]
+    assert cli_main([*args, "--out", str(tmp_path / "a"), "--steps", "6"]) == 0
+    full = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert full["step"] == 6 and len(full["rollout_mse_per_step"]) == 3
+    assert cli_main([*args, "--out", str(tmp_path / "b"), "--steps", "6", "--stop-after", "3"]) == 0
+    assert cli_main([*args, "--out", str(tmp_path / "b"), "--steps", "6"]) == 0
+    resumed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert resumed["step"] == 6
+    assert resumed["rollout_mse_final"] == pytest.approx(full["rollout_mse_final"], rel=1e-5)
