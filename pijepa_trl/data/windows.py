@@ -363,18 +363,22 @@ def window_frames(
 ) -> torch.Tensor:
     """(B, length, H, W, 3) uint8 frames of each window (all episodes must share one image size)."""
     windows = _check_windows(store, windows, length, offset)
-    frames = [
-        torch.from_numpy(store.frames(ep, start + offset, start + offset + length))
-        for ep, start in windows.tolist()
-    ]
-    shapes = {tuple(f.shape[1:]) for f in frames}
-    if len(shapes) > 1:
-        raise ValueError(
-            f"windows: episodes have different image shapes {sorted(shapes)}; resize on import"
-        )
-    return (
-        torch.stack(frames) if frames else torch.zeros(0, int(length), 0, 0, 3, dtype=torch.uint8)
-    )
+    if len(windows) == 0:
+        return torch.zeros(0, int(length), 0, 0, 3, dtype=torch.uint8)
+    rows = windows.tolist()
+    shape = tuple(store.pixels(rows[0][0]).shape[1:])
+    out = torch.empty(len(rows), int(length), *shape, dtype=torch.uint8)  # (B, L, H, W, 3)
+    view = out.numpy()
+    for b, (ep, start) in enumerate(rows):
+        px = store.pixels(ep)
+        if tuple(px.shape[1:]) != shape:
+            raise ValueError(
+                f"windows: episode {store.info(ep)['episode_id']!r} has images of shape "
+                f"{tuple(px.shape[1:])}, another {shape}; resize on import"
+            )
+        s = start + offset
+        view[b] = px[s : s + length]  # one copy, memmap -> batch
+    return out
 
 
 def window_placeholders(
