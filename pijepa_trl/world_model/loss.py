@@ -129,14 +129,36 @@ class WorldModelLoss(LossModule):
             )
         return z, a
 
-    def rollout_predictions(self, z: torch.Tensor, a: torch.Tensor) -> list[torch.Tensor]:
-        """The K_roll rollout predictions (each (B, n, d)), graph kept as the loss uses it."""
-        cfg = self.config
+    def _teacher_forced(
+        self, z: torch.Tensor, a: torch.Tensor, frames: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Teacher-forced predictions of frames 1..frames and every frame's KV (one parallel pass)."""
+        p = self.predictor
+        empty = p.empty_cache(z.shape[0], device=z.device, dtype=z.dtype)
+        return p._forward(z[:, :frames], a[:, :frames], empty, keep_all=True)
+
+    def rollout_predictions(
+        self,
+        z: torch.Tensor,
+        a: torch.Tensor,
+        teacher_forced: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> list[torch.Tensor]:
+        """The K_roll rollout predictions (each (B, n, d)), graph kept as the loss uses it.
+
+        The first prediction and the cache of the context are the teacher-forced
+        pass's (identical computations, by frame causality), so only steps 2..K
+        run again; ``teacher_forced`` passes that pass in when already computed.
+        """
+        cfg, w, n = self.config, self.predictor.config.window, self.predictor.config.num_tokens
         c, K = cfg.context, cfg.rollout_steps
-        cache = self.predictor.prefill(z[:, :c], a[:, : c - 1])
-        return list(
-            self.predictor.iter_rollout(z[:, c - 1], a[:, c - 1 : c - 1 + K], cache, bptt=cfg.bptt)
+        tf, kv = teacher_forced if teacher_forced is not None else self._teacher_forced(z, a, c)
+        first = tf[:, c - 1]  # (B, n, d) prediction of frame c
+        lo = max(0, c - (w - 1)) * n
+        cache = kv[..., lo : c * n, :]  # (B, depth, 2, h, min(c, w-1)*n, Dh): frames up to c-1
+        rest = self.predictor.iter_rollout(
+            first, a[:, c : c - 1 + K], cache, bptt=cfg.bptt, first_step=1
         )
+        return [first, *rest]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Loss terms of one batch of windows (see the class docstring)."""
@@ -147,18 +169,17 @@ class WorldModelLoss(LossModule):
         )
         c, K = cfg.context, cfg.rollout_steps
         out = {}
-        zero = z.new_zeros(())
+        T = z.shape[1]
+        tf = self._teacher_forced(z, a, T - 1 if cfg.one_step_weight > 0 else c)
         if cfg.one_step_weight > 0:
-            tf = self.predictor(z[:, :-1], a)  # (B, T-1, n, d) predicts frames 1..T-1
-            out["loss_one_step"] = cfg.one_step_weight * (tf - z[:, 1:]).pow(2).mean()
+            # (B, T-1, n, d) predicts frames 1..T-1
+            out["loss_one_step"] = cfg.one_step_weight * (tf[0] - z[:, 1:]).pow(2).mean()
         if cfg.rollout_weight > 0:
-            preds = torch.stack(self.rollout_predictions(z, a), dim=1)  # (B, K, n, d)
+            preds = torch.stack(self.rollout_predictions(z, a, tf), dim=1)  # (B, K, n, d)
             target = z[:, c : c + K]  # (B, K, n, d)
             per_step = (preds - target).pow(2).mean(dim=(0, 2, 3))  # (K,)
             out["loss_rollout"] = cfg.rollout_weight * per_step.sum()
             out["rollout_mse"] = per_step.detach()
-        else:
-            out["loss_rollout"] = zero
         copy = z[:, c - 1 : c].expand(-1, K, -1, -1)  # (B, K, n, d)
         out["copy_mse"] = (copy - z[:, c : c + K]).pow(2).mean(dim=(0, 2, 3)).detach()
         return TensorDict(out, [])

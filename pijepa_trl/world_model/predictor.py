@@ -192,9 +192,18 @@ class FrameCausalPredictor(nn.Module):
         return bias.reshape(L, h, T * n, Tk * n)
 
     def _forward(
-        self, latents: torch.Tensor, actions: torch.Tensor, cache: torch.Tensor
+        self,
+        latents: torch.Tensor,
+        actions: torch.Tensor,
+        cache: torch.Tensor,
+        *,
+        keep_all: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """latents (B, T, n, d), actions (B, T, A), cache (B, depth, 2, h, Lc, Dh) -> pred, cache."""
+        """latents (B, T, n, d), actions (B, T, A), cache (B, depth, 2, h, Lc, Dh) -> pred, cache.
+
+        The returned cache holds the last w-1 frames (or, with ``keep_all``, every
+        cached and new frame, for slicing by the caller).
+        """
         cfg = self.config
         B, T, n, _ = latents.shape
         Tc = cache.shape[-2] // n
@@ -204,7 +213,7 @@ class FrameCausalPredictor(nn.Module):
         mods = self.modulation(self.action_encoder(actions))  # (B, T, (6*depth+2)*D)
         mods = mods.view(B, T, cfg.depth * _MODS_PER_BLOCK + 2, D)
         bias = self._attn_bias(T, Tc, x.device, x.dtype)  # (depth, h, T*n, Tk*n)
-        keep = min(cfg.window - 1, Tc + T) * n  # tokens kept in the cache
+        keep = (Tc + T if keep_all else min(cfg.window - 1, Tc + T)) * n  # tokens kept in the cache
         new_cache = []
         for i, block in enumerate(self.blocks):
             mod = mods[:, :, i * _MODS_PER_BLOCK : (i + 1) * _MODS_PER_BLOCK]  # (B, T, 6, D)
@@ -316,6 +325,7 @@ class FrameCausalPredictor(nn.Module):
         cache: torch.Tensor,
         *,
         bptt: int | None = None,
+        first_step: int = 0,
     ) -> Iterator[torch.Tensor]:
         """Yield the predictions (B, n, d) of an autoregressive rollout, one per action.
 
@@ -324,14 +334,16 @@ class FrameCausalPredictor(nn.Module):
         the next input. With ``bptt=k`` the graph is cut every k steps (the fed
         back frame and the cache are detached): truncated backpropagation
         through time. ``None`` backpropagates through the whole unroll.
+        ``first_step`` is the index of the first step in a longer unroll (it sets
+        where the cuts fall when earlier steps were computed elsewhere).
         """
         if bptt is not None and bptt < 1:
             raise ValueError(f"bptt: expected None or a positive int, found {bptt!r}")
         z = latent
-        for h in range(actions.shape[1]):
+        for h in range(first_step, first_step + actions.shape[1]):
             if bptt is not None and h > 0 and h % bptt == 0:
                 z, cache = z.detach(), cache.detach()
-            z, cache = self.step(z, actions[:, h], cache)
+            z, cache = self.step(z, actions[:, h - first_step], cache)
             yield z
 
     def rollout(

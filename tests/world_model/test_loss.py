@@ -89,3 +89,14 @@ def test_loss_decreases_when_training(predictor):
         total.backward()
         opt.step()
     assert total.item() < 0.3 * first
+
+
+@pytest.mark.parametrize("context, window", [(1, 3), (2, 3), (4, 2)])
+def test_rollout_predictions_equal_predictor_rollout(context, window):
+    model = make_predictor(window=window, depth=2)
+    loss = WorldModelLoss(predictor=model, config=WorldModelLossConfig(context=context, rollout_steps=3))
+    td = _window(T=context + 3)
+    z, a = td["latent"], td["action"]
+    preds = torch.stack(loss.rollout_predictions(z, a), dim=1)
+    ref = model.rollout(z[:, :context], a[:, context - 1 :], past_actions=a[:, : context - 1])
+    torch.testing.assert_close(preds, ref, rtol=1e-5, atol=1e-5)
