@@ -50,6 +50,16 @@ SUPPORTED = (
     "ClassLabel",
 )
 
+#: The content key each supported class writes in features.json.
+_CONTENT_KEYS = {
+    "featuresDict": "FeaturesDict",
+    "sequence": "Sequence",
+    "tensor": "Tensor",
+    "text": "Text",
+    "image": "Image",
+    "classLabel": "ClassLabel",
+}
+
 _NUMPY_DTYPES = {
     "bool": np.bool_,
     "int8": np.int8,
@@ -115,9 +125,14 @@ def parse_features(obj: dict, name: str = "") -> FeatureSpec:
     short = cls.rsplit(".", 1)[-1]
     where = f"feature {name!r}" if name else "the root feature"
     if short not in SUPPORTED:
-        raise ValueError(
-            f"{where}: unsupported TFDS feature class {cls!r}; supported: {', '.join(SUPPORTED)}"
-        )
+        # Subclasses (BBoxFeature, custom features) serialise with a base class's content key.
+        by_content = {key: base for key, base in _CONTENT_KEYS.items() if key in obj}
+        if len(by_content) != 1:
+            raise ValueError(
+                f"{where}: unsupported TFDS feature class {cls!r}; supported: "
+                f"{', '.join(SUPPORTED)} (or a subclass stored as one of them)"
+            )
+        short = next(iter(by_content.values()))
     if short == "FeaturesDict":
         feats = obj["featuresDict"]["features"]
         children = {k: parse_features(v, f"{name}/{k}" if name else k) for k, v in feats.items()}
@@ -322,11 +337,20 @@ def _decode_leaf(spec: FeatureSpec, feat: Feature, count: int | None):
 
 
 def _ragged(spec: FeatureSpec, flat: dict[str, Feature], depth: int):
-    """Decode a leaf under ``depth`` >= 2 sequences, or with unknown inner dims, from ragged fields."""
+    """Decode a leaf under two nested sequences from TFDS's ragged fields.
+
+    TFDS writes ``<name>/ragged_flat_values`` (every element) and
+    ``<name>/ragged_row_lengths_0`` (elements per outer step); deeper nesting
+    adds ``ragged_row_lengths_1``..., which is not supported.
+    """
     vals = flat.get(f"{spec.name}/ragged_flat_values")
     lengths = flat.get(f"{spec.name}/ragged_row_lengths_0")
     if vals is None or lengths is None:
         return None
+    if f"{spec.name}/ragged_row_lengths_1" in flat:
+        raise ValueError(
+            f"feature {spec.name!r}: sequences nested more than two deep are not supported"
+        )
     elements, _ = _decode_leaf(spec, vals, 0)  # (N, *shape): every element of every row
     per_row = np.asarray(lengths.value, dtype=np.int64)  # (T,) elements in each outer step
     if int(per_row.sum()) != len(elements):

@@ -136,6 +136,13 @@ def test_generic_features_roundtrip(tmp_path):
         assert [np.asarray(r).tolist() for r in steps["inner"]] == truth["rows"]
 
 
+def test_subclass_stored_as_a_base_class_is_read():
+    bbox = tensor_feature("float32", (4,))
+    bbox["pythonClassName"] = "tensorflow_datasets.core.features.bounding_boxes.BBoxFeature"
+    spec = parse_features(dict_feature(box=bbox))
+    assert spec.children["box"].kind == "tensor" and spec.children["box"].shape == (4,)
+
+
 def test_unsupported_feature_names_class():
     bad = dict_feature(
         video={
