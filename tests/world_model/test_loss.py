@@ -1,5 +1,6 @@
 import pytest
 import torch
+from conftest import make_predictor
 from tensordict import TensorDict
 
 from pijepa_trl.world_model import WorldModelLoss, WorldModelLossConfig
@@ -94,7 +95,9 @@ def test_loss_decreases_when_training(predictor):
 @pytest.mark.parametrize("context, window", [(1, 3), (2, 3), (4, 2)])
 def test_rollout_predictions_equal_predictor_rollout(context, window):
     model = make_predictor(window=window, depth=2)
-    loss = WorldModelLoss(predictor=model, config=WorldModelLossConfig(context=context, rollout_steps=3))
+    loss = WorldModelLoss(
+        predictor=model, config=WorldModelLossConfig(context=context, rollout_steps=3)
+    )
     td = _window(T=context + 3)
     z, a = td["latent"], td["action"]
     preds = torch.stack(loss.rollout_predictions(z, a), dim=1)
