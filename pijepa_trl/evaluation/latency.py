@@ -69,3 +69,59 @@ class StageTimer:
         if calls == 0:
             return {}
         return {name: 1000 * total / calls for name, total in self._totals.items()}
+
+
+def measure_latency(
+    methods,
+    observation,
+    *,
+    encode,
+    timed_policy=None,
+    generator: torch.Generator | None = None,
+    warmup: int = 2,
+    repeats: int = 5,
+    device: torch.device | str | None = None,
+) -> dict[str, dict[str, float]]:
+    """Per-method latency of one plan (ms): encoding, policy, MPPI/scoring, total.
+
+    Args:
+        methods: ``{name: module}`` writing a plan from ``observation``.
+        observation: a TensorDict for one plan (batch ``[1]`` or ``[]``).
+        encode: a callable encoding the start and goal frames (the encoding stage).
+        timed_policy: the :class:`~pijepa_trl.evaluation.methods.TimedModule` wrapping the
+            policy, so the policy stage is timed inside the methods that call it.
+        generator: re-seeded before each method.
+        warmup: untimed calls first (allocations, caches, lazy init).
+        repeats: timed calls.
+
+    The MPPI stage is the plan time minus the policy time; total is encoding plus plan.
+    """
+    from pijepa_trl.evaluation.tables import LATENCY_KEYS
+
+    out = {}
+    for name, method in methods.items():
+        timer = StageTimer(warmup=warmup, device=device)
+        if timed_policy is not None:
+            timed_policy.timer = timer
+        if generator is not None:
+            generator.manual_seed(0)
+        try:
+            for _ in range(warmup + repeats):
+                timer.start_call()
+                with timer.stage("encode"):
+                    encode()
+                with timer.stage("plan"), torch.no_grad():
+                    method(observation.clone())
+        finally:
+            if timed_policy is not None:
+                timed_policy.timer = None
+        ms = timer.summary_ms()
+        policy = ms.get("policy", 0.0)
+        encode_ms, policy_ms, mppi_ms, total_ms = LATENCY_KEYS
+        out[name] = {
+            encode_ms: ms["encode"],
+            policy_ms: policy,
+            mppi_ms: max(ms["plan"] - policy, 0.0),
+            total_ms: ms["encode"] + ms["plan"],
+        }
+    return out

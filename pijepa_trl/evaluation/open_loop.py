@@ -59,6 +59,7 @@ def build_open_loop_batch(
     horizon: int,
     wm_normalizer: BoundsNormalizer,
     instruction_seed: int = 0,
+    policy_latents=None,
     dtype: torch.dtype = torch.float32,
 ) -> OpenLoopBatch:
     """Gather latents, goals, action context, instructions and ground truth for ``windows``.
@@ -71,6 +72,8 @@ def build_open_loop_batch(
         horizon: H.
         wm_normalizer: the world model's local-frame action statistics.
         instruction_seed: seed of the draw among each episode's instruction alternatives.
+        policy_latents: the policy's feature cache when its encoder differs from the
+            world model's (cross-encoder setups); ``keys.LATENT`` then comes from it.
     """
     windows = torch.as_tensor(windows, dtype=torch.long)
     if context < 1 or horizon < 1:
@@ -81,6 +84,16 @@ def build_open_loop_batch(
         lat_ctx.append(torch.as_tensor(np.asarray(frames[:context]), dtype=dtype))
         goal.append(torch.as_tensor(np.asarray(frames[-1]), dtype=dtype))
     lat_ctx = torch.stack(lat_ctx)  # (N, w, n, d)
+    if policy_latents is None:
+        start_latent = lat_ctx[:, -1]  # (N, n, d)
+    else:
+        t = windows[:, 1] + context - 1
+        start_latent = torch.stack(
+            [
+                torch.as_tensor(np.asarray(policy_latents.latents(ep, s, s + 1)[0]), dtype=dtype)
+                for ep, s in zip(windows[:, 0].tolist(), t.tolist())
+            ]
+        )  # (N, n_pi, d_pi)
     poses = window_poses(store, windows, context + horizon)  # (N, w+H, 3) world frame
     gt = relative_poses(poses[:, context:], poses[:, context - 1])  # (N, H, 3) start frame
     rest = torch.tensor(REST_ACTION, dtype=dtype).expand(len(windows), 1, 4)  # (N, 1, 4)
@@ -97,7 +110,7 @@ def build_open_loop_batch(
     obs = TensorDict(
         {
             keys.LATENT_CONTEXT: lat_ctx,
-            keys.LATENT: lat_ctx[:, -1],
+            keys.LATENT: start_latent,
             keys.ACTION_CONTEXT: past,
             keys.GOAL_LATENT: torch.stack(goal),
             keys.INSTRUCTION: NonTensorStack(*instructions, batch_size=[n]),

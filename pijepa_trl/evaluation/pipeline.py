@@ -1,0 +1,469 @@
+"""The main job: data -> features -> world model + policy -> the paper's comparison.
+
+:func:`run_plan_cast` is what ``examples/plan_cast.py`` runs. Every stage is
+cached under ``config.out`` and skipped when its result is already there:
+
+    out/data/                     episode store (NavWorld generated, or CAST/GNM imported)
+    out/features/<encoder>/       feature cache (one per encoder)
+    out/world_model/checkpoint.pt world model + its local-frame action statistics
+    out/policy/checkpoint.pt      policy + its start-frame action statistics
+    out/results.md, results.csv, trajectories.png, instruction_following.csv,
+    out/closed_loop.csv, out/summary.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from pijepa_trl import keys
+from pijepa_trl.data.episodes import EpisodeStore
+
+FORMATS = ("navworld", "cast", "gnm", "store")
+ENCODERS = {"navworld": "navworld", "dinov2": "dinov2_vits14", "vjepa2": "vjepa2_vitl"}
+
+
+@dataclass
+class Budget:
+    """How much work each stage does (the defaults fit 15 minutes on 2 CPU cores)."""
+
+    episodes: int = 512
+    """NavWorld episodes to generate (train + val)."""
+    wm_steps: int = 1500
+    """World-model optimisation steps."""
+    wm_batch_size: int = 64
+    """World-model batch size."""
+    policy_steps: int = 2000
+    """Policy optimisation steps."""
+    policy_batch_size: int = 128
+    """Policy batch size."""
+    windows: int = 240
+    """Open-loop evaluation windows (validation split)."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Planner seeds per window."""
+    closed_loop_episodes: int = 32
+    """Closed-loop NavWorld tasks per method."""
+    latency_repeats: int = 5
+    """Timed plans per method (after 2 warm-up plans)."""
+    report_starts: int | None = None
+    """Counterfactual starts of the instruction-following report (None: all)."""
+
+    @classmethod
+    def smoke(cls) -> Budget:
+        """A tiny budget for tests: every stage runs, nothing is meaningful."""
+        return cls(
+            episodes=24,
+            wm_steps=4,
+            wm_batch_size=8,
+            policy_steps=4,
+            policy_batch_size=8,
+            windows=6,
+            seeds=(0,),
+            closed_loop_episodes=2,
+            latency_repeats=1,
+            report_starts=6,
+        )
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "wm_steps", "wm_batch_size", "policy_steps", "policy_batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected >= 1, found {getattr(self, name)}")
+        if self.windows < 1 or not self.seeds:
+            raise ValueError(
+                f"windows and seeds: expected >= 1 and non-empty, found {self.windows}, {self.seeds}"
+            )
+        if self.closed_loop_episodes < 0 or self.latency_repeats < 1:
+            raise ValueError(
+                f"closed_loop_episodes >= 0 and latency_repeats >= 1 expected, found "
+                f"{self.closed_loop_episodes}, {self.latency_repeats}"
+            )
+
+
+@dataclass
+class PlanCastConfig:
+    """What the main job runs on and where it writes."""
+
+    out: str = "runs/plan_cast"
+    """Output folder; every stage's result is cached under it."""
+    data: str | None = None
+    """Dataset folder (CAST root, GNM root or an episode store); None generates NavWorld."""
+    format: str = "navworld"
+    """``navworld`` (embedded), ``cast``, ``gnm`` or ``store`` (an existing episode store)."""
+    encoder: str = "navworld"
+    """World-model encoder: ``navworld``, ``dinov2``, ``vjepa2`` (or a full registry name)."""
+    weights: str | None = None
+    """Weights of the world-model encoder (file or Hugging Face folder)."""
+    policy_encoder: str | None = None
+    """Policy encoder (None: the world model's); a different one gives the cross-encoder setups."""
+    policy_weights: str | None = None
+    """Weights of the policy encoder."""
+    text_encoder: str = "navworld"
+    """Text encoder of the policy: ``navworld`` (embedded) or ``t5``."""
+    text_weights: str | None = None
+    """Local T5 folder."""
+    image_size: int | None = None
+    """Resize imported CAST/GNM frames to this square size (None keeps them)."""
+    seed: int = 0
+    """Seed of data generation, training and evaluation."""
+    device: str = "cpu"
+    """Device for encoding, training and planning."""
+    budget: Budget = field(default_factory=Budget)
+    """Work per stage."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def __post_init__(self) -> None:
+        if self.format not in FORMATS:
+            raise ValueError(f"format: expected one of {FORMATS}, found {self.format!r}")
+        if self.format != "navworld" and self.data is None:
+            raise ValueError(f"format={self.format!r} needs --data PATH")
+        if self.data is not None and not Path(self.data).exists():
+            raise FileNotFoundError(f"data: {self.data} does not exist")
+
+    @property
+    def encoder_name(self) -> str:
+        return ENCODERS.get(self.encoder, self.encoder)
+
+    @property
+    def policy_encoder_name(self) -> str:
+        name = self.policy_encoder or self.encoder
+        return ENCODERS.get(name, name)
+
+    @property
+    def cross_encoder(self) -> bool:
+        return self.policy_encoder_name != self.encoder_name or (
+            self.policy_encoder is not None and self.policy_weights != self.weights
+        )
+
+
+def _log(config: PlanCastConfig, message: str) -> None:
+    if config.progress:
+        print(f"[plan_cast] {message}", flush=True)
+
+
+# --------------------------------------------------------------------------- stages
+
+
+def prepare_store(config: PlanCastConfig) -> EpisodeStore:
+    """The episode store: generated (NavWorld), imported (CAST/GNM) or given."""
+    out = Path(config.out) / "data"
+    if config.format == "store":
+        return EpisodeStore(config.data)
+    if config.format == "navworld":
+        from pijepa_trl.navworld import generate_dataset
+
+        summary = generate_dataset(
+            out, episodes=config.budget.episodes, seed=config.seed, progress=config.progress
+        )
+        _log(config, f"NavWorld data: {summary['written']} written, {summary['skipped']} cached")
+        return EpisodeStore(out)
+    size = (config.image_size, config.image_size) if config.image_size else None
+    if config.format == "cast":
+        from pijepa_trl.data.cast import CastConfig, import_cast
+
+        report = import_cast(
+            config.data, out, config=CastConfig(image_size=size), progress=config.progress
+        )
+    else:
+        from pijepa_trl.data.gnm import GNMConfig, import_gnm
+
+        report = import_gnm(
+            config.data, out, config=GNMConfig(image_size=size), progress=config.progress
+        )
+    _log(config, f"imported {report.written} episodes ({report.skipped} already there)")
+    return EpisodeStore(out)
+
+
+def prepare_features(config: PlanCastConfig, store: EpisodeStore, name: str, weights):
+    """Encode every frame once with encoder ``name``; returns (encoder, feature cache)."""
+    from pijepa_trl.encoders import load_encoder
+    from pijepa_trl.encoders.cache import encode_store
+
+    encoder = load_encoder(name, weights, device=config.device)
+    folder = Path(config.out) / "features" / name
+    cache = encode_store(store, encoder, folder, progress=config.progress)
+    return encoder, cache
+
+
+def prepare_world_model(config: PlanCastConfig, store: EpisodeStore, cache_dir: Path):
+    """Train the world model (or load it when its checkpoint exists)."""
+    from pijepa_trl.training import TrainerConfig
+    from pijepa_trl.world_model import PredictorConfig, WorldModelLossConfig
+    from pijepa_trl.world_model.train import load_world_model, train_world_model
+
+    out = Path(config.out) / "world_model"
+    n, d = _tokens_shape(cache_dir)
+    predictor_config = PredictorConfig(num_tokens=n, token_dim=d)
+    checkpoint = out / "checkpoint.pt"
+    if not _finished(checkpoint, config.budget.wm_steps):
+        _log(config, "training the world model")
+        train_world_model(
+            data=store.root,
+            cache=cache_dir,
+            predictor_config=predictor_config,
+            loss_config=WorldModelLossConfig(context=predictor_config.window),
+            trainer_config=TrainerConfig(
+                steps=config.budget.wm_steps,
+                batch_size=config.budget.wm_batch_size,
+                lr=1e-3,
+                warmup_steps=min(100, config.budget.wm_steps // 10),
+                out_dir=str(out),
+                seed=config.seed,
+                device=config.device,
+                progress=config.progress,
+                ckpt_every=500,
+                exp_name="world_model",
+            ),
+        )
+    predictor, normalizer, extras = load_world_model(
+        checkpoint, expected_config=predictor_config, map_location=config.device
+    )
+    return predictor, normalizer, extras
+
+
+def prepare_policy(config: PlanCastConfig, store: EpisodeStore, cache, generator):
+    """Train the policy (or load it when its checkpoint exists)."""
+    from pijepa_trl.policy.train import PolicyTrainingConfig, load_policy, train_policy
+    from pijepa_trl.training import TrainerConfig
+
+    out = Path(config.out) / "policy"
+    checkpoint = out / "checkpoint.pt"
+    if not _finished(checkpoint, config.budget.policy_steps):
+        _log(config, "training the policy")
+        train_policy(
+            store=store,
+            cache=cache,
+            trainer_config=TrainerConfig(
+                steps=config.budget.policy_steps,
+                batch_size=config.budget.policy_batch_size,
+                lr=1e-3,
+                warmup_steps=min(100, config.budget.policy_steps // 10),
+                out_dir=str(out),
+                seed=config.seed,
+                device=config.device,
+                progress=config.progress,
+                ckpt_every=500,
+                exp_name="policy",
+            ),
+            config=PolicyTrainingConfig(
+                text_encoder=config.text_encoder, text_weights=config.text_weights
+            ),
+        )
+    return load_policy(checkpoint, device=config.device, generator=generator)
+
+
+def _tokens_shape(cache_dir: Path) -> tuple[int, int]:
+    from pijepa_trl.encoders.cache import FeatureCache
+
+    return tuple(FeatureCache(cache_dir).tokens_shape)
+
+
+def _finished(checkpoint: Path, steps: int) -> bool:
+    """True when ``checkpoint`` holds a run that reached ``steps``."""
+    if not checkpoint.exists():
+        return False
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    return int(state.get("step", 0)) >= steps
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def run_plan_cast(config: PlanCastConfig) -> dict:
+    """Run (or resume) the whole job and write its reports; returns the summary dict."""
+    from pijepa_trl.evaluation.latency import measure_latency
+    from pijepa_trl.evaluation.methods import build_methods
+    from pijepa_trl.evaluation.open_loop import build_open_loop_batch, run_open_loop
+    from pijepa_trl.evaluation.report import write_reports
+    from pijepa_trl.evaluation.windows import instructed_eval_windows
+    from pijepa_trl.planners import MPPIConfig
+    from pijepa_trl.world_model import JEPAWorldModelEnv
+
+    t0 = time.perf_counter()
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = prepare_store(config)
+    wm_encoder, wm_cache = prepare_features(config, store, config.encoder_name, config.weights)
+    if config.cross_encoder:
+        policy_encoder, policy_cache = prepare_features(
+            config, store, config.policy_encoder_name, config.policy_weights
+        )
+    else:
+        policy_encoder, policy_cache = wm_encoder, wm_cache
+    stage_times = {"data_and_features_s": time.perf_counter() - t0}
+
+    t = time.perf_counter()
+    predictor, wm_normalizer, _ = prepare_world_model(
+        config, store, Path(config.out) / "features" / config.encoder_name
+    )
+    stage_times["world_model_s"] = time.perf_counter() - t
+    generator = torch.Generator().manual_seed(config.seed)
+    t = time.perf_counter()
+    policy = prepare_policy(config, store, policy_cache, generator)
+    stage_times["policy_s"] = time.perf_counter() - t
+    predictor = predictor.to(config.device)
+    if config.cross_encoder and policy.policy.config.history != 1:
+        raise ValueError("cross-encoder planning needs a policy with history=1")
+
+    wm_env = JEPAWorldModelEnv(predictor=predictor)
+    context, horizon = predictor.config.window, MPPIConfig().horizon
+    methods, timed_policy = build_methods(
+        wm_env=wm_env, policy=policy, wm_normalizer=wm_normalizer, generator=generator
+    )
+
+    # Open loop (the paper's protocol).
+    t = time.perf_counter()
+    windows = instructed_eval_windows(
+        store,
+        split="val",
+        context=context,
+        horizon=horizon,
+        count=config.budget.windows,
+        seed=config.seed,
+    )
+    batch = build_open_loop_batch(
+        store,
+        wm_cache,
+        windows,
+        context=context,
+        horizon=horizon,
+        wm_normalizer=wm_normalizer,
+        instruction_seed=config.seed,
+        policy_latents=policy_cache if config.cross_encoder else None,
+    )
+    _log(config, f"open loop: {len(windows)} windows x {len(config.budget.seeds)} seeds")
+    open_loop = run_open_loop(
+        methods,
+        batch,
+        wm_normalizer=wm_normalizer,
+        generator=generator,
+        seeds=config.budget.seeds,
+        progress=config.progress,
+    )
+    stage_times["open_loop_s"] = time.perf_counter() - t
+
+    # Latency of one plan, the whole pipeline (encoding both frames included), after warm-up.
+    t = time.perf_counter()
+    one = batch.observations[:1].clone()
+    frames = torch.from_numpy(
+        store.frames(int(windows[0, 0]), int(windows[0, 1]), int(windows[0, 1]) + 2)
+    )
+
+    def encode() -> None:
+        with torch.no_grad():
+            wm_encoder(TensorDict({keys.PIXELS: frames}, [2]))
+            if config.cross_encoder:
+                policy_encoder(TensorDict({keys.PIXELS: frames}, [2]))
+
+    latency = measure_latency(
+        methods,
+        one,
+        encode=encode,
+        timed_policy=timed_policy,
+        generator=generator,
+        repeats=config.budget.latency_repeats,
+        device=config.device,
+    )
+    stage_times["latency_s"] = time.perf_counter() - t
+
+    extra_reports = {}
+    if config.format == "navworld" or _is_navworld(store):
+        t = time.perf_counter()
+        extra_reports["instruction_following"] = _instruction_following(
+            config, policy, store, policy_cache
+        )
+        if config.budget.closed_loop_episodes > 0 and not config.cross_encoder:
+            extra_reports["closed_loop"] = _closed_loop(
+                config, methods, wm_encoder, wm_normalizer, context, generator, store
+            )
+        stage_times["navworld_reports_s"] = time.perf_counter() - t
+    stage_times["total_s"] = time.perf_counter() - t0
+
+    summary = write_reports(
+        out,
+        open_loop=open_loop,
+        batch=batch,
+        latency=latency,
+        extra=extra_reports,
+        stage_times=stage_times,
+        config=config,
+    )
+    return summary
+
+
+def _is_navworld(store: EpisodeStore) -> bool:
+    return len(store) > 0 and store.info(0).get("source") == "navworld"
+
+
+def _instruction_following(config: PlanCastConfig, policy, store, cache):
+    from pijepa_trl.policy.report import counterfactual_starts, instruction_following_report
+
+    starts = counterfactual_starts(store, "val")
+    if config.budget.report_starts is not None:
+        starts = starts[: config.budget.report_starts]
+    return instruction_following_report(
+        policy,
+        store,
+        cache,
+        split="val",
+        episodes=starts,
+        generator=torch.Generator().manual_seed(config.seed),
+    )
+
+
+def _closed_loop(config, methods, encoder, wm_normalizer, context, generator, store):
+    from pijepa_trl.evaluation.closed_loop import run_closed_loop
+    from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig
+    from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
+
+    resolution = int(store.info(0)["image_shape"][0])
+    n = config.budget.closed_loop_episodes
+    batch = min(n, 16)
+    env = NavWorldEnv(
+        normalizer=wm_normalizer,
+        batch_size=batch,
+        config=NavWorldEnvConfig(resolution=resolution, split="val", dataset_seed=config.seed),
+        device=config.device,
+        seed=config.seed,
+    )
+    policies = {
+        name: ClosedLoopPlanner(
+            planner=method, encoder=encoder, normalizer=wm_normalizer, context=context
+        )
+        for name, method in methods.items()
+    }
+    _log(config, f"closed loop: {n} NavWorld tasks per method")
+    results = run_closed_loop(
+        env,
+        policies,
+        rounds=max(1, -(-n // batch)),
+        seed=config.seed,
+        generator=generator,
+        progress=config.progress,
+    )
+    return {
+        name: r.summary(generator=torch.Generator().manual_seed(0)) for name, r in results.items()
+    }
+
+
+def config_dict(config: PlanCastConfig) -> dict:
+    """The config as plain JSON data."""
+    return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+
+
+__all__ = [
+    "Budget",
+    "PlanCastConfig",
+    "config_dict",
+    "prepare_features",
+    "prepare_policy",
+    "prepare_store",
+    "prepare_world_model",
+    "run_plan_cast",
+]

@@ -1,0 +1,92 @@
+"""Writing the main job's results: tables, CSVs, the trajectory figure, a JSON summary."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import torch
+
+from pijepa_trl.evaluation.closed_loop import closed_loop_table
+from pijepa_trl.evaluation.figures import plot_trajectories
+from pijepa_trl.evaluation.tables import csv_rows, latency_table, markdown_table, write_csv
+from pijepa_trl.io import atomic_write_json, atomic_write_text
+
+FIGURE_WINDOWS = 8
+
+
+def _instruction_rows(rows) -> list[dict]:
+    return [dataclasses.asdict(r) if dataclasses.is_dataclass(r) else dict(r) for r in rows]
+
+
+def instruction_following_table(rows: list[dict]) -> str:
+    """Markdown table of the policy's instruction following per behaviour."""
+    lines = ["| Behaviour | n | Accuracy |", "|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['behaviour']} | {r['n']} | {r['accuracy']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_reports(
+    out: Path,
+    *,
+    open_loop,
+    batch,
+    latency: dict,
+    extra: dict,
+    stage_times: dict,
+    config,
+) -> dict:
+    """Write results.md, results.csv, trajectories.png and the extra reports into ``out``."""
+    from pijepa_trl.evaluation.pipeline import config_dict
+
+    summary = open_loop.summary(generator=torch.Generator().manual_seed(0))
+    n_windows, n_seeds = next(iter(open_loop.errors.values()))["ate_xy_rmse"].shape
+    rows = csv_rows(summary, latency)
+    write_csv(out / "results.csv", rows)
+
+    # Figure: the first windows, seed 0, every method against the ground truth.
+    k = min(FIGURE_WINDOWS, n_windows)
+    plot_trajectories(
+        out / "trajectories.png",
+        batch.gt_poses[:k],
+        {name: poses[0, :k] for name, poses in open_loop.poses.items()},
+        titles=batch.instructions[:k],
+    )
+
+    md = [
+        "# PiJEPA on the validation split\n",
+        f"Open loop: {n_windows} windows x {n_seeds} seeds; mean over windows with a 95% "
+        "bootstrap interval. All lower is better; best in bold.\n",
+        markdown_table(summary),
+        "\n## Latency per plan (ms, after warm-up)\n",
+        latency_table(latency),
+    ]
+    if "closed_loop" in extra:
+        cl = extra["closed_loop"]
+        md += ["\n## Closed loop on NavWorldEnv\n", closed_loop_table(cl)]
+        write_csv(out / "closed_loop.csv", [{"method": m, **s} for m, s in cl.items()])
+    if "instruction_following" in extra:
+        inst = _instruction_rows(extra["instruction_following"])
+        extra["instruction_following"] = inst
+        md += ["\n## Policy instruction following (counterfactual starts)\n"]
+        md += [instruction_following_table(inst)]
+        write_csv(
+            out / "instruction_following.csv",
+            [{"behaviour": r["behaviour"], "n": r["n"], "accuracy": r["accuracy"]} for r in inst],
+        )
+    md += ["\n## Stage times (s)\n", "\n".join(f"- {k}: {v:.1f}" for k, v in stage_times.items())]
+    atomic_write_text(out / "results.md", "\n".join(md) + "\n")
+
+    result = {
+        "open_loop": summary,
+        "latency_ms": latency,
+        "stage_times_s": stage_times,
+        "windows": n_windows,
+        "seeds": n_seeds,
+        "config": config_dict(config),
+        **extra,
+    }
+    atomic_write_json(out / "summary.json", json.loads(json.dumps(result, default=float)))
+    return result
