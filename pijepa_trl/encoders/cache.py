@@ -12,8 +12,9 @@ Placeholder frames (no image) are **not** encoded: their tokens are stored as
 zeros and ``placeholder(i)`` says which they are; consumers must not use them
 as images (the window samplers already skip them).
 
-Every episode folder is written under a temporary name and renamed into place
-when complete, so an interrupted run leaves no episode that loads; running
+Frames are encoded in batches of ``batch_size`` that may span episodes; every
+episode folder is written under a temporary name and renamed into place as
+soon as it is complete, so an interrupted run leaves no episode that loads; running
 :func:`encode_store` again skips the episodes already done (resume). Under
 ``torchrun`` each rank encodes the episodes ``i`` with ``i % world_size == rank``
 into the same ``OUT``: shards are disjoint, so ranks never write the same file.
@@ -24,13 +25,14 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from pijepa_trl.data.episodes import EpisodeStore, safe_episode_id
-from pijepa_trl.io import atomic_path, atomic_write_json
+from pijepa_trl.io import atomic_write_json
 
 CACHE_FORMAT = "pijepa_trl.features/1"
 _DTYPES = {"float16": np.float16, "float32": np.float32}
@@ -236,12 +238,15 @@ def encode_store(
         disable=not progress,
         position=rank if world_size > 1 else None,
     )
-    n, d = cache.tokens_shape
-    for i in todo:
-        _encode_episode(
-            store, i, encoder, cache._folder(i), (n, d), _DTYPES[dtype], batch_size, bar
-        )
-    bar.close()
+    writers: dict[int, _EpisodeWriter] = {}
+    try:
+        _encode_batched(store, todo, encoder, cache, _DTYPES[dtype], batch_size, bar, writers)
+    except BaseException:
+        for writer in writers.values():  # interrupted: no partial episode is left to load
+            writer.abort()
+        raise
+    finally:
+        bar.close()
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         torch.distributed.barrier()
     return FeatureCache(out)
@@ -267,29 +272,86 @@ def _init_cache(out: Path, meta: dict) -> None:
     atomic_write_json(meta_path, meta)  # identical content from every rank: any winner is fine
 
 
-def _encode_episode(
-    store, index, encoder, folder: Path, tokens_shape, np_dtype, batch_size, bar
-) -> None:
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    # Leftovers of a killed run on this episode (only this rank ever writes it).
-    for stale in folder.parent.glob(f".tmp-{folder.name}-*"):
-        shutil.rmtree(stale, ignore_errors=True)
-    pixels = store.pixels(index)  # (T, H, W, 3) memmap
-    placeholder = np.asarray(store.placeholder(index), dtype=bool)
-    real = np.nonzero(~placeholder)[0]
-    with atomic_path(folder) as tmp:
-        tmp.mkdir()
-        latent = np.lib.format.open_memmap(
-            tmp / "latent.npy", mode="w+", dtype=np_dtype, shape=(len(placeholder), *tokens_shape)
+class _EpisodeWriter:
+    """Writes one episode's latents under a temporary name; :meth:`commit` renames it into place."""
+
+    def __init__(self, folder: Path, placeholder: np.ndarray, tokens_shape, np_dtype):
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        # Leftovers of a killed run on this episode (only this rank ever writes it).
+        for stale in folder.parent.glob(f".tmp-{folder.name}-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        self.folder = folder
+        self.tmp_root = Path(tempfile.mkdtemp(prefix=f".tmp-{folder.name}-", dir=folder.parent))
+        self.tmp = self.tmp_root / folder.name
+        self.tmp.mkdir()
+        np.save(self.tmp / "placeholder.npy", placeholder)
+        self.latent = np.lib.format.open_memmap(
+            self.tmp / "latent.npy",
+            mode="w+",
+            dtype=np_dtype,
+            shape=(len(placeholder), *tokens_shape),
         )
-        latent[placeholder] = 0
-        for start in range(0, len(real), batch_size):
-            rows = real[start : start + batch_size]
-            frames = torch.from_numpy(np.ascontiguousarray(pixels[rows]))  # (b, H, W, 3)
-            tokens = encoder.encode(frames)  # (b, n, d)
-            latent[rows] = tokens.detach().float().cpu().numpy().astype(np_dtype)
-            bar.update(len(rows))
+        self.latent[placeholder] = 0
+        self.remaining = int((~placeholder).sum())
+
+    def write(self, rows: np.ndarray, tokens: np.ndarray) -> None:
+        self.latent[rows] = tokens
+        self.remaining -= len(rows)
+
+    def commit(self) -> None:
+        self.latent.flush()
+        del self.latent
+        os.replace(self.tmp, self.folder)
+        shutil.rmtree(self.tmp_root, ignore_errors=True)
+
+    def abort(self) -> None:
+        shutil.rmtree(self.tmp_root, ignore_errors=True)
+
+
+def _encode_batched(store, todo, encoder, cache, np_dtype, batch_size, bar, writers) -> None:
+    """Encode the real frames of episodes ``todo`` in batches that may span episodes.
+
+    Each episode is committed (renamed into place) as soon as its last frame is written.
+    """
+    pending: list[tuple[int, np.ndarray]] = []  # (episode, frame rows) waiting for the encoder
+    pending_frames, pending_hw = 0, None
+
+    def flush() -> None:
+        nonlocal pending_frames
+        if not pending:
+            return
+        frames = np.concatenate([store.pixels(i)[rows] for i, rows in pending])  # (b, H, W, 3)
+        tokens = encoder.encode(torch.from_numpy(frames))  # (b, n, d)
+        tokens = tokens.detach().float().cpu().numpy().astype(np_dtype)
+        start = 0
+        for i, rows in pending:
+            writers[i].write(rows, tokens[start : start + len(rows)])
+            start += len(rows)
+            if writers[i].remaining == 0:
+                writers.pop(i).commit()
+        bar.update(len(frames))
+        pending.clear()
+        pending_frames = 0
+
+    for i in todo:
+        placeholder = np.asarray(store.placeholder(i), dtype=bool)
+        writers[i] = _EpisodeWriter(cache._folder(i), placeholder, cache.tokens_shape, np_dtype)
         bar.update(int(placeholder.sum()))
-        latent.flush()
-        del latent
-        np.save(tmp / "placeholder.npy", placeholder)
+        if writers[i].remaining == 0:
+            writers.pop(i).commit()
+            continue
+        hw = tuple(store.pixels(i).shape[1:3])
+        if pending_hw is not None and hw != pending_hw:
+            flush()  # frames of another size cannot share a batch
+        pending_hw = hw
+        real = np.nonzero(~placeholder)[0]
+        while len(real):
+            take = real[: batch_size - pending_frames]
+            real = real[len(take) :]
+            pending.append((i, take))
+            pending_frames += len(take)
+            if pending_frames == batch_size:
+                flush()
+    flush()
+    if writers:  # cannot happen: every real frame was queued once
+        raise RuntimeError(f"episodes {sorted(writers)} were not completely encoded")

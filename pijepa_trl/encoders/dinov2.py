@@ -31,7 +31,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pijepa_trl.encoders.checkpoints import load_exact, read_state_dict, strip_prefixes
+from pijepa_trl.encoders.checkpoints import (
+    load_exact,
+    quiet_transformers,
+    read_state_dict,
+    strip_prefixes,
+)
 from pijepa_trl.encoders.vit_layers import Block
 
 #: name -> (dim, depth, heads, ffn)
@@ -314,7 +319,8 @@ def load_hf_state(folder: Path, model_type: str) -> dict[str, torch.Tensor]:
             "loading a Hugging Face folder needs transformers: pip install 'pijepa-trl[hf]'"
         ) from e
     cls = Dinov2WithRegistersModel if model_type == "dinov2_with_registers" else Dinov2Model
-    model = cls.from_pretrained(folder, local_files_only=True, dtype=torch.float32)
+    with quiet_transformers():
+        model = cls.from_pretrained(folder, local_files_only=True, dtype=torch.float32)
     return model.state_dict()
 
 

@@ -181,7 +181,10 @@ class T5TextEncoder(TextEncoder):
             raise ValueError(f"length must be >= 1, found {length}")
         self.folder, self.length = folder, int(length)
         self.tokenizer = AutoTokenizer.from_pretrained(folder, local_files_only=True)
-        model = T5EncoderModel.from_pretrained(folder, local_files_only=True, dtype=dtype)
+        from pijepa_trl.encoders.checkpoints import quiet_transformers
+
+        with quiet_transformers():
+            model = T5EncoderModel.from_pretrained(folder, local_files_only=True, dtype=dtype)
         self.dim = int(model.config.d_model)
         for p in model.parameters():
             p.requires_grad_(False)

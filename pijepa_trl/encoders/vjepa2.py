@@ -34,7 +34,12 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from pijepa_trl.encoders.checkpoints import load_exact, read_state_dict, strip_prefixes
+from pijepa_trl.encoders.checkpoints import (
+    load_exact,
+    quiet_transformers,
+    read_state_dict,
+    strip_prefixes,
+)
 from pijepa_trl.encoders.vit_layers import Block
 
 VJEPA2_ARCHS = {
@@ -264,7 +269,8 @@ def build_vjepa2(
             raise ImportError(
                 "loading a Hugging Face folder needs transformers: pip install 'pijepa-trl[hf]'"
             ) from e
-        hf = VJEPA2Model.from_pretrained(path, local_files_only=True, dtype=torch.float32)
+        with quiet_transformers():
+            hf = VJEPA2Model.from_pretrained(path, local_files_only=True, dtype=torch.float32)
         state, ignore = hf_to_official(hf.state_dict()), ()
     else:
         state = strip_prefixes(

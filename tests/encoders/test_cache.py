@@ -61,21 +61,22 @@ def test_round_trip(tiny_store, tmp_path, enc, dtype):
 
 def test_interrupted_run_resumes(tiny_store, tmp_path, enc):
     out = tmp_path / "cache"
-    # batch_size 3 and 7 frames: 3 calls per full episode; fail during the 3rd episode.
+    # Batches of 3 frames spanning episodes (7 frames each; episode 1 has 5 real ones):
+    # 7 calls encode 21 frames = episodes 0, 1, 2 complete and 2 frames of episode 3.
     broken = CountingEncoder(enc, fail_after=7)
     with pytest.raises(KeyboardInterrupt):
         encode_store(tiny_store, broken, out, batch_size=3, progress=False)
     partial = FeatureCache(out)
-    assert partial.missing() == [2, 3, 4] and not partial.complete
+    assert partial.missing() == [3, 4] and not partial.complete
     with pytest.raises(FileNotFoundError, match="not encoded yet"):
-        partial.latent(2)
+        partial.latent(3)
     assert not list((out / "episodes").glob(".tmp-*"))  # the partial episode was removed
     # A killed process (no cleanup) leaves a temporary folder: it never loads and is cleared on resume.
-    (out / "episodes" / ".tmp-ep002-abc" / "ep002").mkdir(parents=True)
+    (out / "episodes" / ".tmp-ep003-abc" / "ep003").mkdir(parents=True)
     resumed = CountingEncoder(enc)
     cache = encode_store(tiny_store, resumed, out, batch_size=3, progress=False)
     assert cache.complete
-    assert resumed.frames == 3 * 7  # only the three missing episodes
+    assert resumed.frames == 2 * 7  # only the two missing episodes
     assert not list((out / "episodes").glob(".tmp-*"))
     again = CountingEncoder(enc)
     encode_store(tiny_store, again, out, batch_size=3, progress=False)
@@ -168,3 +169,22 @@ def test_torchrun_two_cpu_ranks(tiny_store, tmp_path):
         ph = store.placeholder(i)
         expected = enc.encode(torch.from_numpy(np.array(store.pixels(i)))).numpy()
         np.testing.assert_allclose(cache.latent(i)[~ph], expected[~ph], atol=2e-2, rtol=2e-3)
+
+
+def test_batches_never_mix_image_sizes(tiny_store, tmp_path, enc):
+    from pijepa_trl.data.episodes import Episode, write_episode
+
+    rng = np.random.default_rng(1)
+    px = rng.integers(0, 256, size=(4, 48, 48, 3), dtype=np.uint8)
+    write_episode(
+        tiny_store, Episode("ep002b", px, np.zeros((4, 3)), ["stop"])
+    )  # sorts between ep002 and ep003
+    store = EpisodeStore(tiny_store)
+    cache = encode_store(
+        store, enc, tmp_path / "cache", batch_size=16, dtype="float32", progress=False
+    )
+    i = store.index_of("ep002b")
+    np.testing.assert_allclose(
+        cache.latent(i), enc.encode(torch.from_numpy(px)).numpy(), atol=1e-5, rtol=1e-5
+    )
+    assert cache.complete and len(cache) == 6
