@@ -38,7 +38,10 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="feature cache folder")
     p.add_argument("--batch-size", type=int, default=64, help="frames per encoder call")
     p.add_argument(
-        "--dtype", default="float16", choices=("float16", "float32"), help="storage dtype"
+        "--dtype",
+        default="float16",
+        choices=("float16", "float32"),
+        help="storage dtype of the cache (the compute dtype is --option dtype=bfloat16|float16|float32)",
     )
     p.add_argument(
         "--device", default=None, help="device (default: cuda:LOCAL_RANK if available, else cpu)"
