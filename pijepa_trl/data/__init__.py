@@ -1,4 +1,17 @@
-"""Episodes on disk, dataset readers (CAST RLDS, GNM) and window sampling."""
+"""Episodes on disk, dataset readers (CAST RLDS, GNM) and window sampling.
+
+* :mod:`~pijepa_trl.data.episodes`: the one on-disk episode format (``Episode``,
+  ``write_episode``, memory-mapped ``EpisodeStore``).
+* :mod:`~pijepa_trl.data.rlds`: any TFDS/RLDS dataset without TensorFlow
+  (``read_episodes(dir, split)`` -> nested TensorDicts), built on
+  :mod:`~pijepa_trl.data.tfrecord` (CRC-checked framing, :mod:`~pijepa_trl.data.crc32c`),
+  :mod:`~pijepa_trl.data.example_proto` and :mod:`~pijepa_trl.data.tfds_features`.
+* :mod:`~pijepa_trl.data.cast` and :mod:`~pijepa_trl.data.gnm`: CAST and GNM
+  episodes, imported by :mod:`~pijepa_trl.data.importer` one at a time.
+* :mod:`~pijepa_trl.data.windows`: training/evaluation windows, window poses and
+  actions, action statistics; :mod:`~pijepa_trl.data.mixture`: weighted mixtures.
+* :mod:`~pijepa_trl.data.info` and :mod:`~pijepa_trl.data.cli`: ``pijepa data info|import``.
+"""
 
 from pijepa_trl.data.cast import CastConfig, cast_episode, import_cast, iter_cast_episodes
 from pijepa_trl.data.episodes import Episode, EpisodeStore, write_episode
