@@ -3,7 +3,8 @@
 Layout of a cache ``OUT`` built from a store ``DATA``::
 
     OUT/cache.json                       format, encoder spec, tokens_shape, dtype,
-                                         episode_ids (the store's order), source store
+                                         episode_ids (the store's order), source store,
+                                         probe (the encoder's fingerprint, see encoder_probe)
     OUT/episodes/<episode_id>/
         latent.npy       (T, n, d) float16 or float32 tokens of every frame
         placeholder.npy  (T,) bool, copied from the store
@@ -224,6 +225,7 @@ def encode_store(
         "episode_ids": [info["episode_id"] for info in store.infos],
         "store": str(store.root),
         "placeholder_frames": "zeros, not encoded",
+        "probe": encoder_probe(encoder),
     }
     _init_cache(out, meta)
     cache = FeatureCache(out)
@@ -267,9 +269,36 @@ def _init_cache(out: Path, meta: dict) -> None:
                     f"{out}: holds a feature cache whose {key} differs from this run ({shown}); "
                     "use another --out folder, or delete this one to re-encode"
                 )
+        if "probe" in found and not _same_probe(found["probe"], meta["probe"]):
+            raise ValueError(
+                f"{out}: holds a feature cache made by an encoder with the same name and options "
+                "but other outputs (its weights or code changed: the probe frames encode differently); "
+                "use another --out folder, or delete this one to re-encode"
+            )
         return
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(meta_path, meta)  # identical content from every rank: any winner is fine
+
+
+def encoder_probe(encoder, values: int = 32) -> list[float]:
+    """A fingerprint of an encoder: ``values`` of its tokens for two fixed random frames.
+
+    Stored in ``cache.json``; resuming with an encoder whose probe differs (same
+    name and options but other weights or code) is refused, so a cache never
+    mixes latents of two encoders.
+    """
+    gen = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8, generator=gen)
+    tokens = encoder.encode(frames).detach().float().cpu().reshape(-1)  # (2 * n * d,)
+    picks = torch.linspace(0, len(tokens) - 1, values).long()
+    return [round(float(v), 5) for v in tokens[picks]]
+
+
+def _same_probe(a: list[float], b: list[float]) -> bool:
+    # Tolerant to device/precision noise (TF32, fused kernels), not to other weights.
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    scale = max(float(np.sqrt(np.mean(a * a))), 1e-6)
+    return a.shape == b.shape and bool(np.all(np.abs(a - b) <= 0.05 * scale))
 
 
 class _EpisodeWriter:

@@ -25,6 +25,8 @@ class CountingEncoder:
         self.spec, self.tokens_shape = enc.spec, enc.tokens_shape
 
     def encode(self, px):
+        if tuple(px.shape[-3:-1]) == (64, 64):  # the cache's fixed probe frames, not store frames
+            return self.enc.encode(px)
         if self.fail_after is not None and self.calls >= self.fail_after:
             raise KeyboardInterrupt("simulated interruption")
         self.calls += 1
@@ -98,6 +100,11 @@ def test_mismatched_cache_is_refused(tiny_store, tmp_path, enc):
         )
     with pytest.raises(ValueError, match="dtype differs"):
         encode_store(tiny_store, enc, out, dtype="float32", progress=False)
+    # Same name and options, other weights (e.g. the code changed): the probe catches it.
+    other = load_encoder("navworld", **{**ENC_OPTS, "seed": 3})
+    other.spec = enc.spec
+    with pytest.raises(ValueError, match="other outputs"):
+        encode_store(tiny_store, other, out, progress=False)
 
 
 def test_misaligned_store_is_detected(tiny_store, tmp_path, enc):
