@@ -14,7 +14,7 @@ from pijepa_trl.data.windows import WindowSampler, eval_windows, window_placehol
 
 @pytest.fixture(scope="module")
 def cast_store(tmp_path_factory):
-    from datahelpers import CAST_MINI
+    from tests.data.datahelpers import CAST_MINI
 
     if not CAST_MINI.is_dir():
         pytest.skip(
@@ -56,7 +56,7 @@ def test_import_matches_expected(cast_store):
 
 
 def test_resume_skips_and_overwrite(cast_store, tmp_path, monkeypatch):
-    from datahelpers import CAST_MINI
+    from tests.data.datahelpers import CAST_MINI
 
     from pijepa_trl.data.rlds import RLDSDataset
 
@@ -82,7 +82,7 @@ def test_resume_skips_and_overwrite(cast_store, tmp_path, monkeypatch):
 
 
 def test_resize_keeps_placeholders(cast_store):
-    from datahelpers import CAST_MINI
+    from tests.data.datahelpers import CAST_MINI
 
     eps = list(
         iter_cast_episodes(
@@ -144,7 +144,7 @@ def test_mixture_over_sources(cast_store):
 
 
 def test_empty_episode_is_skipped_with_a_warning(tmp_path):
-    from datahelpers import cast_like_dataset
+    from tests.data.datahelpers import cast_like_dataset
 
     src = cast_like_dataset(tmp_path / "src", "d", {"train": [3, 0, 2]}, image=8)
     with pytest.warns(UserWarning, match="without steps"):

@@ -3,7 +3,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from datahelpers import (
+from tests.data.datahelpers import (
     cast_mini_dir,
     random_walk,
 )

@@ -4,7 +4,7 @@ import pickle
 
 import numpy as np
 import pytest
-from datahelpers import random_walk
+from tests.data.datahelpers import random_walk
 
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import (

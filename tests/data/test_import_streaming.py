@@ -5,7 +5,7 @@ import tracemalloc
 
 import numpy as np
 import pytest
-from datahelpers import cast_like_dataset
+from tests.data.datahelpers import cast_like_dataset
 
 from pijepa_trl.data.cast import import_cast
 from pijepa_trl.data.episodes import EpisodeStore

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from datahelpers import build_store
+from tests.data.datahelpers import build_store
 
 from pijepa_trl.data.mixture import MixtureSampler
 from pijepa_trl.data.windows import WindowSampler, window_frames

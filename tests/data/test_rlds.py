@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from datahelpers import cast_mini_dir
+from tests.data.datahelpers import cast_mini_dir
 
 from pijepa_trl.data.crc32c import _raw_scalar, crc32c, masked_crc32c
 from pijepa_trl.data.example_proto import decode_packed_varints, encode_example, parse_example

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from datahelpers import (
+from tests.data.datahelpers import (
     TEXT,
     dataset_feature,
     dict_feature,

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from datahelpers import build_store
+from tests.data.datahelpers import build_store
 
 from pijepa_trl.data.windows import (
     WindowSampler,

@@ -108,7 +108,7 @@ def test_mismatched_cache_is_refused(tiny_store, tmp_path, enc):
 
 
 def test_misaligned_store_is_detected(tiny_store, tmp_path, enc):
-    from conftest import make_store
+    from tests.encoders.conftest import make_store
 
     cache = encode_store(tiny_store, enc, tmp_path / "cache", progress=False)
     other = EpisodeStore(make_store(tmp_path / "other", episodes=3))

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import make_state
-from test_priors import WM_NORM, FakePolicy, policy_td
+from tests.planners.conftest import make_state
+from tests.planners.test_priors import WM_NORM, FakePolicy, policy_td
 
 from pijepa_trl import keys
 from pijepa_trl.planners import OctoBaseline, OctoWMBaseline, PolicyPrior, PolicyPriorMPPIPlanner

@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from conftest import make_state
+from tests.planners.conftest import make_state
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import make_state
+from tests.planners.conftest import make_state
 
 from pijepa_trl.planners import candidate_costs, generic_candidate_costs, has_fast_path
 from pijepa_trl.planners.testing import FastLinearLatentEnv, LinearLatentEnv

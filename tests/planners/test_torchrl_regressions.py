@@ -11,7 +11,7 @@ import warnings
 
 import pytest
 import torch
-from conftest import make_state
+from tests.planners.conftest import make_state
 from torchrl.modules import CEMPlanner, MPPIPlanner
 
 from pijepa_trl import keys

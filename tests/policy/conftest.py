@@ -48,3 +48,12 @@ def policy() -> OctoPolicy:
 @pytest.fixture
 def module(policy) -> OctoPolicyModule:
     return OctoPolicyModule(policy=policy, normalizer=unit_normalizer(), num_samples=4)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny models run fastest on one thread (no sync between threads per small op)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -1,6 +1,6 @@
 import pytest
 import torch
-from conftest import D_LATENT, D_TEXT, L_TEXT, N_TOKENS, H, tiny_config, tiny_policy
+from tests.policy.conftest import D_LATENT, D_TEXT, L_TEXT, N_TOKENS, H, tiny_config, tiny_policy
 from tensordict import TensorDict
 
 from pijepa_trl import keys

@@ -1,6 +1,6 @@
 import pytest
 import torch
-from conftest import D_LATENT, D_TEXT, L_TEXT, N_TOKENS, H, tiny_policy, unit_normalizer
+from tests.policy.conftest import D_LATENT, D_TEXT, L_TEXT, N_TOKENS, H, tiny_policy, unit_normalizer
 from tensordict import TensorDict
 
 from pijepa_trl import keys

@@ -1,6 +1,6 @@
 import pytest
 import torch
-from synthetic import make_store, tiny_overrides, torch_gen
+from tests.policy.synthetic import make_store, tiny_overrides, torch_gen
 
 from pijepa_trl import keys
 from pijepa_trl.encoders import load_text_encoder

@@ -1,6 +1,6 @@
 import pytest
 import torch
-from conftest import make_predictor
+from tests.world_model.conftest import make_predictor
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 from torchrl.modules import CEMPlanner, MPPIPlanner, ValueOperator

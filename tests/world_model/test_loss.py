@@ -1,6 +1,6 @@
 import pytest
 import torch
-from conftest import make_predictor
+from tests.world_model.conftest import make_predictor
 from tensordict import TensorDict
 
 from pijepa_trl.world_model import WorldModelLoss, WorldModelLossConfig
