@@ -68,9 +68,14 @@ class _Block(nn.Module):
         )
 
     def forward(
-        self, x: torch.Tensor, mod: torch.Tensor, kv: torch.Tensor, bias: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (B, T, n, D), mod (B, T, 6, D), kv (B, 2, h, Lc, Dh), bias (h, T*n, Lc+T*n)."""
+        self,
+        x: torch.Tensor,
+        mod: torch.Tensor,
+        kv: tuple[torch.Tensor, torch.Tensor],
+        bias: torch.Tensor,
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """x (B, T, n, D), mod (B, T, 6, D), kv: cached keys and values (B, h, Lc, Dh) each,
+        bias (h, T*n, Lc+T*n) -> x, (keys, values) (B, h, Lc+T*n, Dh) each."""
         B, T, n, D = x.shape
         shift1, scale1, gate1, shift2, scale2, gate2 = mod[:, :, :, None].unbind(2)  # (B, T, 1, D)
         h = self.norm1(x) * (1 + scale1) + shift1  # (B, T, n, D)
@@ -79,13 +84,13 @@ class _Block(nn.Module):
             2, 0, 3, 1, 4
         )  # (3, B, h, T*n, Dh)
         q, k, v = qkv.unbind(0)  # (B, h, T*n, Dh)
-        k = torch.cat((kv[:, 0], k), dim=2)  # (B, h, Lc+T*n, Dh)
-        v = torch.cat((kv[:, 1], v), dim=2)
+        k = torch.cat((kv[0], k), dim=2)  # (B, h, Lc+T*n, Dh)
+        v = torch.cat((kv[1], v), dim=2)
         att = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # (B, h, T*n, Dh)
         att = att.transpose(1, 2).reshape(B, T, n, D)
         x = x + gate1 * self.proj(att)
         x = x + gate2 * self.mlp(self.norm2(x) * (1 + scale2) + shift2)
-        return x, torch.stack((k, v), dim=1)  # (B, T, n, D), (B, 2, h, Lc+T*n, Dh)
+        return x, (k, v)
 
 
 class FrameCausalPredictor(nn.Module):
@@ -191,6 +196,53 @@ class FrameCausalPredictor(nn.Module):
         bias = bias[:, :, :, None, :, None].expand(L, h, T, n, Tk, n)  # (depth, h, T, n, Tk, n)
         return bias.reshape(L, h, T * n, Tk * n)
 
+    @staticmethod
+    def _layers(cache: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Cache tensor (B, depth, 2, h, Lc, Dh) -> per-layer (keys, values) views."""
+        return [(cache[:, i, 0], cache[:, i, 1]) for i in range(cache.shape[1])]
+
+    @staticmethod
+    def _stack(layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """Per-layer (keys, values) -> cache tensor (B, depth, 2, h, Lc, Dh)."""
+        return torch.stack([torch.stack(kv, dim=1) for kv in layers], dim=1)
+
+    def _forward_layers(
+        self,
+        latents: torch.Tensor,
+        actions: torch.Tensor,
+        layers: list[tuple[torch.Tensor, torch.Tensor]],
+        *,
+        keep_all: bool = False,
+    ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """latents (B, T, n, d), actions (B, T, A), per-layer cached (keys, values) -> pred, new layers.
+
+        The returned cache holds the last w-1 frames (or, with ``keep_all``, every
+        cached and new frame, for slicing by the caller). Kept as per-layer views
+        so an autoregressive loop copies each layer's keys and values once per step.
+        """
+        cfg = self.config
+        B, T, n, _ = latents.shape
+        Tc = layers[0][0].shape[-2] // n
+        D = cfg.width
+        z = (latents - self.latent_mean) / self.latent_std  # (B, T, n, d)
+        x = self.in_proj(z) + self.spatial_pos  # (B, T, n, D)
+        mods = self.modulation(self.action_encoder(actions))  # (B, T, (6*depth+2)*D)
+        mods = mods.view(B, T, cfg.depth * _MODS_PER_BLOCK + 2, D)
+        bias = self._attn_bias(T, Tc, x.device, x.dtype)  # (depth, h, T*n, Tk*n)
+        keep = (Tc + T if keep_all else min(cfg.window - 1, Tc + T)) * n  # tokens kept in the cache
+        new_layers = []
+        for i, block in enumerate(self.blocks):
+            mod = mods[:, :, i * _MODS_PER_BLOCK : (i + 1) * _MODS_PER_BLOCK]  # (B, T, 6, D)
+            x, (k, v) = block(x, mod, layers[i], bias[i])
+            drop = k.shape[-2] - keep  # evict the oldest frames
+            new_layers.append((k[..., drop:, :], v[..., drop:, :]))
+        shift, scale = mods[:, :, -2:, None].unbind(2)  # (B, T, 1, D)
+        out = self.out_proj(self.final_norm(x) * (1 + scale) + shift)  # (B, T, n, d)
+        if cfg.predict_delta:
+            out = z + out
+        pred = out * self.latent_std + self.latent_mean
+        return pred, new_layers  # (B, T, n, d), depth x (B, h, keep, Dh) twice
+
     def _forward(
         self,
         latents: torch.Tensor,
@@ -199,32 +251,11 @@ class FrameCausalPredictor(nn.Module):
         *,
         keep_all: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """latents (B, T, n, d), actions (B, T, A), cache (B, depth, 2, h, Lc, Dh) -> pred, cache.
-
-        The returned cache holds the last w-1 frames (or, with ``keep_all``, every
-        cached and new frame, for slicing by the caller).
-        """
-        cfg = self.config
-        B, T, n, _ = latents.shape
-        Tc = cache.shape[-2] // n
-        D = cfg.width
-        z = (latents - self.latent_mean) / self.latent_std  # (B, T, n, d)
-        x = self.in_proj(z) + self.spatial_pos  # (B, T, n, D)
-        mods = self.modulation(self.action_encoder(actions))  # (B, T, (6*depth+2)*D)
-        mods = mods.view(B, T, cfg.depth * _MODS_PER_BLOCK + 2, D)
-        bias = self._attn_bias(T, Tc, x.device, x.dtype)  # (depth, h, T*n, Tk*n)
-        keep = (Tc + T if keep_all else min(cfg.window - 1, Tc + T)) * n  # tokens kept in the cache
-        new_cache = []
-        for i, block in enumerate(self.blocks):
-            mod = mods[:, :, i * _MODS_PER_BLOCK : (i + 1) * _MODS_PER_BLOCK]  # (B, T, 6, D)
-            x, kv = block(x, mod, cache[:, i], bias[i])
-            new_cache.append(kv[..., kv.shape[-2] - keep :, :])  # evict the oldest frames
-        shift, scale = mods[:, :, -2:, None].unbind(2)  # (B, T, 1, D)
-        out = self.out_proj(self.final_norm(x) * (1 + scale) + shift)  # (B, T, n, d)
-        if cfg.predict_delta:
-            out = z + out
-        pred = out * self.latent_std + self.latent_mean
-        return pred, torch.stack(new_cache, dim=1)  # (B, T, n, d), (B, depth, 2, h, keep, Dh)
+        """:meth:`_forward_layers` with the cache as one tensor (B, depth, 2, h, Lc, Dh)."""
+        pred, layers = self._forward_layers(
+            latents, actions, self._layers(cache), keep_all=keep_all
+        )
+        return pred, self._stack(layers)
 
     def _check(
         self, latents: torch.Tensor, actions: torch.Tensor, *, lat_name: str, act_name: str
@@ -339,11 +370,15 @@ class FrameCausalPredictor(nn.Module):
         """
         if bptt is not None and bptt < 1:
             raise ValueError(f"bptt: expected None or a positive int, found {bptt!r}")
-        z = latent
+        z, layers = latent, self._layers(cache)
         for h in range(first_step, first_step + actions.shape[1]):
             if bptt is not None and h > 0 and h % bptt == 0:
-                z, cache = z.detach(), cache.detach()
-            z, cache = self.step(z, actions[:, h - first_step], cache)
+                z = z.detach()
+                layers = [(k.detach(), v.detach()) for k, v in layers]
+            pred, layers = self._forward_layers(
+                z[:, None], actions[:, h - first_step, None], layers
+            )
+            z = pred[:, 0]  # (B, n, d)
             yield z
 
     def rollout(
