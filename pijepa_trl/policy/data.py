@@ -62,7 +62,7 @@ def instruction_start(info: Mapping) -> int:
 
 
 def observation_latents(
-    store: EpisodeStore,
+    placeholder_of: Callable[[int], np.ndarray],
     latent_of: Callable[[int], torch.Tensor | np.ndarray],
     windows: torch.Tensor,
     history: int,
@@ -72,7 +72,7 @@ def observation_latents(
     """Latents of frames ``t - history + 1 .. t`` for windows ``(episode, t)``.
 
     Args:
-        store: the episode store (for placeholder flags).
+        placeholder_of: episode index -> its (T,) placeholder flags (a store's ``placeholder``).
         latent_of: episode index -> its (T, n, d) latents (a cache's ``latent``).
         windows: (B, 2) ``(episode, t)``.
         history: frames per observation w.
@@ -87,7 +87,7 @@ def observation_latents(
     mask = torch.zeros(b, history, dtype=torch.bool)
     for row, (ep, t) in enumerate(torch.as_tensor(windows).tolist()):
         lat = latent_of(ep)
-        ph = store.placeholder(ep)
+        ph = placeholder_of(ep)
         for k in range(history):
             f = t - (history - 1 - k)
             if f >= 0 and not ph[f]:
@@ -197,8 +197,12 @@ class PolicyBatchSampler:
         n, d = cache.tokens_shape
         self.tokens_shape = (n, d)
         self._latents: dict[int, torch.Tensor] = {}
+        episodes = windows[:, 0].unique().tolist()
+        # Poses and placeholder flags are small: always in memory (no memmap opening per sample).
+        self._poses = {e: np.array(store.pose(e), dtype=np.float64) for e in episodes}
+        self._placeholders = {e: np.array(store.placeholder(e), dtype=bool) for e in episodes}
         if preload:
-            for e in windows[:, 0].unique().tolist():
+            for e in episodes:
                 self._latents[e] = torch.from_numpy(np.asarray(cache.latent(e), dtype=np.float32))
 
     def __len__(self) -> int:
@@ -225,11 +229,11 @@ class PolicyBatchSampler:
         """The training TensorDict for given windows and one instruction per window."""
         b, w, h = len(windows), self.history, self.horizon
         latent, hist_mask = observation_latents(
-            self.store, self._latent, windows, w, tokens_shape=self.tokens_shape
+            self._placeholders.__getitem__, self._latent, windows, w, tokens_shape=self.tokens_shape
         )
         poses = np.empty((b, h + 1, 3), dtype=np.float64)
         for row, (ep, t) in enumerate(windows.tolist()):
-            poses[row] = self.store.pose(ep)[t : t + h + 1]
+            poses[row] = self._poses[ep][t : t + h + 1]
         chunk = poses_to_actions(torch.from_numpy(poses), "start").float()  # (B, H, 4)
         target = self.normalizer.normalize(chunk).values
         tokens, mask = self.text(instructions)  # (B, L, d_text), (B, L)

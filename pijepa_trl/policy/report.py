@@ -84,7 +84,11 @@ def _observation_td(
 ) -> TensorDict:
     cfg = policy.policy.config
     latent, mask = observation_latents(
-        store, cache.latent, windows, cfg.history, tokens_shape=(cfg.latent_tokens, cfg.latent_dim)
+        store.placeholder,
+        cache.latent,
+        windows,
+        cfg.history,
+        tokens_shape=(cfg.latent_tokens, cfg.latent_dim),
     )
     device = policy.policy.obs_proj.weight.device
     b = len(windows)

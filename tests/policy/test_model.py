@@ -1,10 +1,10 @@
 import pytest
 import torch
-from tests.policy.conftest import D_LATENT, D_TEXT, L_TEXT, N_TOKENS, H, tiny_config, tiny_policy
 from tensordict import TensorDict
 
 from pijepa_trl import keys
 from pijepa_trl.policy import DiffusionPolicyLoss, OctoPolicyConfig
+from tests.policy.conftest import D_LATENT, D_TEXT, L_TEXT, N_TOKENS, H, tiny_config, tiny_policy
 
 
 @pytest.mark.parametrize("batch", [(), (3,), (2, 3)])

@@ -1,6 +1,5 @@
 import pytest
 import torch
-from tests.policy.conftest import D_LATENT, D_TEXT, L_TEXT, N_TOKENS, H, tiny_policy, unit_normalizer
 from tensordict import TensorDict
 
 from pijepa_trl import keys
@@ -8,6 +7,15 @@ from pijepa_trl.geometry import actions_to_poses
 from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.policy import OctoPolicyModule, chunk_mean
 from pijepa_trl.policy.module import CachedTextEncoder, flatten_instructions
+from tests.policy.conftest import (
+    D_LATENT,
+    D_TEXT,
+    L_TEXT,
+    N_TOKENS,
+    H,
+    tiny_policy,
+    unit_normalizer,
+)
 
 
 class FakeText:

@@ -1,6 +1,5 @@
 import pytest
 import torch
-from tests.policy.synthetic import make_store, tiny_overrides, torch_gen
 
 from pijepa_trl import keys
 from pijepa_trl.encoders import load_text_encoder
@@ -8,6 +7,7 @@ from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.policy.data import PolicyBatchSampler, dataset_of
 from pijepa_trl.policy.train import PolicyTrainingConfig, load_policy, train_policy
 from pijepa_trl.training import TrainerConfig
+from tests.policy.synthetic import FakeCache, make_store, tiny_overrides, torch_gen
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +53,6 @@ def test_batch_sampler_shapes_and_mixture(data, history):
 
 def test_sampler_rejects_episodes_without_instructions(tmp_path):
     import numpy as np
-    from synthetic import FakeCache
 
     from pijepa_trl.data.episodes import Episode, EpisodeStore, write_episode
 
