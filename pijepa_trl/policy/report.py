@@ -5,8 +5,8 @@ counterfactual instruction pairs (episode groups with at least two different
 behaviours from one start), samples N_pi chunks for each episode's
 instruction, integrates them from the start pose and asks the NavWorld
 checker whether they do what the instruction says. A row per behaviour gives
-``n`` (starts evaluated) and ``accuracy`` (fraction of sampled chunks that
-follow). ``examples/plan_cast.py`` writes the rows as ``instruction_following.csv``
+``n`` (cases: a start and one paraphrase of its instruction) and ``accuracy``
+(fraction of sampled chunks that follow). ``examples/plan_cast.py`` writes the rows as ``instruction_following.csv``
 with :func:`write_instruction_following_csv`.
 
 ``open_loop_ate`` compares the ATE XY Final (and every other error of
@@ -43,7 +43,10 @@ ATOMIC_BEHAVIOURS = ("forward", "turn_left", "turn_right", "adjust_left", "adjus
 
 @dataclass(frozen=True)
 class InstructionFollowingRow:
-    """One behaviour's result: ``n`` starts, ``accuracy`` over their sampled chunks."""
+    """One behaviour's result over ``n`` cases (start, instruction).
+
+    ``accuracy`` is the fraction of the cases' sampled chunks (N_pi each) that follow.
+    """
 
     behaviour: str
     n: int
@@ -134,6 +137,7 @@ def instruction_following_report(
     generator: torch.Generator | None = None,
     checker: Callable | None = None,
     include_all: bool = True,
+    all_instructions: bool = True,
 ) -> list[InstructionFollowingRow]:
     """Per behaviour, how often the policy's sampled chunks follow the given instruction.
 
@@ -146,10 +150,12 @@ def instruction_following_report(
         start_frame: the frame of each episode the chunk starts from; default
             each episode's :func:`~pijepa_trl.policy.data.instruction_start`, the
             start pose shared by its counterfactual group.
-        batch_size: starts per policy call.
+        batch_size: cases per policy call.
         generator: noise source (default: seeded 0, so the report is reproducible).
         checker: ``(info, start_pose, poses) -> bool``; default the NavWorld checker.
-        include_all: append a row ``"all"`` pooling every start.
+        include_all: append a row ``"all"`` pooling every case.
+        all_instructions: evaluate every stored paraphrase of each episode's
+            instruction (one case each); False uses the first only.
 
     Returns:
         Rows sorted by behaviour (then ``"all"``).
@@ -170,30 +176,30 @@ def instruction_following_report(
             f"{store.root}: no {split!r} episodes with counterfactual instruction pairs "
             "(groups of >= 2 behaviours sharing metadata 'group') to evaluate"
         )
+    cases = []  # (episode, start frame, instruction)
+    for ep in chosen:
+        info = store.info(ep)
+        t = instruction_start(info) if start_frame is None else int(start_frame)
+        if not info["instructions"]:
+            raise ValueError(f"episode {info['episode_id']!r}: empty instruction list")
+        if not 0 <= t < info["length"]:
+            raise ValueError(
+                f"episode {info['episode_id']!r}: start frame {t} outside its {info['length']} steps"
+            )
+        texts = info["instructions"] if all_instructions else info["instructions"][:1]
+        cases.extend((ep, t, text) for text in texts)
     per_sample: dict[str, list[float]] = defaultdict(list)
     per_mean: dict[str, list[float]] = defaultdict(list)
-    for lo in range(0, len(chosen), batch_size):
-        batch = chosen[lo : lo + batch_size]
-        valid, starts = [], []
-        for ep in batch:
-            info = store.info(ep)
-            t = instruction_start(info) if start_frame is None else int(start_frame)
-            if not info["instructions"]:
-                raise ValueError(f"episode {info['episode_id']!r}: empty instruction list")
-            if not 0 <= t < info["length"]:
-                raise ValueError(
-                    f"episode {info['episode_id']!r}: start frame {t} outside its {info['length']} steps"
-                )
-            valid.append(ep)
-            starts.append(t)
-        windows = torch.tensor([[ep, t] for ep, t in zip(valid, starts)], dtype=torch.long)
-        texts = [store.info(ep)["instructions"][0] for ep in valid]
-        out = policy(_observation_td(policy, store, cache, windows, texts), generator=generator)
+    for lo in range(0, len(cases), batch_size):
+        batch = cases[lo : lo + batch_size]
+        windows = torch.tensor([[ep, t] for ep, t, _ in batch], dtype=torch.long)
+        td = _observation_td(policy, store, cache, windows, [text for _, _, text in batch])
+        out = policy(td, generator=generator)
         chunks = out.get(keys.ACTION_CHUNKS).detach().cpu().double()  # (b, N, H, 4)
         mean = out.get(keys.ACTION_CHUNK_MEAN).detach().cpu().double()  # (b, H, 4)
-        for row, ep in enumerate(valid):
+        for row, (ep, t, _) in enumerate(batch):
             info = store.info(ep)
-            start = torch.from_numpy(np.array(store.pose(ep)[starts[row]], dtype=np.float64))
+            start = torch.from_numpy(np.array(store.pose(ep)[t], dtype=np.float64))
             samples = actions_to_poses(
                 chunks[row], "start", start=start, circle_tol=None
             )  # (N, H+1, 3)

@@ -142,7 +142,7 @@ def test_instruction_following_report_and_csv(trained, data, tmp_path):
     rows = instruction_following_report(module, store, cache, split="val")
     by = {r.behaviour: r for r in rows}
     assert set(by) == {"turn_left", "turn_right", "forward", "all"}
-    assert by["all"].n == 3 and all(0 <= r.accuracy <= 1 for r in rows)
+    assert by["all"].n == 6 and all(0 <= r.accuracy <= 1 for r in rows)
     assert by["turn_left"].accuracy >= 0.75 and by["turn_right"].accuracy >= 0.75, rows
     # a checker that never agrees gives 0
     zero = instruction_following_report(module, store, cache, checker=lambda *a: False)
