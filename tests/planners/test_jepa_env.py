@@ -85,7 +85,7 @@ def test_torchrl_mppi_runs_on_the_same_env():
 
 
 def test_octo_wm_on_the_jepa_env():
-    from test_priors import WM_NORM, FakePolicy
+    from tests.planners.test_priors import WM_NORM, FakePolicy
 
     env = jepa_env()
     obs = observation((2,))
