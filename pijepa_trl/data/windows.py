@@ -36,7 +36,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -127,12 +127,18 @@ def valid_windows(
     horizon: int,
     image_frames: ImageFrames = "all",
     sources: Sequence[str] | None = None,
+    min_start: Callable[[int], int] | None = None,
 ) -> torch.Tensor:
-    """(M, 2) int64 ``(episode_index, start)`` of every valid window, in store order."""
+    """(M, 2) int64 ``(episode_index, start)`` of every valid window, in store order.
+
+    ``min_start`` maps an episode index to its smallest allowed start (None: 0).
+    """
     config = WindowConfig(context=context, horizon=horizon, image_frames=image_frames)
     parts = []
     for i in _episodes(store, split, sources):
         starts = episode_valid_starts(store, i, config)
+        if min_start is not None:
+            starts = starts[starts >= min_start(i)]
         if len(starts):
             parts.append(np.stack([np.full_like(starts, i), starts], axis=1))  # (S, 2)
     if not parts:
@@ -246,6 +252,7 @@ def eval_windows(
     seed: int,
     image_frames: ImageFrames = "all",
     sources: Sequence[str] | None = None,
+    min_start: Callable[[int], int] | None = None,
 ) -> torch.Tensor:
     """A deterministic list of evaluation windows spread uniformly across episodes.
 
@@ -254,7 +261,9 @@ def eval_windows(
     ``count // E + 1`` windows (E eligible episodes); within an episode the
     starts are drawn without replacement. No window is padded or contains a
     placeholder frame where an image is needed. When the split holds fewer
-    than ``count`` distinct windows, all of them are returned.
+    than ``count`` distinct windows, all of them are returned. ``min_start``
+    maps an episode index to its smallest allowed window start (e.g. to skip a
+    lead-in the instruction does not describe).
 
     Returns:
         (N, 2) int64 ``(episode_index, start)``, sorted, N = min(count, #windows).
@@ -276,6 +285,8 @@ def eval_windows(
     per_episode = {}
     for i in _episodes(store, split, sources):
         starts = episode_valid_starts(store, i, config)
+        if min_start is not None:
+            starts = starts[starts >= min_start(i)]
         if len(starts):
             per_episode[i] = starts
     if not per_episode:

@@ -25,43 +25,25 @@ def instructed_eval_windows(
     Windows come from :func:`pijepa_trl.data.windows.eval_windows` (seeded,
     spread across episodes, never padded, no placeholder frame). Episodes whose
     metadata holds ``instruction_start`` (NavWorld's shared lead-in before the
-    instructed segment) only keep windows whose start frame ``o_t`` is at or
-    after it, so the instruction given to a method describes the motion it is
-    scored on. Datasets without that key (CAST, GNM) keep every window.
+    instructed segment) only keep windows whose start frame ``o_t`` (the last
+    context frame) is at or after it, so the instruction given to a method
+    describes the motion it is scored on. Datasets without that key (CAST,
+    GNM) keep every window.
 
     Returns:
         (N, 2) ``(episode_index, start)``, N <= count.
     """
-    every = eval_windows(
-        store, split=split, context=context, horizon=horizon, count=1 << 30, seed=seed
+
+    def min_start(episode: int) -> int:
+        meta = store.info(episode).get("metadata") or {}
+        return int(meta.get(INSTRUCTION_START, 0)) - (context - 1)
+
+    return eval_windows(
+        store,
+        split=split,
+        context=context,
+        horizon=horizon,
+        count=count,
+        seed=seed,
+        min_start=min_start,
     )
-    first_ok = torch.tensor(
-        [
-            int((store.info(ep).get("metadata") or {}).get(INSTRUCTION_START, 0))
-            for ep in every[:, 0].tolist()
-        ],
-        dtype=torch.long,
-    )
-    start_frame = every[:, 1] + context - 1
-    kept = every[start_frame >= first_ok]
-    if len(kept) == 0:
-        raise ValueError(
-            f"{store.root}: no {split!r} window of {context}+{horizon} frames starts inside "
-            "an instructed segment"
-        )
-    if len(kept) <= count:
-        return kept
-    # Spread the choice across episodes: round robin over episodes in a seeded order.
-    gen = torch.Generator().manual_seed(seed)
-    episodes = kept[:, 0].unique()
-    order = episodes[torch.randperm(len(episodes), generator=gen)]
-    pools = {int(e): kept[kept[:, 0] == e] for e in order}
-    pools = {e: w[torch.randperm(len(w), generator=gen)] for e, w in pools.items()}
-    chosen, depth = [], 0
-    while len(chosen) < count:
-        for e in pools:
-            if depth < len(pools[e]) and len(chosen) < count:
-                chosen.append(pools[e][depth])
-        depth += 1
-    out = torch.stack(chosen)
-    return out[torch.argsort(out[:, 0] * (1 << 20) + out[:, 1])]

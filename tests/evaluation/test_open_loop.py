@@ -134,3 +134,20 @@ def test_run_open_loop_needs_methods(store):
     )
     with pytest.raises(ValueError, match="at least one method"):
         run_open_loop({}, batch, wm_normalizer=norm, generator=torch.Generator())
+
+
+def test_instructed_windows_skip_the_lead_in(tmp_path):
+    from pijepa_trl.evaluation.windows import instructed_eval_windows
+
+    for k in range(3):
+        meta = {"instruction_start": 4} if k < 2 else {}
+        ep = Episode(
+            f"e{k}", np.zeros((12, 2, 2, 3), np.uint8), arc_poses(12, 0.0), ["go"], metadata=meta
+        )
+        write_episode(tmp_path, ep)
+    store = EpisodeStore(tmp_path)
+    w = instructed_eval_windows(store, split="train", context=2, horizon=3, count=100, seed=0)
+    start_frame = w[:, 1] + 1
+    assert (start_frame[w[:, 0] < 2] >= 4).all()
+    # The episode without a lead-in keeps all its 8 windows; the others lose 3 each.
+    assert (w[:, 0] == 2).sum() == 8 and (w[:, 0] == 0).sum() == 5
