@@ -39,9 +39,9 @@ def register(subparsers) -> None:
     p.add_argument("--loss-repeats", type=int, default=2, help="noise draws per observation")
     p.add_argument("--text-encoder", default="navworld", help="'navworld' or 't5'")
     p.add_argument("--text-weights", default=None, help="local T5 folder (for --text-encoder t5)")
-    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--warmup-steps", type=int, default=100)
     p.add_argument("--grad-clip", type=float, default=1.0)
@@ -50,6 +50,9 @@ def register(subparsers) -> None:
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)"
+    )
     p.add_argument("--logger", choices=("csv", "tensorboard", "none"), default="csv")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument(
@@ -64,6 +67,12 @@ def _train_policy(args: argparse.Namespace) -> int:
     from pijepa_trl.policy.train import train_policy
     from pijepa_trl.training import TrainerConfig
 
+    if args.threads is not None:
+        import torch
+
+        if args.threads < 1:
+            raise ValueError(f"--threads: expected >= 1, found {args.threads}")
+        torch.set_num_threads(args.threads)
     store = EpisodeStore(args.data)
     cache = FeatureCache(args.features, store=store)
     config = PolicyTrainingConfig(

@@ -142,6 +142,8 @@ class OctoPolicy(nn.Module):
     def __init__(self, *, config: OctoPolicyConfig):
         super().__init__()
         self.config = config
+        #: Drop trailing language tokens padded in every row (exact; faster on short instructions).
+        self.trim_padding = True
         d = config.transformer.dim
         w, n, r, ll = config.history, config.obs_tokens, config.readout_tokens, config.text_tokens
         self.obs_proj = nn.Linear(config.latent_dim, d)
@@ -245,7 +247,13 @@ class OctoPolicy(nn.Module):
                 m, cfg.history, cfg.obs_tokens, -1
             )
         obs = self.obs_proj(lat) + self.obs_pos  # (M, w, n', d_model)
-        task = self.text_proj(tokens.to(lat.dtype)) + self.text_pos  # (M, L, d_model)
+        text_pos = self.text_pos
+        if mask is not None and self.trim_padding:
+            # Drop trailing language tokens that are padding in every row: they are
+            # masked keys, so the result is unchanged and the sequence is shorter.
+            used = int(mask.any(dim=0).nonzero().max()) + 1 if mask.any() else 1
+            tokens, mask, text_pos = tokens[:, :used], mask[:, :used], text_pos[:used]
+        task = self.text_proj(tokens.to(lat.dtype)) + text_pos  # (M, L', d_model)
         readout = self.readout.expand(m, -1, -1, -1)  # (M, w, R, d_model)
         step_mask = None
         if history_mask is not None:

@@ -194,6 +194,7 @@ class BlockCausalTransformer(nn.Module):
             block_causal_mask(num_task, num_steps, num_obs, num_readout),
             persistent=False,
         )
+        self._sliced: dict[int, torch.Tensor] = {}
         self.blocks = nn.ModuleList(_Block(config) for _ in range(config.depth))
         self.norm = nn.LayerNorm(config.dim)
 
@@ -202,27 +203,52 @@ class BlockCausalTransformer(nn.Module):
         """Sequence length S."""
         return self.num_task + self.num_steps * (self.num_obs + self.num_readout)
 
+    def rule_mask_for(self, num_task: int) -> torch.Tensor:
+        """The (S', S') rule mask with only the first ``num_task`` task tokens.
+
+        A slice of the mask built at construction (dropping trailing task
+        tokens, e.g. padding no instruction of the batch uses), cached per size.
+        """
+        if num_task == self.num_task:
+            return self.rule_mask
+        if not 1 <= num_task <= self.num_task:
+            raise ValueError(f"num_task: expected 1..{self.num_task}, found {num_task}")
+        cached = self._sliced.get(num_task)
+        if cached is None or cached.device != self.rule_mask.device:
+            keep = torch.cat(
+                (torch.arange(num_task), torch.arange(self.num_task, self.num_tokens))
+            ).to(self.rule_mask.device)
+            cached = self.rule_mask[keep][:, keep]
+            self._sliced[num_task] = cached
+        return cached
+
     def attention_mask(
-        self, task_mask: torch.Tensor | None, step_mask: torch.Tensor | None, batch: int
+        self,
+        task_mask: torch.Tensor | None,
+        step_mask: torch.Tensor | None,
+        batch: int,
+        num_task: int | None = None,
     ) -> torch.Tensor:
         """Rule mask combined with padding: (B, 1, S, S) bool, or (S, S) without padding.
 
         A padded key is masked for every query; every token always sees itself,
         so no row is empty (an all-padding instruction gives no NaN).
         """
+        num_task = self.num_task if num_task is None else num_task
+        rule = self.rule_mask_for(num_task)
         if task_mask is None and step_mask is None:
-            return self.rule_mask
-        device = self.rule_mask.device
+            return rule
+        device = rule.device
         if task_mask is None:
-            task_mask = torch.ones(batch, self.num_task, dtype=torch.bool, device=device)
+            task_mask = torch.ones(batch, num_task, dtype=torch.bool, device=device)
         if step_mask is None:
             step_mask = torch.ones(batch, self.num_steps, dtype=torch.bool, device=device)
         per_step = step_mask.repeat_interleave(
             self.num_obs + self.num_readout, dim=1
         )  # (B, w(n+R))
         key_ok = torch.cat((task_mask.bool(), per_step.bool()), dim=1)  # (B, S)
-        eye = torch.eye(self.num_tokens, dtype=torch.bool, device=device)
-        mask = (self.rule_mask & key_ok[:, None, :]) | eye  # (B, S, S)
+        eye = torch.eye(rule.shape[0], dtype=torch.bool, device=device)
+        mask = (rule & key_ok[:, None, :]) | eye  # (B, S, S)
         return mask[:, None]  # (B, 1, S, S) broadcast over heads
 
     def forward(
@@ -236,23 +262,22 @@ class BlockCausalTransformer(nn.Module):
         """Run the blocks; return the readout embeddings.
 
         Args:
-            task: (B, L, d) embedded language tokens.
+            task: (B, L', d) embedded language tokens, L' <= L (trailing task
+                tokens may be dropped when no row of the batch uses them).
             obs: (B, w, n, d) embedded observation tokens.
             readout: (B, w, R, d) readout tokens (position embeddings added).
-            task_mask: (B, L) bool, True for real language tokens.
+            task_mask: (B, L') bool, True for real language tokens.
             step_mask: (B, w) bool, True for real (not padded) history steps.
 
         Returns:
             (B, w, R, d) readout embeddings after the final LayerNorm.
         """
-        b = task.shape[0]
+        b, num_task = task.shape[0], task.shape[1]
         steps = torch.cat((obs, readout), dim=2)  # (B, w, n+R, d)
-        x = torch.cat((task, steps.flatten(1, 2)), dim=1)  # (B, S, d)
-        mask = self.attention_mask(task_mask, step_mask, b)
+        x = torch.cat((task, steps.flatten(1, 2)), dim=1)  # (B, S', d)
+        mask = self.attention_mask(task_mask, step_mask, b, num_task)
         for block in self.blocks:
             x = block(x, mask)
         x = self.norm(x)
-        per_step = x[:, self.num_task :].view(
-            b, self.num_steps, self.num_obs + self.num_readout, -1
-        )
+        per_step = x[:, num_task:].view(b, self.num_steps, self.num_obs + self.num_readout, -1)
         return per_step[:, :, self.num_obs :]  # (B, w, R, d)

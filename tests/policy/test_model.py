@@ -109,3 +109,18 @@ def test_changing_the_instruction_changes_the_chunk(trained):
     pos, neg = chunks[1.0].mean(dim=(0, 1)), chunks[-1.0].mean(dim=(0, 1))  # (H, 4)
     assert (pos > 0.2).float().mean() > 0.9, pos
     assert (neg < -0.2).float().mean() > 0.9, neg
+
+
+def test_trimming_padded_language_tokens_is_exact():
+    policy = tiny_policy()
+    latent, tokens = torch.randn(3, N_TOKENS, D_LATENT), torch.randn(3, L_TEXT, D_TEXT)
+    mask = torch.tensor([[True, False, False], [True, True, False], [True, False, False]])
+    trimmed = policy.embed(latent, tokens, mask)
+    policy.trim_padding = False
+    full = policy.embed(latent, tokens, mask)
+    assert torch.allclose(trimmed, full, atol=1e-5)
+    # an all-padding instruction keeps one (masked) task token and stays finite
+    policy.trim_padding = True
+    assert torch.isfinite(
+        policy.embed(latent, tokens, torch.zeros(3, L_TEXT, dtype=torch.bool))
+    ).all()
