@@ -267,9 +267,9 @@ def open_loop_ate(
     spread across episodes, no placeholder frames); each window's instruction
     is its episode's first. The straight baseline moves ``forward_step``
     metres per step (default: the checkpoint's ``mean_forward_step``, the
-    train split's mean). With ``skip_prefix`` windows starting inside an
-    episode's shared prefix (before ``instruction_start``) are dropped, so
-    fewer than ``count`` windows may remain.
+    train split's mean). With ``skip_prefix`` no window starts inside an
+    episode's shared prefix (before ``instruction_start``), whose motion the
+    instruction does not describe.
 
     Returns:
         ``{"policy": aggregate(errors), "straight": aggregate(errors)}``, each
@@ -285,12 +285,10 @@ def open_loop_ate(
 
         forward_step = mean_forward_step(store, "train")
     generator = generator if generator is not None else torch.Generator().manual_seed(seed)
-    windows = eval_windows(store, split=split, context=1, horizon=horizon, count=count, seed=seed)
-    if skip_prefix:  # only windows whose chunk shows the episode's instruction
-        first = torch.tensor([instruction_start(store.info(e)) for e in windows[:, 0].tolist()])
-        windows = windows[windows[:, 1] >= first]
-        if len(windows) == 0:
-            raise ValueError(f"{store.root}: no {split!r} window starts after an instruction start")
+    first = (lambda i: instruction_start(store.info(i))) if skip_prefix else None
+    windows = eval_windows(
+        store, split=split, context=1, horizon=horizon, count=count, seed=seed, min_start=first
+    )
     pred, gt = [], []
     for lo in range(0, len(windows), batch_size):
         w = windows[lo : lo + batch_size]
