@@ -1,6 +1,5 @@
 import pytest
 import torch
-from tests.world_model.conftest import make_predictor
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 from torchrl.modules import CEMPlanner, MPPIPlanner, ValueOperator
@@ -8,6 +7,7 @@ from torchrl.objectives.value import TDLambdaEstimator
 
 from pijepa_trl import keys
 from pijepa_trl.world_model import JEPAWorldModelEnv
+from tests.world_model.conftest import make_predictor
 
 BATCHES = [(), (3,), (2, 3)]
 

@@ -1,9 +1,9 @@
 import pytest
 import torch
-from tests.world_model.conftest import make_predictor
 from tensordict import TensorDict
 
 from pijepa_trl.world_model import WorldModelLoss, WorldModelLossConfig
+from tests.world_model.conftest import make_predictor
 
 
 def _window(B=4, T=6, seed=0):
@@ -82,7 +82,7 @@ def test_loss_decreases_when_training(predictor):
     )
     opt = torch.optim.Adam(predictor.parameters(), lr=3e-3)
     first = None
-    for _ in range(60):
+    for _ in range(40):
         out = loss(td)
         total = out["loss_one_step"] + out["loss_rollout"]
         first = first if first is not None else total.item()

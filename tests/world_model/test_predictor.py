@@ -1,8 +1,8 @@
 import pytest
 import torch
-from tests.world_model.conftest import make_predictor
 
 from pijepa_trl.world_model import FrameCausalPredictor, PredictorConfig
+from tests.world_model.conftest import make_predictor
 
 
 def _seq(B=2, T=6, n=3, d=4, A=4, seed=1):
