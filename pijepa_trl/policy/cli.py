@@ -39,6 +39,11 @@ def register(subparsers) -> None:
     p.add_argument("--loss-repeats", type=int, default=2, help="noise draws per observation")
     p.add_argument("--text-encoder", default="navworld", help="'navworld' or 't5'")
     p.add_argument("--text-weights", default=None, help="local T5 folder (for --text-encoder t5)")
+    p.add_argument(
+        "--no-preload",
+        action="store_true",
+        help="read latents from the memory-mapped cache per batch instead of loading them once",
+    )
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
@@ -87,6 +92,7 @@ def _train_policy(args: argparse.Namespace) -> int:
         loss_repeats=args.loss_repeats,
         text_encoder=args.text_encoder,
         text_weights=args.text_weights,
+        preload=not args.no_preload,
     )
     trainer_config = TrainerConfig(
         steps=args.steps,
