@@ -49,6 +49,10 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
     :meth:`candidate_costs` is the planners' fast path: terminal costs of
     (*B, N, H, A) candidates in one batched KV-cached rollout.
 
+    Steps run in the caller's grad mode (a differentiable rollout is possible);
+    for planning, freeze the predictor (``requires_grad_(False)``) or plan under
+    ``torch.no_grad()``, since torchrl's planners do neither.
+
     Args:
         predictor: a trained :class:`FrameCausalPredictor` (its window is w).
         missing_action_context: "error" (default) or "zeros".
