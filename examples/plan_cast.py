@@ -45,6 +45,7 @@ def parse_args(argv: list[str] | None = None) -> PlanCastConfig:
     p.add_argument("--image-size", type=int, default=None, help="resize imported frames")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's default)")
     p.add_argument("--smoke", action="store_true", help="tiny budget (a quick check, not results)")
     p.add_argument("--windows", type=int, default=None, help="open-loop windows")
     p.add_argument("--closed-loop-episodes", type=int, default=None)
@@ -69,6 +70,7 @@ def parse_args(argv: list[str] | None = None) -> PlanCastConfig:
         image_size=a.image_size,
         seed=a.seed,
         device=a.device,
+        threads=a.threads or None,
         budget=budget,
         progress=not a.quiet,
     )

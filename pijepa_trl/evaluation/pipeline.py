@@ -35,14 +35,22 @@ class Budget:
 
     episodes: int = 512
     """NavWorld episodes to generate (train + val)."""
-    wm_steps: int = 1500
+    wm_steps: int = 800
     """World-model optimisation steps."""
-    wm_batch_size: int = 64
+    wm_batch_size: int = 32
     """World-model batch size."""
-    policy_steps: int = 2000
+    wm_width: int = 128
+    """World-model predictor width."""
+    wm_depth: int = 4
+    """World-model predictor depth."""
+    policy_steps: int = 1500
     """Policy optimisation steps."""
-    policy_batch_size: int = 128
+    policy_batch_size: int = 64
     """Policy batch size."""
+    policy_model: dict = field(default_factory=dict)
+    """Overrides of the policy's embedded preset (``PolicyTrainingConfig.model_overrides``)."""
+    mppi: dict = field(default_factory=dict)
+    """Overrides of the paper's MPPI hyper-parameters (``MPPIConfig`` fields)."""
     windows: int = 240
     """Open-loop evaluation windows (validation split)."""
     seeds: tuple[int, ...] = (0, 1, 2)
@@ -61,8 +69,12 @@ class Budget:
             episodes=24,
             wm_steps=4,
             wm_batch_size=8,
+            wm_width=16,
+            wm_depth=1,
             policy_steps=4,
             policy_batch_size=8,
+            policy_model={"transformer": {"dim": 16, "depth": 1, "heads": 2}},
+            mppi={"num_samples": 8, "iterations": 2},
             windows=6,
             seeds=(0,),
             closed_loop_episodes=2,
@@ -113,6 +125,9 @@ class PlanCastConfig:
     """Seed of data generation, training and evaluation."""
     device: str = "cpu"
     """Device for encoding, training and planning."""
+    threads: int | None = 1
+    """CPU threads for torch (None: torch's default). One thread is the fastest on small,
+    shared CPUs: the models are small and extra threads mostly spin."""
     budget: Budget = field(default_factory=Budget)
     """Work per stage."""
     progress: bool = True
@@ -125,6 +140,8 @@ class PlanCastConfig:
             raise ValueError(f"format={self.format!r} needs --data PATH")
         if self.data is not None and not Path(self.data).exists():
             raise FileNotFoundError(f"data: {self.data} does not exist")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads: expected None or >= 1, found {self.threads}")
 
     @property
     def encoder_name(self) -> str:
@@ -199,7 +216,14 @@ def prepare_world_model(config: PlanCastConfig, store: EpisodeStore, cache_dir: 
 
     out = Path(config.out) / "world_model"
     n, d = _tokens_shape(cache_dir)
-    predictor_config = PredictorConfig(num_tokens=n, token_dim=d)
+    predictor_config = PredictorConfig(
+        num_tokens=n,
+        token_dim=d,
+        width=config.budget.wm_width,
+        depth=config.budget.wm_depth,
+        mlp_ratio=2.0,
+        action_hidden=config.budget.wm_width,
+    )
     checkpoint = out / "checkpoint.pt"
     if not _finished(checkpoint, config.budget.wm_steps):
         _log(config, "training the world model")
@@ -211,7 +235,7 @@ def prepare_world_model(config: PlanCastConfig, store: EpisodeStore, cache_dir: 
             trainer_config=TrainerConfig(
                 steps=config.budget.wm_steps,
                 batch_size=config.budget.wm_batch_size,
-                lr=1e-3,
+                lr=2e-3,
                 warmup_steps=min(100, config.budget.wm_steps // 10),
                 out_dir=str(out),
                 seed=config.seed,
@@ -252,7 +276,9 @@ def prepare_policy(config: PlanCastConfig, store: EpisodeStore, cache, generator
                 exp_name="policy",
             ),
             config=PolicyTrainingConfig(
-                text_encoder=config.text_encoder, text_weights=config.text_weights
+                text_encoder=config.text_encoder,
+                text_weights=config.text_weights,
+                model_overrides=dict(config.budget.policy_model),
             ),
         )
     return load_policy(checkpoint, device=config.device, generator=generator)
@@ -285,6 +311,8 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
     from pijepa_trl.planners import MPPIConfig
     from pijepa_trl.world_model import JEPAWorldModelEnv
 
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
     t0 = time.perf_counter()
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -312,9 +340,10 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
         raise ValueError("cross-encoder planning needs a policy with history=1")
 
     wm_env = JEPAWorldModelEnv(predictor=predictor)
-    context, horizon = predictor.config.window, MPPIConfig().horizon
+    mppi = MPPIConfig(**config.budget.mppi)
+    context, horizon = predictor.config.window, mppi.horizon
     methods, timed_policy = build_methods(
-        wm_env=wm_env, policy=policy, wm_normalizer=wm_normalizer, generator=generator
+        wm_env=wm_env, policy=policy, wm_normalizer=wm_normalizer, generator=generator, mppi=mppi
     )
 
     # Open loop (the paper's protocol).
