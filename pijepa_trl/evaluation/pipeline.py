@@ -39,9 +39,9 @@ class Budget:
     """World-model optimisation steps."""
     wm_batch_size: int = 32
     """World-model batch size."""
-    wm_width: int = 128
+    wm_width: int = 64
     """World-model predictor width."""
-    wm_depth: int = 4
+    wm_depth: int = 3
     """World-model predictor depth."""
     policy_steps: int = 1500
     """Policy optimisation steps."""
