@@ -133,3 +133,21 @@ def quiet_transformers() -> Iterator[None]:
     finally:
         if was_enabled:
             hf_logging.enable_progress_bar()
+
+
+def arch_config(name: str, overrides: dict, *, archs: Mapping[str, dict], config_cls, family: str):
+    """``config_cls`` for architecture ``name`` of ``archs``, with backbone ``overrides``.
+
+    Raises a ``ValueError`` naming the unknown model or the unknown options.
+    """
+    from dataclasses import fields
+
+    if name not in archs:
+        raise ValueError(f"unknown {family} model {name!r}; expected one of {sorted(archs)}")
+    allowed = {f.name for f in fields(config_cls)}
+    unknown = sorted(set(overrides) - allowed)
+    if unknown:
+        raise ValueError(
+            f"encoder {name!r}: unknown options {unknown}; backbone options are {sorted(allowed)}"
+        )
+    return config_cls(**{**archs[name], **overrides})

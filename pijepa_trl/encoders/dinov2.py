@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pijepa_trl.encoders.checkpoints import (
+    arch_config,
     load_exact,
     quiet_transformers,
     read_state_dict,
@@ -261,15 +262,9 @@ def hf_to_official(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def _config_for(name: str, overrides: dict) -> DINOv2Config:
-    if name not in DINOV2_ARCHS:
-        raise ValueError(f"unknown DINOv2 model {name!r}; expected one of {sorted(DINOV2_ARCHS)}")
-    allowed = {f.name for f in fields(DINOv2Config)}
-    unknown = sorted(set(overrides) - allowed)
-    if unknown:
-        raise ValueError(
-            f"encoder {name!r}: unknown options {unknown}; backbone options are {sorted(allowed)}"
-        )
-    return DINOv2Config(**{**DINOV2_ARCHS[name], **overrides})
+    return arch_config(
+        name, overrides, archs=DINOV2_ARCHS, config_cls=DINOv2Config, family="DINOv2"
+    )
 
 
 def _hf_config(folder: Path, expected: DINOv2Config, name: str) -> tuple[DINOv2Config, str]:

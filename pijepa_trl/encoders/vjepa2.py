@@ -28,13 +28,14 @@ from __future__ import annotations
 import json
 import os
 import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
 
 from pijepa_trl.encoders.checkpoints import (
+    arch_config,
     load_exact,
     quiet_transformers,
     read_state_dict,
@@ -212,15 +213,9 @@ def hf_to_official(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def _config_for(name: str, overrides: dict) -> VJEPA2Config:
-    if name not in VJEPA2_ARCHS:
-        raise ValueError(f"unknown V-JEPA 2 model {name!r}; expected one of {sorted(VJEPA2_ARCHS)}")
-    allowed = {f.name for f in fields(VJEPA2Config)}
-    unknown = sorted(set(overrides) - allowed)
-    if unknown:
-        raise ValueError(
-            f"encoder {name!r}: unknown options {unknown}; backbone options are {sorted(allowed)}"
-        )
-    return VJEPA2Config(**{**VJEPA2_ARCHS[name], **overrides})
+    return arch_config(
+        name, overrides, archs=VJEPA2_ARCHS, config_cls=VJEPA2Config, family="V-JEPA 2"
+    )
 
 
 def _check_hf_config(folder: Path, expected: VJEPA2Config, name: str) -> None:
