@@ -28,3 +28,13 @@ def make_predictor(*, window=3, depth=2, seed=0, scale=0.3, **kw):
 @pytest.fixture
 def predictor():
     return make_predictor()
+
+
+@pytest.fixture(autouse=True)
+def _single_thread():
+    """Tiny models gain nothing from intra-op threads, and on a busy 2-core machine
+    OpenMP waits make each op ~40x slower; restored after each test."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
