@@ -57,6 +57,12 @@ def register(subparsers) -> None:
     g.add_argument("--grad-clip", type=float, default=tc.grad_clip)
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--device", default="cpu")
+    g.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch intra-op threads (default: torch's); 1 is much faster on a busy 2-core machine",
+    )
     g.add_argument("--logger", default="csv", choices=("csv", "tensorboard", "none"))
     g.add_argument("--log-every", type=int, default=50)
     g.add_argument("--eval-every", type=int, default=0)
@@ -78,6 +84,10 @@ def run_train_wm(args: argparse.Namespace) -> int:
     from pijepa_trl.world_model.loss import WorldModelLossConfig
     from pijepa_trl.world_model.train import WorldModelEvalConfig, train_world_model
 
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
     n, d = FeatureCache(args.cache).tokens_shape
     predictor = PredictorConfig(
         num_tokens=n,
