@@ -39,10 +39,10 @@ class Budget:
     """World-model optimisation steps."""
     wm_batch_size: int = 32
     """World-model batch size."""
-    wm_width: int = 64
-    """World-model predictor width."""
-    wm_depth: int = 3
-    """World-model predictor depth."""
+    wm_width: int | None = None
+    """World-model predictor width (None: ``PredictorConfig``'s embedded default)."""
+    wm_depth: int | None = None
+    """World-model predictor depth (None: ``PredictorConfig``'s embedded default)."""
     policy_steps: int = 1500
     """Policy optimisation steps."""
     policy_batch_size: int = 64
@@ -57,6 +57,8 @@ class Budget:
     """Planner seeds per window."""
     closed_loop_episodes: int = 32
     """Closed-loop NavWorld tasks per method."""
+    closed_loop_methods: tuple[str, ...] = ("Octo", "PiJEPA")
+    """Methods driven closed loop (each replans every step; MPPI-based ones cost the most)."""
     latency_repeats: int = 5
     """Timed plans per method (after 2 warm-up plans)."""
     report_starts: int | None = None
@@ -78,6 +80,7 @@ class Budget:
             windows=6,
             seeds=(0,),
             closed_loop_episodes=2,
+            closed_loop_methods=("Octo", "MPPI", "Octo-WM", "PiJEPA"),
             latency_repeats=1,
             report_starts=6,
         )
@@ -89,6 +92,13 @@ class Budget:
         if self.windows < 1 or not self.seeds:
             raise ValueError(
                 f"windows and seeds: expected >= 1 and non-empty, found {self.windows}, {self.seeds}"
+            )
+        from pijepa_trl.evaluation.methods import METHODS
+
+        unknown = sorted(set(self.closed_loop_methods) - set(METHODS))
+        if unknown:
+            raise ValueError(
+                f"closed_loop_methods: unknown {unknown}; expected names from {METHODS}"
             )
         if self.closed_loop_episodes < 0 or self.latency_repeats < 1:
             raise ValueError(
@@ -210,20 +220,17 @@ def prepare_features(config: PlanCastConfig, store: EpisodeStore, name: str, wei
 
 def prepare_world_model(config: PlanCastConfig, store: EpisodeStore, cache_dir: Path):
     """Train the world model (or load it when its checkpoint exists)."""
-    from pijepa_trl.training import TrainerConfig
     from pijepa_trl.world_model import PredictorConfig, WorldModelLossConfig
     from pijepa_trl.world_model.train import load_world_model, train_world_model
 
     out = Path(config.out) / "world_model"
     n, d = _tokens_shape(cache_dir)
-    predictor_config = PredictorConfig(
-        num_tokens=n,
-        token_dim=d,
-        width=config.budget.wm_width,
-        depth=config.budget.wm_depth,
-        mlp_ratio=2.0,
-        action_hidden=config.budget.wm_width,
-    )
+    sizes = {}
+    if config.budget.wm_width is not None:
+        sizes.update(width=config.budget.wm_width, action_hidden=config.budget.wm_width)
+    if config.budget.wm_depth is not None:
+        sizes.update(depth=config.budget.wm_depth)
+    predictor_config = PredictorConfig(num_tokens=n, token_dim=d, **sizes)
     checkpoint = out / "checkpoint.pt"
     if not _finished(checkpoint, config.budget.wm_steps):
         _log(config, "training the world model")
@@ -232,17 +239,12 @@ def prepare_world_model(config: PlanCastConfig, store: EpisodeStore, cache_dir: 
             cache=cache_dir,
             predictor_config=predictor_config,
             loss_config=WorldModelLossConfig(context=predictor_config.window),
-            trainer_config=TrainerConfig(
+            trainer_config=_trainer_config(
+                config,
                 steps=config.budget.wm_steps,
                 batch_size=config.budget.wm_batch_size,
                 lr=2e-3,
-                warmup_steps=min(100, config.budget.wm_steps // 10),
-                out_dir=str(out),
-                seed=config.seed,
-                device=config.device,
-                progress=config.progress,
-                ckpt_every=500,
-                exp_name="world_model",
+                out=out,
             ),
         )
     predictor, normalizer, extras = load_world_model(
@@ -254,7 +256,6 @@ def prepare_world_model(config: PlanCastConfig, store: EpisodeStore, cache_dir: 
 def prepare_policy(config: PlanCastConfig, store: EpisodeStore, cache, generator):
     """Train the policy (or load it when its checkpoint exists)."""
     from pijepa_trl.policy.train import PolicyTrainingConfig, load_policy, train_policy
-    from pijepa_trl.training import TrainerConfig
 
     out = Path(config.out) / "policy"
     checkpoint = out / "checkpoint.pt"
@@ -263,17 +264,12 @@ def prepare_policy(config: PlanCastConfig, store: EpisodeStore, cache, generator
         train_policy(
             store=store,
             cache=cache,
-            trainer_config=TrainerConfig(
+            trainer_config=_trainer_config(
+                config,
                 steps=config.budget.policy_steps,
                 batch_size=config.budget.policy_batch_size,
                 lr=1e-3,
-                warmup_steps=min(100, config.budget.policy_steps // 10),
-                out_dir=str(out),
-                seed=config.seed,
-                device=config.device,
-                progress=config.progress,
-                ckpt_every=500,
-                exp_name="policy",
+                out=out,
             ),
             config=PolicyTrainingConfig(
                 text_encoder=config.text_encoder,
@@ -282,6 +278,24 @@ def prepare_policy(config: PlanCastConfig, store: EpisodeStore, cache, generator
             ),
         )
     return load_policy(checkpoint, device=config.device, generator=generator)
+
+
+def _trainer_config(config: PlanCastConfig, *, steps: int, batch_size: int, lr: float, out: Path):
+    """The shared trainer's settings for one stage: warm-up, checkpoints, logging under ``out``."""
+    from pijepa_trl.training import TrainerConfig
+
+    return TrainerConfig(
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        warmup_steps=min(100, steps // 10),
+        out_dir=str(out),
+        seed=config.seed,
+        device=config.device,
+        progress=config.progress,
+        ckpt_every=500,
+        exp_name=out.name,
+    )
 
 
 def _tokens_shape(cache_dir: Path) -> tuple[int, int]:
@@ -466,6 +480,7 @@ def _closed_loop(config, methods, encoder, wm_normalizer, context, generator, st
             planner=method, encoder=encoder, normalizer=wm_normalizer, context=context
         )
         for name, method in methods.items()
+        if name in config.budget.closed_loop_methods
     }
     _log(config, f"closed loop: {n} NavWorld tasks per method")
     results = run_closed_loop(

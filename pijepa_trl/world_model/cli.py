@@ -38,7 +38,7 @@ def register(subparsers) -> None:
     g.add_argument(
         "--window", type=int, default=pc.window, help="frames attended (also the context)"
     )
-    g.add_argument("--mlp-ratio", type=float, default=2.0)
+    g.add_argument("--mlp-ratio", type=float, default=pc.mlp_ratio)
     g.add_argument("--action-hidden", type=int, default=pc.action_hidden)
     g = p.add_argument_group("loss")
     g.add_argument(

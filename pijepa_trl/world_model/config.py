@@ -22,9 +22,9 @@ class PredictorConfig:
     """n: spatial tokens per frame (the encoder's tokens_shape[0])."""
     token_dim: int = 64
     """d: dimension of each latent token (the encoder's tokens_shape[1])."""
-    width: int = 128
+    width: int = 64
     """D: transformer width the tokens are projected to."""
-    depth: int = 4
+    depth: int = 3
     """Number of transformer blocks."""
     heads: int = 4
     """Attention heads per block."""
@@ -32,9 +32,9 @@ class PredictorConfig:
     """w: frames a token attends to (its own and the w-1 before); also the env's context length."""
     action_dim: int = 4
     """A: action dimension (dx, dy, sin dpsi, cos dpsi), normalised local frame."""
-    action_hidden: int = 128
+    action_hidden: int = 64
     """Hidden width of the action encoder MLP A_psi."""
-    mlp_ratio: float = 4.0
+    mlp_ratio: float = 2.0
     """Hidden width of each block's MLP as a multiple of ``width``."""
     predict_delta: bool = True
     """Predict z_{t+1} - z_t (so the untrained model copies the last frame) instead of z_{t+1}."""

@@ -53,6 +53,21 @@ from pijepa_trl.world_model.config import PredictorConfig
 _MODS_PER_BLOCK = 6
 
 
+def biased_attention(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor
+) -> torch.Tensor:
+    """softmax(q k^T / sqrt(Dh) + bias) v for q (B, h, Lq, Dh), k, v (B, h, Lk, Dh), bias (h, Lq, Lk).
+
+    On CPU two batched matmuls are about 4x faster than ``scaled_dot_product_attention``
+    with an additive mask at these sizes (tens of tokens, head_dim 16-32, measured with
+    torch 2.13); elsewhere the fused kernel is used.
+    """
+    if q.device.type != "cpu":
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
+    logits = torch.matmul(q, k.transpose(-1, -2)) * (q.shape[-1] ** -0.5) + bias  # (B, h, Lq, Lk)
+    return torch.matmul(logits.softmax(dim=-1), v)
+
+
 class _Block(nn.Module):
     """Pre-norm transformer block with AdaLN-Zero modulation and a KV cache."""
 
@@ -86,7 +101,7 @@ class _Block(nn.Module):
         q, k, v = qkv.unbind(0)  # (B, h, T*n, Dh)
         k = torch.cat((kv[0], k), dim=2)  # (B, h, Lc+T*n, Dh)
         v = torch.cat((kv[1], v), dim=2)
-        att = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # (B, h, T*n, Dh)
+        att = biased_attention(q, k, v, bias)  # (B, h, T*n, Dh)
         att = att.transpose(1, 2).reshape(B, T, n, D)
         x = x + gate1 * self.proj(att)
         x = x + gate2 * self.mlp(self.norm2(x) * (1 + scale2) + shift2)

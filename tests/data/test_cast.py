@@ -56,9 +56,8 @@ def test_import_matches_expected(cast_store):
 
 
 def test_resume_skips_and_overwrite(cast_store, tmp_path, monkeypatch):
-    from tests.data.datahelpers import CAST_MINI
-
     from pijepa_trl.data.rlds import RLDSDataset
+    from tests.data.datahelpers import CAST_MINI
 
     cf = ["cast_counterfactual_dataset"]
     first = import_cast(CAST_MINI, tmp_path, datasets=cf, progress=False)

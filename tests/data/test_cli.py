@@ -3,13 +3,13 @@ from __future__ import annotations
 import json
 
 import numpy as np
+
+from pijepa_trl.cli import main
+from pijepa_trl.data.gnm import write_gnm_trajectory
 from tests.data.datahelpers import (
     cast_mini_dir,
     random_walk,
 )
-
-from pijepa_trl.cli import main
-from pijepa_trl.data.gnm import write_gnm_trajectory
 
 
 def test_data_import_and_info_cast(tmp_path, capsys):

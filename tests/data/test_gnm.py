@@ -4,7 +4,6 @@ import pickle
 
 import numpy as np
 import pytest
-from tests.data.datahelpers import random_walk
 
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import (
@@ -14,6 +13,7 @@ from pijepa_trl.data.gnm import (
     load_traj_data,
     write_gnm_trajectory,
 )
+from tests.data.datahelpers import random_walk
 
 
 def _write_dataset(root, lengths, size=(24, 32), seed=0):

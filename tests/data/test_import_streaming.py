@@ -5,10 +5,10 @@ import tracemalloc
 
 import numpy as np
 import pytest
-from tests.data.datahelpers import cast_like_dataset
 
 from pijepa_trl.data.cast import import_cast
 from pijepa_trl.data.episodes import EpisodeStore
+from tests.data.datahelpers import cast_like_dataset
 
 
 def test_import_larger_than_budget_streams(tmp_path):

@@ -2,10 +2,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tests.data.datahelpers import build_store
 
 from pijepa_trl.data.mixture import MixtureSampler
 from pijepa_trl.data.windows import WindowSampler, window_frames
+from tests.data.datahelpers import build_store
 
 
 @pytest.mark.parametrize("batch_size", [0, 1, 7, 500])

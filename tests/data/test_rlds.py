@@ -6,12 +6,12 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from tests.data.datahelpers import cast_mini_dir
 
 from pijepa_trl.data.crc32c import _raw_scalar, crc32c, masked_crc32c
 from pijepa_trl.data.example_proto import decode_packed_varints, encode_example, parse_example
 from pijepa_trl.data.rlds import RLDSDataset, read_episodes
 from pijepa_trl.data.tfrecord import TFRecordError, count_records, read_records, write_records
+from tests.data.datahelpers import cast_mini_dir
 
 
 @pytest.mark.parametrize("n", [0, 1, 4, 5, 100, 2048, 2049, 5000, 70001])

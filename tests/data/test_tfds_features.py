@@ -8,6 +8,9 @@ import cv2
 import numpy as np
 import pytest
 import torch
+
+from pijepa_trl.data.rlds import RLDSDataset, read_episodes
+from pijepa_trl.data.tfds_features import parse_features
 from tests.data.datahelpers import (
     TEXT,
     dataset_feature,
@@ -16,9 +19,6 @@ from tests.data.datahelpers import (
     tensor_feature,
     write_tfds_dataset,
 )
-
-from pijepa_trl.data.rlds import RLDSDataset, read_episodes
-from pijepa_trl.data.tfds_features import parse_features
 
 
 def _png(img):

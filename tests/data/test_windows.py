@@ -3,7 +3,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from tests.data.datahelpers import build_store
 
 from pijepa_trl.data.windows import (
     WindowSampler,
@@ -16,6 +15,7 @@ from pijepa_trl.data.windows import (
     window_poses,
 )
 from pijepa_trl.geometry import actions_to_poses, relative_poses
+from tests.data.datahelpers import build_store
 
 
 @pytest.fixture

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tests.planners.conftest import make_state
-from tests.planners.test_priors import WM_NORM, FakePolicy, policy_td
 
 from pijepa_trl import keys
 from pijepa_trl.planners import OctoBaseline, OctoWMBaseline, PolicyPrior, PolicyPriorMPPIPlanner
 from pijepa_trl.planners.testing import FastLinearLatentEnv, LinearLatentEnv
+from tests.planners.conftest import make_state
+from tests.planners.test_priors import WM_NORM, FakePolicy, policy_td
 
 
 def env_and_td(batch, fast=True):

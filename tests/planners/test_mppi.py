@@ -6,12 +6,12 @@ import math
 
 import pytest
 import torch
-from tests.planners.conftest import make_state
 from tensordict import TensorDict
 
 from pijepa_trl import keys
 from pijepa_trl.planners import GaussianPrior, MPPIConfig, PolicyPriorMPPIPlanner
 from pijepa_trl.planners.testing import FastLinearLatentEnv, LinearLatentEnv
+from tests.planners.conftest import make_state
 
 
 def gen(seed=0):

@@ -6,7 +6,6 @@ import math
 
 import pytest
 import torch
-from tests.planners.conftest import make_state
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 
@@ -25,6 +24,7 @@ from pijepa_trl.policy import OctoPolicy, OctoPolicyModule
 from pijepa_trl.policy.diffusion import DiffusionHeadConfig
 from pijepa_trl.policy.model import OctoPolicyConfig
 from pijepa_trl.policy.transformer import TransformerConfig
+from tests.planners.conftest import make_state
 
 WM_NORM = BoundsNormalizer(
     low=torch.tensor([0.0, -0.3, -0.5, 0.8]), high=torch.tensor([0.4, 0.3, 0.5, 1.0])

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tests.planners.conftest import make_state
 
 from pijepa_trl.planners import candidate_costs, generic_candidate_costs, has_fast_path
 from pijepa_trl.planners.testing import FastLinearLatentEnv, LinearLatentEnv
+from tests.planners.conftest import make_state
 
 
 @pytest.mark.parametrize("batch", [(), (2,), (2, 3)])

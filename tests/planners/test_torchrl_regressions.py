@@ -11,12 +11,12 @@ import warnings
 
 import pytest
 import torch
-from tests.planners.conftest import make_state
 from torchrl.modules import CEMPlanner, MPPIPlanner
 
 from pijepa_trl import keys
 from pijepa_trl.planners import MPPIConfig, PolicyPriorMPPIPlanner, generic_candidate_costs
 from pijepa_trl.planners.testing import LinearLatentEnv, RolloutAdvantage
+from tests.planners.conftest import make_state
 
 
 def torchrl_mppi(env, top_k=4):
