@@ -46,10 +46,8 @@ PRIOR_STD = (PLANNER, "prior_std")  # (..., H, A) initial sampling std, after cl
 IS_INIT = "is_init"
 
 # Policy training batches, under ("policy", ...)
-POLICY_TARGET = (
-    POLICY,
-    "target_chunk",
-)  # (..., H, 4) normalised start-frame chunk (diffusion target)
+# (..., H, 4) normalised start-frame chunk (the diffusion target)
+POLICY_TARGET = (POLICY, "target_chunk")
 HISTORY_MASK = (POLICY, "history_mask")  # (..., w) bool, False for padded history frames
 
 # World-model env state: the predictor's KV cache of the context frames before the last
