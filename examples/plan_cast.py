@@ -46,6 +46,9 @@ def parse_args(argv: list[str] | None = None) -> PlanCastConfig:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's default)")
+    p.add_argument(
+        "--serial-training", action="store_true", help="train WM and policy one after the other"
+    )
     p.add_argument("--smoke", action="store_true", help="tiny budget (a quick check, not results)")
     p.add_argument("--windows", type=int, default=None, help="open-loop windows")
     p.add_argument("--closed-loop-episodes", type=int, default=None)
@@ -71,6 +74,7 @@ def parse_args(argv: list[str] | None = None) -> PlanCastConfig:
         seed=a.seed,
         device=a.device,
         threads=a.threads or None,
+        parallel_training=not a.serial_training,
         budget=budget,
         progress=not a.quiet,
     )

@@ -135,6 +135,8 @@ class PlanCastConfig:
     """Seed of data generation, training and evaluation."""
     device: str = "cpu"
     """Device for encoding, training and planning."""
+    parallel_training: bool = True
+    """Train the world model and the policy at once, in two processes."""
     threads: int | None = 1
     """CPU threads for torch (None: torch's default). One thread is the fastest on small,
     shared CPUs: the models are small and extra threads mostly spin."""
@@ -218,66 +220,119 @@ def prepare_features(config: PlanCastConfig, store: EpisodeStore, name: str, wei
     return encoder, cache
 
 
-def prepare_world_model(config: PlanCastConfig, store: EpisodeStore, cache_dir: Path):
-    """Train the world model (or load it when its checkpoint exists)."""
-    from pijepa_trl.world_model import PredictorConfig, WorldModelLossConfig
-    from pijepa_trl.world_model.train import load_world_model, train_world_model
+def _predictor_config(config: PlanCastConfig, cache_dir: Path):
+    from pijepa_trl.world_model import PredictorConfig
 
-    out = Path(config.out) / "world_model"
     n, d = _tokens_shape(cache_dir)
     sizes = {}
     if config.budget.wm_width is not None:
         sizes.update(width=config.budget.wm_width, action_hidden=config.budget.wm_width)
     if config.budget.wm_depth is not None:
         sizes.update(depth=config.budget.wm_depth)
-    predictor_config = PredictorConfig(num_tokens=n, token_dim=d, **sizes)
-    checkpoint = out / "checkpoint.pt"
-    if not _finished(checkpoint, config.budget.wm_steps):
-        _log(config, "training the world model")
-        train_world_model(
-            data=store.root,
-            cache=cache_dir,
-            predictor_config=predictor_config,
-            loss_config=WorldModelLossConfig(context=predictor_config.window),
-            trainer_config=_trainer_config(
-                config,
-                steps=config.budget.wm_steps,
-                batch_size=config.budget.wm_batch_size,
-                lr=2e-3,
-                out=out,
-            ),
-        )
-    predictor, normalizer, extras = load_world_model(
-        checkpoint, expected_config=predictor_config, map_location=config.device
+    return PredictorConfig(num_tokens=n, token_dim=d, **sizes)
+
+
+def train_world_model_stage(config: PlanCastConfig, store_root: Path, cache_dir: Path) -> None:
+    """Train the world model into ``out/world_model`` unless a finished checkpoint is there."""
+    from pijepa_trl.world_model import WorldModelLossConfig
+    from pijepa_trl.world_model.train import train_world_model
+
+    out = Path(config.out) / "world_model"
+    if _finished(out / "checkpoint.pt", config.budget.wm_steps):
+        return
+    _set_threads(config)
+    _log(config, "training the world model")
+    predictor_config = _predictor_config(config, cache_dir)
+    train_world_model(
+        data=store_root,
+        cache=cache_dir,
+        predictor_config=predictor_config,
+        loss_config=WorldModelLossConfig(context=predictor_config.window),
+        trainer_config=_trainer_config(
+            config,
+            steps=config.budget.wm_steps,
+            batch_size=config.budget.wm_batch_size,
+            lr=2e-3,
+            out=out,
+        ),
     )
-    return predictor, normalizer, extras
 
 
-def prepare_policy(config: PlanCastConfig, store: EpisodeStore, cache, generator):
-    """Train the policy (or load it when its checkpoint exists)."""
-    from pijepa_trl.policy.train import PolicyTrainingConfig, load_policy, train_policy
+def train_policy_stage(config: PlanCastConfig, store_root: Path, cache_dir: Path) -> None:
+    """Train the policy into ``out/policy`` unless a finished checkpoint is there."""
+    from pijepa_trl.encoders.cache import FeatureCache
+    from pijepa_trl.policy.train import PolicyTrainingConfig, train_policy
 
     out = Path(config.out) / "policy"
-    checkpoint = out / "checkpoint.pt"
-    if not _finished(checkpoint, config.budget.policy_steps):
-        _log(config, "training the policy")
-        train_policy(
-            store=store,
-            cache=cache,
-            trainer_config=_trainer_config(
-                config,
-                steps=config.budget.policy_steps,
-                batch_size=config.budget.policy_batch_size,
-                lr=1e-3,
-                out=out,
-            ),
-            config=PolicyTrainingConfig(
-                text_encoder=config.text_encoder,
-                text_weights=config.text_weights,
-                model_overrides=dict(config.budget.policy_model),
-            ),
-        )
-    return load_policy(checkpoint, device=config.device, generator=generator)
+    if _finished(out / "checkpoint.pt", config.budget.policy_steps):
+        return
+    _set_threads(config)
+    _log(config, "training the policy")
+    store = EpisodeStore(store_root)
+    train_policy(
+        store=store,
+        cache=FeatureCache(cache_dir, store=store),
+        trainer_config=_trainer_config(
+            config,
+            steps=config.budget.policy_steps,
+            batch_size=config.budget.policy_batch_size,
+            lr=1e-3,
+            out=out,
+        ),
+        config=PolicyTrainingConfig(
+            text_encoder=config.text_encoder,
+            text_weights=config.text_weights,
+            model_overrides=dict(config.budget.policy_model),
+        ),
+    )
+
+
+def train_stages(
+    config: PlanCastConfig, store_root: Path, wm_cache: Path, policy_cache: Path
+) -> None:
+    """Train the world model and the policy, side by side in two processes when allowed.
+
+    The two trainings are independent and each uses ``config.threads`` threads,
+    so on a 2-core CPU running them at once halves the wall-clock time.
+    """
+    jobs = [
+        (train_world_model_stage, wm_cache),
+        (train_policy_stage, policy_cache),
+    ]
+    if not config.parallel_training:
+        for fn, cache in jobs:
+            fn(config, store_root, cache)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    context = multiprocessing.get_context("spawn")  # no forked torch state in the workers
+    with ProcessPoolExecutor(max_workers=2, mp_context=context) as pool:
+        futures = [pool.submit(fn, config, store_root, cache) for fn, cache in jobs]
+        for future in futures:
+            future.result()  # re-raises a worker's error here
+
+
+def load_models(config: PlanCastConfig, wm_cache: Path, generator: torch.Generator):
+    """(predictor, world-model normaliser, policy module) from the trained checkpoints."""
+    from pijepa_trl.policy.train import load_policy
+    from pijepa_trl.world_model.train import load_world_model
+
+    out = Path(config.out)
+    predictor, normalizer, _ = load_world_model(
+        out / "world_model" / "checkpoint.pt",
+        expected_config=_predictor_config(config, wm_cache),
+        map_location=config.device,
+    )
+    policy = load_policy(
+        out / "policy" / "checkpoint.pt", device=config.device, generator=generator
+    )
+    return predictor, normalizer, policy
+
+
+def _set_threads(config: PlanCastConfig) -> None:
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
 
 
 def _trainer_config(config: PlanCastConfig, *, steps: int, batch_size: int, lr: float, out: Path):
@@ -325,8 +380,7 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
     from pijepa_trl.planners import MPPIConfig
     from pijepa_trl.world_model import JEPAWorldModelEnv
 
-    if config.threads is not None:
-        torch.set_num_threads(config.threads)
+    _set_threads(config)
     t0 = time.perf_counter()
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -341,14 +395,15 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
     stage_times = {"data_and_features_s": time.perf_counter() - t0}
 
     t = time.perf_counter()
-    predictor, wm_normalizer, _ = prepare_world_model(
-        config, store, Path(config.out) / "features" / config.encoder_name
+    features = Path(config.out) / "features"
+    train_stages(
+        config, store.root, features / config.encoder_name, features / config.policy_encoder_name
     )
-    stage_times["world_model_s"] = time.perf_counter() - t
+    stage_times["training_s"] = time.perf_counter() - t
     generator = torch.Generator().manual_seed(config.seed)
-    t = time.perf_counter()
-    policy = prepare_policy(config, store, policy_cache, generator)
-    stage_times["policy_s"] = time.perf_counter() - t
+    predictor, wm_normalizer, policy = load_models(
+        config, features / config.encoder_name, generator
+    )
     predictor = predictor.to(config.device)
     if config.cross_encoder and policy.policy.config.history != 1:
         raise ValueError("cross-encoder planning needs a policy with history=1")
@@ -506,8 +561,10 @@ __all__ = [
     "PlanCastConfig",
     "config_dict",
     "prepare_features",
-    "prepare_policy",
+    "load_models",
     "prepare_store",
-    "prepare_world_model",
+    "train_policy_stage",
+    "train_stages",
+    "train_world_model_stage",
     "run_plan_cast",
 ]
