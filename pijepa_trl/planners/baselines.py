@@ -44,7 +44,33 @@ def _in_keys(prior: PolicyPrior, env: EnvBase | None) -> list:
     return found
 
 
-class OctoWMBaseline(TensorDictModuleBase):
+class _PolicySampleBaseline(TensorDictModuleBase):
+    """What both baselines hold: the policy prior, an optional world-model env, H, the generator."""
+
+    def __init__(
+        self,
+        *,
+        prior: PolicyPrior,
+        env: EnvBase | None,
+        horizon: int,
+        generator: torch.Generator | None,
+        generic_cost: str,
+        action_key,
+    ) -> None:
+        super().__init__()
+        if not isinstance(prior, PolicyPrior):
+            raise ValueError(f"prior: expected a PolicyPrior, found {type(prior).__name__}")
+        self.prior = prior
+        self.env = env
+        self.horizon = _check_horizon(horizon)
+        self.generator = generator
+        self.generic_cost = generic_cost
+        self.action_key = action_key
+        self.action_shape = tuple(env.action_spec.shape) if env is not None else None
+        self.in_keys = _in_keys(prior, env)
+
+
+class OctoWMBaseline(_PolicySampleBaseline):
     """Score the N_pi policy samples with the world model; return the cheapest.
 
     Args:
@@ -66,17 +92,14 @@ class OctoWMBaseline(TensorDictModuleBase):
         generic_cost: str = "terminal",
         action_key=keys.ACTION,
     ) -> None:
-        super().__init__()
-        if not isinstance(prior, PolicyPrior):
-            raise ValueError(f"prior: expected a PolicyPrior, found {type(prior).__name__}")
-        self.env = env
-        self.prior = prior
-        self.horizon = _check_horizon(horizon)
-        self.generator = generator
-        self.generic_cost = generic_cost
-        self.action_key = action_key
-        self.action_shape = tuple(env.action_spec.shape)
-        self.in_keys = _in_keys(prior, env)
+        super().__init__(
+            prior=prior,
+            env=env,
+            horizon=horizon,
+            generator=generator,
+            generic_cost=generic_cost,
+            action_key=action_key,
+        )
         self.out_keys = [action_key, *_DIAGNOSTICS, *_COSTS]
 
     @torch.no_grad()
@@ -105,7 +128,7 @@ class OctoWMBaseline(TensorDictModuleBase):
         )
 
 
-class OctoBaseline(TensorDictModuleBase):
+class OctoBaseline(_PolicySampleBaseline):
     """The policy alone: the mean of its transformed, normalised samples.
 
     Args:
@@ -127,17 +150,14 @@ class OctoBaseline(TensorDictModuleBase):
         generic_cost: str = "terminal",
         action_key=keys.ACTION,
     ) -> None:
-        super().__init__()
-        if not isinstance(prior, PolicyPrior):
-            raise ValueError(f"prior: expected a PolicyPrior, found {type(prior).__name__}")
-        self.prior = prior
-        self.env = env
-        self.horizon = _check_horizon(horizon)
-        self.generator = generator
-        self.generic_cost = generic_cost
-        self.action_key = action_key
-        self.action_shape = tuple(env.action_spec.shape) if env is not None else None
-        self.in_keys = _in_keys(prior, env)
+        super().__init__(
+            prior=prior,
+            env=env,
+            horizon=horizon,
+            generator=generator,
+            generic_cost=generic_cost,
+            action_key=action_key,
+        )
         self.out_keys = [action_key, *_DIAGNOSTICS, *(_COSTS if env is not None else [])]
 
     @torch.no_grad()

@@ -94,20 +94,8 @@ def _train_policy(args: argparse.Namespace) -> int:
         text_weights=args.text_weights,
         preload=not args.no_preload,
     )
-    trainer_config = TrainerConfig(
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
-        warmup_steps=min(args.warmup_steps, args.steps),
-        grad_clip=args.grad_clip,
-        log_every=args.log_every,
-        eval_every=args.eval_every,
-        ckpt_every=args.ckpt_every,
-        out_dir=args.out,
-        seed=args.seed,
-        device=args.device,
-        logger=args.logger,
+    trainer_config = TrainerConfig.from_cli(
+        args,
         exp_name="policy",
         progress=not args.no_progress,
         resume=not args.no_resume,

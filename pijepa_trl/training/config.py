@@ -95,3 +95,28 @@ class TrainerConfig:
                 f"stop_after: expected None or in [1, steps={self.steps}], found {self.stop_after!r}"
             )
         self.betas = tuple(float(b) for b in self.betas)
+
+    @classmethod
+    def from_cli(cls, args, **overrides) -> TrainerConfig:
+        """Build from the optimisation flags the training subcommands share.
+
+        Reads ``steps, batch_size, lr, weight_decay, warmup_steps, grad_clip,
+        log_every, eval_every, ckpt_every, out, seed, device, logger`` from
+        ``args`` (warm-up capped at ``steps``); ``overrides`` set the rest.
+        """
+        return cls(
+            steps=args.steps,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            weight_decay=args.weight_decay,
+            warmup_steps=min(args.warmup_steps, args.steps),
+            grad_clip=args.grad_clip,
+            log_every=args.log_every,
+            eval_every=args.eval_every,
+            ckpt_every=args.ckpt_every,
+            out_dir=args.out,
+            seed=args.seed,
+            device=args.device,
+            logger=args.logger,
+            **overrides,
+        )

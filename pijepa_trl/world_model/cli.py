@@ -106,20 +106,8 @@ def run_train_wm(args: argparse.Namespace) -> int:
         one_step_weight=args.one_step_weight,
         rollout_weight=args.rollout_weight,
     )
-    trainer = TrainerConfig(
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
-        warmup_steps=min(args.warmup_steps, args.steps),
-        grad_clip=args.grad_clip,
-        log_every=args.log_every,
-        eval_every=args.eval_every,
-        ckpt_every=args.ckpt_every,
-        out_dir=args.out,
-        seed=args.seed,
-        device=args.device,
-        logger=args.logger,
+    trainer = TrainerConfig.from_cli(
+        args,
         exp_name="world_model",
         progress=not args.quiet,
         stop_after=args.stop_after,
