@@ -51,7 +51,7 @@ class Budget:
     """Overrides of the policy's embedded preset (``PolicyTrainingConfig.model_overrides``)."""
     mppi: dict = field(default_factory=dict)
     """Overrides of the paper's MPPI hyper-parameters (``MPPIConfig`` fields)."""
-    windows: int = 240
+    windows: int = 200
     """Open-loop evaluation windows (validation split)."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Planner seeds per window."""
