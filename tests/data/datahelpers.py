@@ -6,6 +6,7 @@ A uniquely named module (not ``conftest``): several test folders have a
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -13,8 +14,21 @@ import pytest
 
 from pijepa_trl.data.episodes import Episode, EpisodeStore, write_episode
 
-#: /work/shared/fixtures sits beside the repository folder.
-FIXTURES = Path(__file__).resolve().parents[2] / ".." / "shared" / "fixtures"
+
+def _find_fixtures() -> Path:
+    """``$PIJEPA_FIXTURES``, else the first ``shared/fixtures`` beside the repository or above it."""
+    if os.environ.get("PIJEPA_FIXTURES"):
+        return Path(os.environ["PIJEPA_FIXTURES"])
+    repo = Path(__file__).resolve().parents[2]
+    for folder in (repo, *repo.parents):
+        candidate = folder / "shared" / "fixtures"
+        if candidate.is_dir():
+            return candidate
+    return repo.parent / "shared" / "fixtures"
+
+
+#: The shared test fixtures (in the project layout, ``../shared/fixtures`` from the repository).
+FIXTURES = _find_fixtures()
 CAST_MINI = FIXTURES / "cast_mini"
 
 
