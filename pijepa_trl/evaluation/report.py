@@ -69,7 +69,7 @@ def write_reports(
         write_csv(out / "closed_loop.csv", [{"method": m, **s} for m, s in cl.items()])
     if "instruction_following" in extra:
         inst = _instruction_rows(extra["instruction_following"])
-        extra["instruction_following"] = inst
+        extra = {**extra, "instruction_following": inst}  # JSON-ready rows, caller's dict untouched
         md += ["\n## Policy instruction following (counterfactual starts)\n"]
         md += [instruction_following_table(inst)]
         write_csv(
