@@ -57,6 +57,10 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         predictor: a trained :class:`FrameCausalPredictor` (its window is w).
         missing_action_context: "error" (default) or "zeros".
         device: device of the env (defaults to the predictor's).
+        candidate_chunk: most candidates :meth:`candidate_costs` rolls out in one
+            batch (None: all at once). On CPU, batches beyond a few hundred
+            candidates spill the caches and run up to 2x slower per candidate;
+            on a GPU, raise it or pass None.
 
     Example:
         >>> from pijepa_trl.world_model import PredictorConfig
@@ -77,6 +81,7 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         predictor: FrameCausalPredictor,
         missing_action_context: str = "error",
         device: torch.device | str | None = None,
+        candidate_chunk: int | None = 256,
     ) -> None:
         if not isinstance(predictor, FrameCausalPredictor):
             raise TypeError(
@@ -89,7 +94,14 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         if device is None:
             device = next(predictor.parameters()).device
         super().__init__(predictor, device=device, batch_size=torch.Size([]))
+        if candidate_chunk is not None and (
+            not isinstance(candidate_chunk, int) or candidate_chunk < 1
+        ):
+            raise ValueError(
+                f"candidate_chunk: expected None or a positive int, found {candidate_chunk!r}"
+            )
         self.missing_action_context = missing_action_context
+        self.candidate_chunk = candidate_chunk
         cfg = predictor.config
         w, n, d, A = cfg.window, cfg.num_tokens, cfg.token_dim, cfg.action_dim
         state = Composite(
@@ -241,8 +253,15 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         )  # (B*N, n, d)
         cache = cache.reshape(-1, 1, *cfg.cache_shape).expand(-1, N, *cfg.cache_shape)
         cache = cache.reshape(-1, *cfg.cache_shape)  # (B*N, depth, 2, h, (w-1)*n, Dh)
-        (z,) = deque(self.predictor.iter_rollout(last, actions.reshape(-1, H, A), cache), maxlen=1)
-        return z.reshape(*batch, N, n, d)  # the last prediction
+        actions = actions.reshape(-1, H, A)  # (B*N, H, A)
+        rows = actions.shape[0] if self.candidate_chunk is None else self.candidate_chunk
+        finals = []
+        for i in range(0, actions.shape[0], rows):  # chunks of candidates: same result, less memory
+            part = slice(i, i + rows)
+            rollout = self.predictor.iter_rollout(last[part], actions[part], cache[part])
+            (z,) = deque(rollout, maxlen=1)  # the last prediction (rows, n, d)
+            finals.append(z)
+        return torch.cat(finals).reshape(*batch, N, n, d)
 
     def candidate_costs(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Eq. plan_cost (*B, N): ``(1/n) sum_i ||z_hat_{t+H,i} - z_g,i||^2`` for candidates (*B, N, H, A).

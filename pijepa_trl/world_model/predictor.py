@@ -64,7 +64,8 @@ def biased_attention(
     """
     if q.device.type != "cpu":
         return F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
-    logits = torch.matmul(q, k.transpose(-1, -2)) * (q.shape[-1] ** -0.5) + bias  # (B, h, Lq, Lk)
+    q = q * (q.shape[-1] ** -0.5)  # scaling q is cheaper than scaling the logits (Lk > Dh)
+    logits = torch.matmul(q, k.transpose(-1, -2)).add_(bias)  # (B, h, Lq, Lk)
     return torch.matmul(logits.softmax(dim=-1), v)
 
 
@@ -79,7 +80,7 @@ class _Block(nn.Module):
         self.proj = nn.Linear(width, width)
         self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
         self.mlp = nn.Sequential(
-            nn.Linear(width, mlp_hidden), nn.GELU(approximate="tanh"), nn.Linear(mlp_hidden, width)
+            nn.Linear(width, mlp_hidden), nn.GELU(), nn.Linear(mlp_hidden, width)
         )
 
     def forward(
@@ -92,8 +93,9 @@ class _Block(nn.Module):
         """x (B, T, n, D), mod (B, T, 6, D), kv: cached keys and values (B, h, Lc, Dh) each,
         bias (h, T*n, Lc+T*n) -> x, (keys, values) (B, h, Lc+T*n, Dh) each."""
         B, T, n, D = x.shape
+        # mod holds (shift, 1 + scale, gate) x 2; addcmul fuses each modulation into one op
         shift1, scale1, gate1, shift2, scale2, gate2 = mod[:, :, :, None].unbind(2)  # (B, T, 1, D)
-        h = self.norm1(x) * (1 + scale1) + shift1  # (B, T, n, D)
+        h = torch.addcmul(shift1, self.norm1(x), scale1)  # (B, T, n, D)
         qkv = self.qkv(h.reshape(B, T * n, D))  # (B, T*n, 3D)
         qkv = qkv.view(B, T * n, 3, self.heads, D // self.heads).permute(
             2, 0, 3, 1, 4
@@ -103,8 +105,9 @@ class _Block(nn.Module):
         v = torch.cat((kv[1], v), dim=2)
         att = biased_attention(q, k, v, bias)  # (B, h, T*n, Dh)
         att = att.transpose(1, 2).reshape(B, T, n, D)
-        x = x + gate1 * self.proj(att)
-        x = x + gate2 * self.mlp(self.norm2(x) * (1 + scale2) + shift2)
+        x = torch.addcmul(x, gate1, self.proj(att))
+        h = torch.addcmul(shift2, self.norm2(x), scale2)
+        x = torch.addcmul(x, gate2, self.mlp(h))
         return x, (k, v)
 
 
@@ -150,6 +153,12 @@ class FrameCausalPredictor(nn.Module):
         self.out_proj = nn.Linear(D, cfg.token_dim)
         self.register_buffer("latent_mean", torch.zeros(cfg.token_dim))
         self.register_buffer("latent_std", torch.ones(cfg.token_dim))
+        # 1 at every "scale" slot of the modulation (shift, scale, gate per block; shift,
+        # scale at the end) so that the model's output is used as 1 + scale.
+        offset = torch.zeros(cfg.depth * _MODS_PER_BLOCK + 2, 1)
+        offset[1 : cfg.depth * _MODS_PER_BLOCK : 3] = 1.0
+        offset[-1] = 1.0
+        self.register_buffer("_scale_offset", offset, persistent=False)
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -242,7 +251,7 @@ class FrameCausalPredictor(nn.Module):
         z = (latents - self.latent_mean) / self.latent_std  # (B, T, n, d)
         x = self.in_proj(z) + self.spatial_pos  # (B, T, n, D)
         mods = self.modulation(self.action_encoder(actions))  # (B, T, (6*depth+2)*D)
-        mods = mods.view(B, T, cfg.depth * _MODS_PER_BLOCK + 2, D)
+        mods = mods.view(B, T, cfg.depth * _MODS_PER_BLOCK + 2, D) + self._scale_offset
         bias = self._attn_bias(T, Tc, x.device, x.dtype)  # (depth, h, T*n, Tk*n)
         keep = (Tc + T if keep_all else min(cfg.window - 1, Tc + T)) * n  # tokens kept in the cache
         new_layers = []
@@ -252,7 +261,7 @@ class FrameCausalPredictor(nn.Module):
             drop = k.shape[-2] - keep  # evict the oldest frames
             new_layers.append((k[..., drop:, :], v[..., drop:, :]))
         shift, scale = mods[:, :, -2:, None].unbind(2)  # (B, T, 1, D)
-        out = self.out_proj(self.final_norm(x) * (1 + scale) + shift)  # (B, T, n, d)
+        out = self.out_proj(torch.addcmul(shift, self.final_norm(x), scale))  # (B, T, n, d)
         if cfg.predict_delta:
             out = z + out
         pred = out * self.latent_std + self.latent_mean

@@ -97,6 +97,24 @@ def test_candidate_costs_equal_env_rollout_and_predictor_rollout(env, batch):
     )
 
 
+@pytest.mark.parametrize("chunk", [1, 4, 7, None])
+def test_candidate_costs_do_not_depend_on_the_chunk_size(chunk):
+    predictor = make_predictor(window=3, depth=2)
+    whole = JEPAWorldModelEnv(predictor=predictor, candidate_chunk=None)
+    chunked = JEPAWorldModelEnv(predictor=predictor, candidate_chunk=chunk)
+    state = whole.reset(_obs((2, 3)))
+    actions = torch.rand(2, 3, 5, 4, 4, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    torch.testing.assert_close(
+        chunked.candidate_costs(state, actions), whole.candidate_costs(state, actions)
+    )
+
+
+@pytest.mark.parametrize("chunk", [0, -3, 2.5])
+def test_bad_candidate_chunk(chunk):
+    with pytest.raises(ValueError, match="candidate_chunk"):
+        JEPAWorldModelEnv(predictor=make_predictor(window=3, depth=2), candidate_chunk=chunk)
+
+
 @pytest.mark.parametrize("batch", [(), (2,)])
 def test_torchrl_planners_run_unchanged(env, batch):
     td = env.reset(_obs(batch))
