@@ -8,10 +8,15 @@ Layout of a store ``ROOT``::
         pose.npy         (T, 3) float64, x, y in metres, yaw in radians
         placeholder.npy  (T,) bool, True for frames that carry no image (all-white tails)
         episode.json     id, source, split, instructions, metadata
+    ROOT/index.jsonl                     every episode.json in one file (a cache, see
+                                         :mod:`pijepa_trl.data.store_index`)
 
 Each episode folder is written under a temporary name and renamed into place
 only when complete, so an interrupted writer never leaves an episode that
 loads. Arrays are opened memory-mapped: a store may be larger than RAM.
+Opening a store reads its index and one listing of ``ROOT/episodes``, not
+every ``episode.json``; the index is checked against the listing and repaired
+when stale, so it can never hide or invent an episode.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pijepa_trl.data.store_index import IndexStats, append_entry, open_index
 from pijepa_trl.io import atomic_path, atomic_write_json
 
 STORE_FORMAT = "pijepa_trl.episodes/1"
@@ -155,7 +161,8 @@ def write_episode(root: str | os.PathLike, episode: Episode, *, overwrite: bool 
     """Write ``episode`` into the store at ``root`` (created if needed), atomically.
 
     Returns the episode's folder. Raises ``FileExistsError`` if an episode with
-    the same id exists, unless ``overwrite``.
+    the same id exists, unless ``overwrite``. The store's index gets one line
+    appended once the folder is in place.
     """
     root = Path(root)
     _init_store(root)
@@ -163,19 +170,26 @@ def write_episode(root: str | os.PathLike, episode: Episode, *, overwrite: bool 
     folder = root / "episodes" / safe_episode_id(episode.episode_id)
     if folder.exists() and not overwrite:
         raise FileExistsError(f"{folder}: episode {episode.episode_id!r} already exists")
+    info_text = json.dumps(episode.info(), indent=1)
     with atomic_path(folder) as tmp:
         tmp.mkdir()
         np.save(tmp / "pixels.npy", np.ascontiguousarray(episode.pixels))
         np.save(tmp / "pose.npy", np.asarray(episode.pose, dtype=np.float64))
         np.save(tmp / "placeholder.npy", np.asarray(episode.placeholder, dtype=bool))
-        (tmp / "episode.json").write_text(json.dumps(episode.info(), indent=1) + "\n")
+        (tmp / "episode.json").write_text(info_text + "\n")
+    # The index holds exactly what a reader of episode.json would parse.
+    append_entry(root, folder, json.loads(info_text))
     return folder
 
 
 class EpisodeStore:
     """Read access to an episode store: by index, by id, by split, by window.
 
-    Arrays are memory-mapped; nothing is loaded until indexed.
+    Arrays are memory-mapped; nothing is loaded until indexed. Opening reads
+    the store's index (``ROOT/index.jsonl``) and lists ``ROOT/episodes``; only
+    the ``episode.json`` of folders the index misses are read, and a stale or
+    missing index is rewritten (see :mod:`pijepa_trl.data.store_index`).
+    ``index_stats`` says what the opening found.
 
     Example:
         >>> import tempfile
@@ -197,22 +211,19 @@ class EpisodeStore:
             raise ValueError(
                 f"{self.root}: expected store format {STORE_FORMAT!r}, found {found!r}"
             )
-        ep_dir = self.root / "episodes"
-        folders = sorted(ep_dir.iterdir()) if ep_dir.exists() else []
-        # Only complete episodes: a temporary folder of an interrupted writer starts with ".tmp".
-        self._folders = [
-            f for f in folders if not f.name.startswith(".") and (f / "episode.json").exists()
-        ]
-        self._infos = [json.loads((f / "episode.json").read_text()) for f in self._folders]
-        self._by_id = {info["episode_id"]: i for i, info in enumerate(self._infos)}
+        # Complete episodes only, sorted by folder name; see store_index.open_index.
+        self._names, self._infos, stats = open_index(self.root)
+        #: What opening found in the index (:class:`~pijepa_trl.data.store_index.IndexStats`).
+        self.index_stats: IndexStats = stats
+        self._by_id = {eid: i for i, eid in enumerate(self._infos.episode_ids)}
         # A few recently used memmaps stay open (each holds a file descriptor).
         self._open: OrderedDict[tuple[int, str], np.ndarray] = OrderedDict()
         self._all_poses: np.ndarray | None = None
-        self._lengths = np.array([info["length"] for info in self._infos], dtype=np.int64)
+        self._lengths = self._infos.lengths
         self._offsets = np.concatenate(([0], np.cumsum(self._lengths))).astype(np.int64)
 
     def __len__(self) -> int:
-        return len(self._folders)
+        return len(self._names)
 
     def __iter__(self) -> Iterator[Episode]:
         for i in range(len(self)):
@@ -224,8 +235,12 @@ class EpisodeStore:
 
     @property
     def infos(self) -> Sequence[dict]:
-        """The JSON part of every episode, in store order."""
+        """The JSON part of every episode, in store order (each parsed when first read)."""
         return self._infos
+
+    def episode_ids(self) -> list[str]:
+        """Every episode's id, in store order (without parsing every info)."""
+        return list(self._infos.episode_ids)
 
     def index_of(self, episode_id: str) -> int:
         """Store index of the episode with id ``episode_id``."""
@@ -238,7 +253,8 @@ class EpisodeStore:
         """Indices of the episodes of ``split`` (all when None)."""
         if split is not None and split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS} or None, found {split!r}")
-        return [i for i, info in enumerate(self._infos) if split is None or info["split"] == split]
+        splits = self._infos.splits
+        return [i for i, s in enumerate(splits) if split is None or s == split]
 
     def lengths(self) -> np.ndarray:
         """(E,) number of steps of every episode."""
@@ -264,7 +280,8 @@ class EpisodeStore:
         key = (index, name)
         arr = self._open.get(key)
         if arr is None:
-            arr = np.load(self._folders[index] / f"{name}.npy", mmap_mode="r")
+            folder = self.root / "episodes" / self._names[index]
+            arr = np.load(folder / f"{name}.npy", mmap_mode="r")
             self._open[key] = arr
             if len(self._open) > _OPEN_MEMMAPS:
                 self._open.popitem(last=False)
@@ -286,10 +303,10 @@ class EpisodeStore:
 
     def frames(self, index: int, start: int, stop: int) -> np.ndarray:
         """Frames ``start:stop`` of episode ``index`` as an in-memory (stop-start, H, W, 3) array."""
-        length = self._infos[index]["length"]
+        length = int(self._lengths[index])
         if not 0 <= start < stop <= length:
             raise IndexError(
-                f"episode {self._infos[index]['episode_id']!r}: window [{start}, {stop}) "
+                f"episode {self._infos.episode_ids[index]!r}: window [{start}, {stop}) "
                 f"outside its {length} steps"
             )
         return np.array(self.pixels(index)[start:stop])

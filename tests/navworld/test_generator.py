@@ -18,7 +18,11 @@ def small(tmp_path_factory):
 
 
 def _files(root):
-    return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+    # index.jsonl is the store's cache of every episode.json (inode numbers, append order):
+    # not part of the dataset's bytes; the stores' infos are compared instead.
+    return sorted(
+        p.relative_to(root) for p in root.rglob("*") if p.is_file() and p.name != "index.jsonl"
+    )
 
 
 def test_round_trip(small):
@@ -67,6 +71,7 @@ def test_same_seed_same_bytes_and_resume(small, tmp_path):
     assert files == _files(again)
     _, mismatch, errors = filecmp.cmpfiles(root, again, [str(f) for f in files], shallow=False)
     assert not mismatch and not errors
+    assert list(EpisodeStore(root).infos) == list(EpisodeStore(again).infos)
     # resume: a second run skips everything; a removed episode is rewritten identically
     victim = next(p for p in (again / "episodes").iterdir())
     import shutil
