@@ -27,6 +27,7 @@ from pijepa_trl.training.distributed import (
     average_gradients,
     barrier,
     broadcast_parameters,
+    gather_objects,
     init_distributed,
     shard_batch,
 )
@@ -190,10 +191,19 @@ class Trainer:
         }
 
     def save(self, path: str | Path | None = None) -> Path | None:
-        """Write the checkpoint atomically (rank 0 only); returns its path."""
+        """Write the checkpoint atomically (rank 0 only); returns its path.
+
+        Under torchrun every rank must call it: the checkpoint also holds every
+        rank's torch RNG state (``rng.torch_per_rank``), so that a resumed run
+        draws the same per-rank random numbers (dropout, diffusion noise) as an
+        uninterrupted one.
+        """
         path = Path(path) if path is not None else self.checkpoint_path
+        per_rank = gather_objects(torch.get_rng_state(), self.info)
         if path is not None and self.info.is_main:
-            save_checkpoint(path, self.state_dict())
+            state = self.state_dict()
+            state["rng"]["torch_per_rank"] = per_rank
+            save_checkpoint(path, state)
         barrier(self.info)
         return path
 
@@ -216,9 +226,25 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
         self.generator.set_state(state["rng"]["generator"])
-        torch.set_rng_state(state["rng"]["torch"])
+        self._restore_torch_rng(state["rng"])
         random.setstate(state["rng"]["python"])
         self.last_eval = dict(state.get("last_eval", {}))
+
+    def _restore_torch_rng(self, rng: dict) -> None:
+        """This rank's torch RNG state from a checkpoint's ``rng`` entry.
+
+        Same world size: each rank gets back its own stream. Otherwise rank 0
+        takes the saved main state and every other rank a fresh stream seeded
+        by (seed, rank, step), distinct across ranks.
+        """
+        per_rank = rng.get("torch_per_rank")
+        rank, world = self.info.rank, self.info.world_size
+        if per_rank is not None and len(per_rank) == world:
+            torch.set_rng_state(per_rank[rank])
+        elif rank == 0:
+            torch.set_rng_state(rng["torch"])
+        else:
+            torch.manual_seed(self.config.seed + rank + 1_000_003 * (self.step + 1))
 
     # ------------------------------------------------------------------ loop
     def train_step(self) -> dict[str, float]:

@@ -77,9 +77,10 @@ def register(subparsers) -> None:
 
 
 def run_train_wm(args: argparse.Namespace) -> int:
-    """Handler of ``pijepa train-wm``: prints the final validation metrics as JSON."""
+    """Handler of ``pijepa train-wm``: prints the final validation metrics as JSON (rank 0)."""
     from pijepa_trl.encoders.cache import FeatureCache
     from pijepa_trl.training import TrainerConfig
+    from pijepa_trl.training.distributed import process_rank, shutdown_distributed
     from pijepa_trl.world_model.config import PredictorConfig
     from pijepa_trl.world_model.loss import WorldModelLossConfig
     from pijepa_trl.world_model.train import WorldModelEvalConfig, train_world_model
@@ -115,14 +116,20 @@ def run_train_wm(args: argparse.Namespace) -> int:
     evalc = WorldModelEvalConfig(
         split=args.eval_split, horizon=args.eval_horizon, count=args.eval_count
     )
-    summary = train_world_model(
-        data=args.data,
-        cache=args.cache,
-        predictor_config=predictor,
-        loss_config=loss,
-        trainer_config=trainer,
-        eval_config=evalc,
-    )
+    try:
+        summary = train_world_model(
+            data=args.data,
+            cache=args.cache,
+            predictor_config=predictor,
+            loss_config=loss,
+            trainer_config=trainer,
+            eval_config=evalc,
+        )
+        rank = process_rank()
+    finally:
+        shutdown_distributed()
+    if rank != 0:  # under torchrun only rank 0 evaluates: one summary line, not one per rank
+        return 0
     ev = summary["eval"]
     print(
         json.dumps(
