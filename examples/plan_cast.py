@@ -49,6 +49,7 @@ def parse_args(argv: list[str] | None = None) -> PlanCastConfig:
     p.add_argument(
         "--serial-training", action="store_true", help="train WM and policy one after the other"
     )
+    p.add_argument("--serial-evaluation", action="store_true", help="evaluate in this process only")
     p.add_argument("--smoke", action="store_true", help="tiny budget (a quick check, not results)")
     p.add_argument("--windows", type=int, default=None, help="open-loop windows")
     p.add_argument("--closed-loop-episodes", type=int, default=None)
@@ -75,6 +76,7 @@ def parse_args(argv: list[str] | None = None) -> PlanCastConfig:
         device=a.device,
         threads=a.threads or None,
         parallel_training=not a.serial_training,
+        parallel_evaluation=not a.serial_evaluation,
         budget=budget,
         progress=not a.quiet,
     )

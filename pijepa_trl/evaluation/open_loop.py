@@ -140,18 +140,37 @@ class OpenLoopResult:
     poses: dict[str, torch.Tensor]
     gt_poses: torch.Tensor
 
+    @classmethod
+    def from_poses(
+        cls, poses: Mapping[str, torch.Tensor], gt_poses: torch.Tensor
+    ) -> OpenLoopResult:
+        """Score predicted poses ``{method: (S, N, H, 3)}`` against ``gt_poses`` (N, H, 3)."""
+        errors = {}
+        for name, stacked in poses.items():
+            errs = trajectory_errors(stacked, gt_poses.expand_as(stacked))  # key -> (S, N)
+            errors[name] = {k: errs[k].transpose(0, 1) for k in ERROR_KEYS}  # (N, S)
+        return cls(errors=errors, poses=dict(poses), gt_poses=gt_poses)
+
     def summary(
         self, *, generator: torch.Generator | None = None, n_resamples: int = 1000
     ) -> dict[str, dict[str, dict[str, float]]]:
-        """Mean and 95% bootstrap interval over windows of the per-window mean over seeds."""
-        return {
-            method: aggregate(
+        """Mean and 95% bootstrap interval over windows of the per-window mean over seeds.
+
+        Every method is resampled with the same window indices (a paired bootstrap,
+        from the generator's current state), so its interval does not depend on
+        which methods come before it.
+        """
+        state = None if generator is None else generator.get_state()
+        out = {}
+        for method, errs in self.errors.items():
+            if state is not None:
+                generator.set_state(state)
+            out[method] = aggregate(
                 {k: v.mean(dim=1) for k, v in errs.items()},
                 generator=generator,
                 n_resamples=n_resamples,
             )
-            for method, errs in self.errors.items()
-        }
+        return out
 
 
 def run_open_loop(
@@ -180,7 +199,6 @@ def run_open_loop(
     if not methods:
         raise ValueError("methods: expected at least one method, found none")
     n = batch.observations.shape[0]
-    errors: dict[str, dict[str, torch.Tensor]] = {}
     poses: dict[str, torch.Tensor] = {}
     chunks = [slice(i, min(i + batch_size, n)) for i in range(0, n, batch_size)]
     total = len(methods) * len(seeds) * len(chunks)
@@ -199,9 +217,6 @@ def run_open_loop(
                 plans.append(out[keys.PLAN].detach().to(batch.gt_poses.dtype))
                 bar.update()
             per_seed.append(plan_to_poses(torch.cat(plans), wm_normalizer))  # (N, H, 3)
-        stacked = torch.stack(per_seed)  # (S, N, H, 3)
-        poses[name] = stacked
-        errs = trajectory_errors(stacked, batch.gt_poses.expand_as(stacked))  # key -> (S, N)
-        errors[name] = {k: errs[k].transpose(0, 1) for k in ERROR_KEYS}  # (N, S)
+        poses[name] = torch.stack(per_seed)  # (S, N, H, 3)
     bar.close()
-    return OpenLoopResult(errors=errors, poses=poses, gt_poses=batch.gt_poses)
+    return OpenLoopResult.from_poses(poses, batch.gt_poses)

@@ -137,6 +137,8 @@ class PlanCastConfig:
     """Device for encoding, training and planning."""
     parallel_training: bool = True
     """Train the world model and the policy at once, in two processes."""
+    parallel_evaluation: bool = True
+    """Run the evaluation units (open loop per method, closed loop, report) in two processes."""
     threads: int | None = 1
     """CPU threads for torch (None: torch's default). One thread is the fastest on small,
     shared CPUs: the models are small and extra threads mostly spin."""
@@ -181,9 +183,9 @@ def _log(config: PlanCastConfig, message: str) -> None:
 
 def prepare_store(config: PlanCastConfig) -> EpisodeStore:
     """The episode store: generated (NavWorld), imported (CAST/GNM) or given."""
-    out = Path(config.out) / "data"
+    out = store_root(config)
     if config.format == "store":
-        return EpisodeStore(config.data)
+        return EpisodeStore(out)
     if config.format == "navworld":
         from pijepa_trl.navworld import generate_dataset
 
@@ -295,11 +297,16 @@ def train_stages(
     The two trainings are independent and each uses ``config.threads`` threads,
     so on a 2-core CPU running them at once halves the wall-clock time.
     """
+    out = Path(config.out)
     jobs = [
-        (train_world_model_stage, wm_cache),
-        (train_policy_stage, policy_cache),
+        (fn, cache)
+        for fn, cache, folder, steps in (
+            (train_world_model_stage, wm_cache, "world_model", config.budget.wm_steps),
+            (train_policy_stage, policy_cache, "policy", config.budget.policy_steps),
+        )
+        if not _finished(out / folder / "checkpoint.pt", steps)
     ]
-    if not config.parallel_training:
+    if not config.parallel_training or len(jobs) < 2:
         for fn, cache in jobs:
             fn(config, store_root, cache)
         return
@@ -372,26 +379,23 @@ def _finished(checkpoint: Path, steps: int) -> bool:
 
 def run_plan_cast(config: PlanCastConfig) -> dict:
     """Run (or resume) the whole job and write its reports; returns the summary dict."""
+    from pijepa_trl.evaluation.jobs import EvaluationContext, evaluation_units, run_units
     from pijepa_trl.evaluation.latency import measure_latency
-    from pijepa_trl.evaluation.methods import build_methods
-    from pijepa_trl.evaluation.open_loop import build_open_loop_batch, run_open_loop
+    from pijepa_trl.evaluation.methods import METHODS
+    from pijepa_trl.evaluation.open_loop import OpenLoopResult
     from pijepa_trl.evaluation.report import write_reports
-    from pijepa_trl.evaluation.windows import instructed_eval_windows
-    from pijepa_trl.planners import MPPIConfig
-    from pijepa_trl.world_model import JEPAWorldModelEnv
 
     _set_threads(config)
     t0 = time.perf_counter()
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     store = prepare_store(config)
-    wm_encoder, wm_cache = prepare_features(config, store, config.encoder_name, config.weights)
+    wm_encoder, _ = prepare_features(config, store, config.encoder_name, config.weights)
+    policy_encoder = wm_encoder
     if config.cross_encoder:
-        policy_encoder, policy_cache = prepare_features(
+        policy_encoder, _ = prepare_features(
             config, store, config.policy_encoder_name, config.policy_weights
         )
-    else:
-        policy_encoder, policy_cache = wm_encoder, wm_cache
     stage_times = {"data_and_features_s": time.perf_counter() - t0}
 
     t = time.perf_counter()
@@ -400,54 +404,33 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
         config, store.root, features / config.encoder_name, features / config.policy_encoder_name
     )
     stage_times["training_s"] = time.perf_counter() - t
-    generator = torch.Generator().manual_seed(config.seed)
-    predictor, wm_normalizer, policy = load_models(
-        config, features / config.encoder_name, generator
-    )
-    predictor = predictor.to(config.device)
-    if config.cross_encoder and policy.policy.config.history != 1:
-        raise ValueError("cross-encoder planning needs a policy with history=1")
 
-    wm_env = JEPAWorldModelEnv(predictor=predictor)
-    mppi = MPPIConfig(**config.budget.mppi)
-    context, horizon = predictor.config.window, mppi.horizon
-    methods, timed_policy = build_methods(
-        wm_env=wm_env, policy=policy, wm_normalizer=wm_normalizer, generator=generator, mppi=mppi
-    )
-
-    # Open loop (the paper's protocol).
+    # Evaluation units (open loop per method, closed loop, the policy report): cached, in parallel.
     t = time.perf_counter()
-    windows = instructed_eval_windows(
-        store,
-        split="val",
-        context=context,
-        horizon=horizon,
-        count=config.budget.windows,
-        seed=config.seed,
+    context = EvaluationContext(config)
+    context.wm_encoder = wm_encoder  # reuse the encoder loaded above (cached_property slot)
+    units = evaluation_units(config, navworld=config.format == "navworld" or _is_navworld(store))
+    batch = context.open_loop_batch
+    _log(
+        config,
+        f"evaluation: {len(batch.windows)} windows x {len(config.budget.seeds)} seeds open loop"
+        + (", closed loop and the policy report" if len(units) > 4 else ""),
     )
-    batch = build_open_loop_batch(
-        store,
-        wm_cache,
-        windows,
-        context=context,
-        horizon=horizon,
-        wm_normalizer=wm_normalizer,
-        instruction_seed=config.seed,
-        policy_latents=policy_cache if config.cross_encoder else None,
-    )
-    _log(config, f"open loop: {len(windows)} windows x {len(config.budget.seeds)} seeds")
-    open_loop = run_open_loop(
-        methods,
-        batch,
-        wm_normalizer=wm_normalizer,
-        generator=generator,
-        seeds=config.budget.seeds,
+    results = run_units(
+        context,
+        units,
+        processes=2 if config.parallel_evaluation else 1,
         progress=config.progress,
     )
-    stage_times["open_loop_s"] = time.perf_counter() - t
+    open_loop = OpenLoopResult.from_poses(
+        {name: results["open_loop", name] for name in METHODS},  # the paper's order
+        batch.gt_poses,
+    )
+    stage_times["evaluation_s"] = time.perf_counter() - t
 
     # Latency of one plan, the whole pipeline (encoding both frames included), after warm-up.
     t = time.perf_counter()
+    windows = batch.windows
     one = batch.observations[:1].clone()
     frames = torch.from_numpy(
         store.frames(int(windows[0, 0]), int(windows[0, 1]), int(windows[0, 1]) + 2)
@@ -459,96 +442,47 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
             if config.cross_encoder:
                 policy_encoder(TensorDict({keys.PIXELS: frames}, [2]))
 
+    methods, timed_policy = context.methods
     latency = measure_latency(
         methods,
         one,
         encode=encode,
         timed_policy=timed_policy,
-        generator=generator,
+        generator=context.generator,
         repeats=config.budget.latency_repeats,
         device=config.device,
     )
     stage_times["latency_s"] = time.perf_counter() - t
-
-    extra_reports = {}
-    if config.format == "navworld" or _is_navworld(store):
-        t = time.perf_counter()
-        extra_reports["instruction_following"] = _instruction_following(
-            config, policy, store, policy_cache
-        )
-        if config.budget.closed_loop_episodes > 0 and not config.cross_encoder:
-            extra_reports["closed_loop"] = _closed_loop(
-                config, methods, wm_encoder, wm_normalizer, context, generator, store
-            )
-        stage_times["navworld_reports_s"] = time.perf_counter() - t
     stage_times["total_s"] = time.perf_counter() - t0
 
-    summary = write_reports(
+    extra = {}
+    if ("instruction_following", "policy") in results:
+        extra["instruction_following"] = results["instruction_following", "policy"]
+    closed = {name: r for (kind, name), r in results.items() if kind == "closed_loop"}
+    if closed:
+        extra["closed_loop"] = {
+            name: closed[name].summary(generator=torch.Generator().manual_seed(0))
+            for name in methods
+            if name in closed
+        }
+    return write_reports(
         out,
         open_loop=open_loop,
         batch=batch,
         latency=latency,
-        extra=extra_reports,
+        extra=extra,
         stage_times=stage_times,
         config=config,
     )
-    return summary
+
+
+def store_root(config: PlanCastConfig) -> Path:
+    """Where the job's episode store lives (``--data`` itself for ``format="store"``)."""
+    return Path(config.data) if config.format == "store" else Path(config.out) / "data"
 
 
 def _is_navworld(store: EpisodeStore) -> bool:
     return len(store) > 0 and store.info(0).get("source") == "navworld"
-
-
-def _instruction_following(config: PlanCastConfig, policy, store, cache):
-    from pijepa_trl.policy.report import counterfactual_starts, instruction_following_report
-
-    starts = counterfactual_starts(store, "val")
-    if config.budget.report_starts is not None:
-        starts = starts[: config.budget.report_starts]
-    return instruction_following_report(
-        policy,
-        store,
-        cache,
-        split="val",
-        episodes=starts,
-        generator=torch.Generator().manual_seed(config.seed),
-    )
-
-
-def _closed_loop(config, methods, encoder, wm_normalizer, context, generator, store):
-    from pijepa_trl.evaluation.closed_loop import run_closed_loop
-    from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig
-    from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
-
-    resolution = int(store.info(0)["image_shape"][0])
-    n = config.budget.closed_loop_episodes
-    batch = min(n, 16)
-    env = NavWorldEnv(
-        normalizer=wm_normalizer,
-        batch_size=batch,
-        config=NavWorldEnvConfig(resolution=resolution, split="val", dataset_seed=config.seed),
-        device=config.device,
-        seed=config.seed,
-    )
-    policies = {
-        name: ClosedLoopPlanner(
-            planner=method, encoder=encoder, normalizer=wm_normalizer, context=context
-        )
-        for name, method in methods.items()
-        if name in config.budget.closed_loop_methods
-    }
-    _log(config, f"closed loop: {n} NavWorld tasks per method")
-    results = run_closed_loop(
-        env,
-        policies,
-        rounds=max(1, -(-n // batch)),
-        seed=config.seed,
-        generator=generator,
-        progress=config.progress,
-    )
-    return {
-        name: r.summary(generator=torch.Generator().manual_seed(0)) for name, r in results.items()
-    }
 
 
 def config_dict(config: PlanCastConfig) -> dict:
@@ -563,6 +497,7 @@ __all__ = [
     "prepare_features",
     "load_models",
     "prepare_store",
+    "store_root",
     "train_policy_stage",
     "train_stages",
     "train_world_model_stage",

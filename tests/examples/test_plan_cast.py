@@ -1,6 +1,8 @@
 """Smoke test of the main job (CleanRL style): every stage runs on a tiny budget."""
 
 import csv
+import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -37,8 +39,20 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     with (out / "instruction_following.csv").open() as f:
         assert next(csv.reader(f)) == ["behaviour", "n", "accuracy"]
     assert "ATE XY" in first.stdout
+    first_summary = json.loads((out / "summary.json").read_text())
     # Second run: data, features and checkpoints come from the cache.
     stamp = (out / "world_model" / "checkpoint.pt").stat().st_mtime_ns
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert second.returncode == 0, second.stderr[-3000:]
     assert (out / "world_model" / "checkpoint.pt").stat().st_mtime_ns == stamp
+    # ... and so do the evaluation units. Recomputed in this process alone, they are the same.
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stage_times_s"]["evaluation_s"] < first_summary["stage_times_s"]["evaluation_s"]
+    shutil.rmtree(out / "evaluation")
+    serial = subprocess.run(
+        [*cmd, "--serial-evaluation"], capture_output=True, text=True, timeout=900
+    )
+    assert serial.returncode == 0, serial.stderr[-3000:]
+    recomputed = json.loads((out / "summary.json").read_text())
+    for key in ("open_loop", "closed_loop", "instruction_following"):
+        assert recomputed[key] == first_summary[key], key
