@@ -148,7 +148,7 @@ class FeatureCache:
 
     def check_aligned(self, store: EpisodeStore) -> None:
         """Raise ``ValueError`` unless the cache holds exactly ``store``'s episodes, in order."""
-        ids = [info["episode_id"] for info in store.infos]
+        ids = store.episode_ids()
         if ids != self.episode_ids:
             extra = sorted(set(ids) - set(self.episode_ids))[:5]
             gone = sorted(set(self.episode_ids) - set(ids))[:5]
@@ -222,7 +222,7 @@ def encode_store(
         "encoder": spec,
         "tokens_shape": list(encoder.tokens_shape()),
         "dtype": dtype,
-        "episode_ids": [info["episode_id"] for info in store.infos],
+        "episode_ids": store.episode_ids(),
         "store": str(store.root),
         "placeholder_frames": "zeros, not encoded",
         "probe": encoder_probe(encoder),

@@ -100,7 +100,17 @@ def _train_policy(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         resume=not args.no_resume,
     )
-    _, result = train_policy(store=store, cache=cache, trainer_config=trainer_config, config=config)
+    from pijepa_trl.training.distributed import process_rank, shutdown_distributed
+
+    try:
+        _, result = train_policy(
+            store=store, cache=cache, trainer_config=trainer_config, config=config
+        )
+        rank = process_rank()
+    finally:
+        shutdown_distributed()
+    if rank != 0:  # under torchrun, one summary (rank 0's)
+        return 0
     summary = {
         "checkpoint": result["checkpoint"],
         "step": result["step"],
