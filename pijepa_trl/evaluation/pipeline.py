@@ -35,8 +35,10 @@ class Budget:
 
     episodes: int = 512
     """NavWorld episodes to generate (train + val)."""
-    wm_steps: int = 800
+    wm_steps: int = 1400
     """World-model optimisation steps."""
+    wm_rollout_steps: int = 8
+    """K_roll of the world model's rollout loss (8 = the planning horizon H)."""
     wm_batch_size: int = 32
     """World-model batch size."""
     wm_width: int | None = None
@@ -86,7 +88,14 @@ class Budget:
         )
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "wm_steps", "wm_batch_size", "policy_steps", "policy_batch_size"):
+        for name in (
+            "episodes",
+            "wm_steps",
+            "wm_rollout_steps",
+            "wm_batch_size",
+            "policy_steps",
+            "policy_batch_size",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, found {getattr(self, name)}")
         if self.windows < 1 or not self.seeds:
@@ -249,7 +258,9 @@ def train_world_model_stage(config: PlanCastConfig, store_root: Path, cache_dir:
         data=store_root,
         cache=cache_dir,
         predictor_config=predictor_config,
-        loss_config=WorldModelLossConfig(context=predictor_config.window),
+        loss_config=WorldModelLossConfig(
+            context=predictor_config.window, rollout_steps=config.budget.wm_rollout_steps
+        ),
         trainer_config=_trainer_config(
             config,
             steps=config.budget.wm_steps,
