@@ -166,6 +166,20 @@ class PlanCastConfig:
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads: expected None or >= 1, found {self.threads}")
 
+    @classmethod
+    def from_run(cls, out: str | Path) -> PlanCastConfig:
+        """The config a finished run in ``out`` used (from its ``summary.json``)."""
+        path = Path(out) / "summary.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: expected the summary of a finished plan_cast run")
+        saved = dict(json.loads(path.read_text())["config"])
+        budget = dict(saved.pop("budget"))
+        for name in ("seeds", "closed_loop_methods"):
+            budget[name] = tuple(budget[name])
+        fields = {f.name for f in dataclasses.fields(cls)}
+        kwargs = {k: v for k, v in saved.items() if k in fields}
+        return cls(**{**kwargs, "out": str(out), "budget": Budget(**budget)})
+
     @property
     def encoder_name(self) -> str:
         return ENCODERS.get(self.encoder, self.encoder)

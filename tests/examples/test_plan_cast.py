@@ -56,3 +56,18 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     recomputed = json.loads((out / "summary.json").read_text())
     for key in ("open_loop", "closed_loop", "instruction_following"):
         assert recomputed[key] == first_summary[key], key
+    # The oracle ceiling reads the finished run (NavWorld): every row, finite errors.
+    oracle = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "oracle_ceiling.py"), "--out", str(out)]
+        + ["--windows", "4", "--seeds", "0", "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert oracle.returncode == 0, oracle.stderr[-3000:]
+    table = json.loads((out / "oracle.json").read_text())["table"]
+    assert {"PiJEPA (oracle)", "Octo-WM (oracle)", "best sample by true error"} <= set(table)
+    # Octo-WM picks one of the same N_pi samples: never better than the best of them.
+    best = table["best sample by true error"]["ate_xy_final"]
+    for scorer in ("world model", "oracle"):
+        assert best <= table[f"Octo-WM ({scorer})"]["ate_xy_final"] + 1e-6

@@ -1,0 +1,195 @@
+"""How far are the planners from a perfect world model? (NavWorld runs only.)
+
+Reads a finished ``examples/plan_cast.py --out`` folder. On the same
+validation windows as the main job, it runs Octo-WM and PiJEPA twice: scored
+by the trained world model, and scored by an oracle that renders the frame at
+each candidate's final pose and encodes it with the frozen encoder, i.e. the
+latent a perfect world model would predict. It also reports the best of the
+N_pi policy samples by true final error (what no cost can beat when choosing
+among them) and Octo (the samples' mean).
+
+* world model -> oracle: what world-model error costs each method;
+* oracle -> ground truth: the limit of the encoder's latent distance as a
+  proxy for position, and of the planner's search (sigma clamp, N, J).
+
+Final poses come from integrating the actions freely, as the open-loop
+protocol does (no wall collisions).
+
+    python examples/oracle_ceiling.py --out runs/plan_cast --windows 200 --seeds 0 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from pijepa_trl import keys
+from pijepa_trl.evaluation.jobs import EvaluationContext
+from pijepa_trl.evaluation.open_loop import plan_to_poses
+from pijepa_trl.evaluation.pipeline import PlanCastConfig
+from pijepa_trl.geometry import rotate
+from pijepa_trl.io import atomic_write_json
+from pijepa_trl.metrics import trajectory_errors
+from pijepa_trl.navworld import Renderer, RendererConfig, WorldConfig, make_world
+from pijepa_trl.planners import OctoWMBaseline, PolicyPrior, PolicyPriorMPPIPlanner
+from pijepa_trl.world_model import JEPAWorldModelEnv
+
+
+class OracleLatentEnv(JEPAWorldModelEnv):
+    """A world-model env whose candidate costs use the TRUE final latents.
+
+    ``candidate_costs(state, actions)`` integrates each candidate from the
+    window's start pose, renders the frame there, encodes it and returns the
+    paper's terminal cost against the goal latent. Row ``i`` of the state is
+    window ``windows[i]`` of ``store``; plan the windows as one batch.
+    """
+
+    def __init__(self, *, predictor, store, windows, encoder, normalizer, context: int) -> None:
+        super().__init__(predictor=predictor)
+        self.store, self.windows, self.encoder = store, windows, encoder
+        self.normalizer, self.context = normalizer, context
+        meta = store.info(int(windows[0, 0]))["metadata"]
+        self.renderer = Renderer(
+            config=RendererConfig(resolution=int(meta["resolution"]), fov_deg=meta["fov_deg"])
+        )
+        self._worlds = {}
+
+    def _world(self, episode: int):
+        meta = self.store.info(episode)["metadata"]
+        seed = int(meta["world_seed"])
+        if seed not in self._worlds:
+            self._worlds[seed] = make_world(seed, WorldConfig(**meta["world_config"]))
+        return self._worlds[seed]
+
+    def true_latents(self, row: int, local_poses: torch.Tensor) -> torch.Tensor:
+        """Encoded frames (M, n, d) at poses (M, 3) given in the start frame of window ``row``."""
+        episode, start = (int(v) for v in self.windows[row])
+        origin = torch.tensor(
+            np.array(self.store.pose(episode)[start + self.context - 1]), dtype=torch.float32
+        )  # (3,) world pose of the start frame
+        heading = origin[2].expand(len(local_poses))
+        xy = origin[:2] + rotate(local_poses[:, :2].float(), heading)  # (M, 2)
+        world = torch.cat((xy, (heading + local_poses[:, 2])[:, None]), dim=1)  # (M, 3)
+        pixels = self.renderer.render(self._world(episode), world.double().numpy())
+        with torch.no_grad():
+            out = self.encoder(TensorDict({keys.PIXELS: torch.from_numpy(pixels)}, [len(pixels)]))
+        return out[keys.LATENT].float()
+
+    def candidate_costs(self, state, actions: torch.Tensor) -> torch.Tensor:
+        goal = state[keys.GOAL_LATENT]  # (W, n, d)
+        finals = plan_to_poses(actions, self.normalizer)[..., -1, :]  # (W, N, 3)
+        costs = [
+            (self.true_latents(row, finals[row]) - goal[row]).square().sum(-1).mean(-1)
+            for row in range(finals.shape[0])
+        ]
+        return torch.stack(costs)  # (W, N)
+
+
+def run(out: Path, windows: int, seeds: list[int], progress: bool = True) -> dict:
+    config = PlanCastConfig.from_run(out)
+    config.budget.windows, config.progress = windows, False
+    context = EvaluationContext(config)
+    store, batch = context.store, context.open_loop_batch
+    predictor, normalizer, policy = context.models
+    w, horizon = context.context_frames, context.mppi.horizon
+    wm_env = JEPAWorldModelEnv(predictor=predictor)
+    oracle_env = OracleLatentEnv(
+        predictor=predictor,
+        store=store,
+        windows=batch.windows,
+        encoder=context.wm_encoder,
+        normalizer=normalizer,
+        context=w,
+    )
+    g = context.generator
+    prior = PolicyPrior(policy, normalizer=normalizer)
+    methods = {
+        "Octo-WM (world model)": OctoWMBaseline(wm_env, prior=prior, horizon=horizon, generator=g),
+        "Octo-WM (oracle)": OctoWMBaseline(oracle_env, prior=prior, horizon=horizon, generator=g),
+        "PiJEPA (world model)": PolicyPriorMPPIPlanner(
+            wm_env, prior=prior, config=context.mppi, generator=g
+        ),
+        "PiJEPA (oracle)": PolicyPriorMPPIPlanner(
+            oracle_env, prior=prior, config=context.mppi, generator=g
+        ),
+    }
+    rows: dict[str, list[dict]] = {}
+    bar = tqdm(total=len(seeds) * (len(methods) + 1), desc="oracle", disable=not progress)
+    for seed in seeds:
+        g.manual_seed(seed)  # the policy draws the same samples as the methods below
+        with torch.no_grad():
+            samples = prior.samples(batch.observations.clone(), horizon=horizon, generator=g)
+        poses = plan_to_poses(samples, normalizer)  # (W, N_pi, H, 3)
+        gt = batch.gt_poses[:, None].expand_as(poses)
+        final = (poses[..., -1, :2] - gt[..., -1, :2]).norm(dim=-1)  # (W, N_pi)
+        best = final.argmin(-1)[:, None, None, None].expand(-1, 1, *poses.shape[-2:])
+        for name, picked in (
+            ("Octo (mean of samples)", plan_to_poses(samples.mean(1), normalizer)),
+            ("best sample by true error", poses.gather(1, best).squeeze(1)),
+        ):
+            rows.setdefault(name, []).append(_errors(picked, batch.gt_poses))
+        bar.update()
+        for name, method in methods.items():
+            g.manual_seed(seed)
+            with torch.no_grad():
+                plan = method(batch.observations.clone())[keys.PLAN]
+            rows.setdefault(name, []).append(
+                _errors(plan_to_poses(plan, normalizer), batch.gt_poses)
+            )
+            bar.update()
+    bar.close()
+    table = {
+        name: {k: float(np.mean([r[k] for r in per_seed])) for k in per_seed[0]}
+        for name, per_seed in rows.items()
+    }
+    return {
+        "windows": len(batch.windows),
+        "seeds": seeds,
+        "mppi": vars(context.mppi),
+        "table": table,
+    }
+
+
+def _errors(poses: torch.Tensor, gt: torch.Tensor) -> dict[str, float]:
+    errs = trajectory_errors(poses, gt)
+    return {k: float(errs[k].mean()) for k in ("ate_xy_rmse", "ate_xy_final", "ate_hdg_rmse")}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--out", default="runs/plan_cast", help="a finished plan_cast.py output folder")
+    p.add_argument("--windows", type=int, default=200, help="validation windows (the main job's)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument(
+        "--json", default=None, help="also write the table here (default: OUT/oracle.json)"
+    )
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args(argv)
+    out = Path(a.out)
+    if not (out / "summary.json").is_file():
+        p.error(f"{out} holds no trained world model: run examples/plan_cast.py --out {out} first")
+    torch.set_num_threads(a.threads)
+    result = run(out, a.windows, a.seeds, progress=not a.quiet)
+    print(f"{result['windows']} windows x {len(a.seeds)} seeds (mean over windows, then seeds)")
+    print("| Method | ATE XY RMSE (m) | ATE XY Final (m) | ATE Hdg RMSE (deg) |")
+    print("|---|---|---|---|")
+    for name, r in result["table"].items():
+        print(
+            f"| {name} | {r['ate_xy_rmse']:.4f} | {r['ate_xy_final']:.4f} | "
+            f"{r['ate_hdg_rmse']:.2f} |"
+        )
+    atomic_write_json(a.json or out / "oracle.json", result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
