@@ -22,7 +22,7 @@ from pijepa_trl import keys
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.windows import sample_instructions, window_actions, window_poses
 from pijepa_trl.geometry import actions_to_poses, relative_poses
-from pijepa_trl.metrics import ERROR_KEYS, aggregate, trajectory_errors
+from pijepa_trl.metrics import ERROR_KEYS, aggregate, bootstrap_interval, trajectory_errors
 from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.planners.closed_loop import REST_ACTION
 
@@ -171,6 +171,51 @@ class OpenLoopResult:
                 n_resamples=n_resamples,
             )
         return out
+
+
+#: Errors compared pairwise in :meth:`OpenLoopResult.paired`.
+PAIRED_KEYS = ("ate_xy_rmse", "ate_xy_final", "ate_hdg_rmse")
+
+
+def paired_differences(
+    errors: Mapping[str, Mapping[str, torch.Tensor]],
+    *,
+    reference: str,
+    error_keys: Sequence[str] = PAIRED_KEYS,
+    generator: torch.Generator | None = None,
+    n_resamples: int = 1000,
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Each method's error minus ``reference``'s on the same windows, with a paired bootstrap.
+
+    Marginal intervals of methods that share windows overlap even when one is
+    better on nearly every window; the per-window difference is the test that
+    sees it. ``errors``: ``{method: {key: (N, S)}}`` (windows, seeds).
+
+    Returns ``{method: {key: {"mean", "low", "high", "wins"}}}`` where ``mean``
+    is the mean over windows of (method - reference) after averaging seeds
+    (> 0: the reference is better), ``low``/``high`` its 95% interval and
+    ``wins`` the fraction of windows where the reference is strictly better.
+    """
+    if reference not in errors:
+        raise ValueError(f"reference: expected one of {sorted(errors)}, found {reference!r}")
+    state = None if generator is None else generator.get_state()
+    out = {}
+    for method, errs in errors.items():
+        if method == reference:
+            continue
+        out[method] = {}
+        for key in error_keys:
+            diff = errs[key].mean(dim=1) - errors[reference][key].mean(dim=1)  # (N,)
+            if state is not None:
+                generator.set_state(state)  # the same resampled windows for every method
+            mean, low, high = bootstrap_interval(diff, n_resamples=n_resamples, generator=generator)
+            out[method][key] = {
+                "mean": mean,
+                "low": low,
+                "high": high,
+                "wins": float((diff > 0).double().mean()),
+            }
+    return out
 
 
 def run_open_loop(

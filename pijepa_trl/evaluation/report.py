@@ -10,10 +10,19 @@ import torch
 
 from pijepa_trl.evaluation.closed_loop import closed_loop_table
 from pijepa_trl.evaluation.figures import plot_trajectories
-from pijepa_trl.evaluation.tables import csv_rows, latency_table, markdown_table, write_csv
+from pijepa_trl.evaluation.open_loop import paired_differences
+from pijepa_trl.evaluation.tables import (
+    csv_rows,
+    latency_table,
+    markdown_table,
+    paired_table,
+    write_csv,
+)
 from pijepa_trl.io import atomic_write_json, atomic_write_text
 
 FIGURE_WINDOWS = 8
+#: The method every other one is compared with, window by window.
+PAIRED_REFERENCE = "PiJEPA"
 
 
 def _instruction_rows(rows) -> list[dict]:
@@ -76,11 +85,26 @@ def write_reports(
             out / "instruction_following.csv",
             [{"behaviour": r["behaviour"], "n": r["n"], "accuracy": r["accuracy"]} for r in inst],
         )
+    paired = None
+    if PAIRED_REFERENCE in open_loop.errors and len(open_loop.errors) > 1:
+        paired = paired_differences(
+            open_loop.errors,
+            reference=PAIRED_REFERENCE,
+            generator=torch.Generator().manual_seed(0),
+        )
+        md.insert(
+            3,
+            f"\n## {PAIRED_REFERENCE} against each method, window by window\n\n"
+            f"Mean over windows of (method - {PAIRED_REFERENCE}) with a paired 95% bootstrap "
+            f"interval (> 0: {PAIRED_REFERENCE} is better), and the share of windows where "
+            f"{PAIRED_REFERENCE} is better.\n\n" + paired_table(paired, PAIRED_REFERENCE),
+        )
     md += ["\n## Stage times (s)\n", "\n".join(f"- {k}: {v:.1f}" for k, v in stage_times.items())]
     atomic_write_text(out / "results.md", "\n".join(md) + "\n")
 
     result = {
         "open_loop": summary,
+        "open_loop_paired": paired,
         "latency_ms": latency,
         "stage_times_s": stage_times,
         "windows": n_windows,

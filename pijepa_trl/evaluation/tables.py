@@ -118,3 +118,17 @@ def latency_table(latency: Mapping[str, Mapping[str, float]]) -> str:
         cells = [f"{lat.get(k, float('nan')):.1f}" for k in LATENCY_KEYS]
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def paired_table(paired: Mapping[str, Mapping[str, Mapping[str, float]]], reference: str) -> str:
+    """Markdown: each method minus ``reference`` per error, 95% paired interval, windows won."""
+    keys = list(next(iter(paired.values())))
+    head = " | ".join(f"{k} diff [95%] | {reference} better" for k in keys)
+    lines = [f"| Method | {head} |", "|---" * (1 + 2 * len(keys)) + "|"]
+    for method, per_key in paired.items():
+        cells = []
+        for k in keys:
+            d = per_key[k]
+            cells += [f"{d['mean']:+.4f} [{d['low']:+.4f}, {d['high']:+.4f}]", f"{d['wins']:.0%}"]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

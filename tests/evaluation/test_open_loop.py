@@ -151,3 +151,27 @@ def test_instructed_windows_skip_the_lead_in(tmp_path):
     assert (start_frame[w[:, 0] < 2] >= 4).all()
     # The episode without a lead-in keeps all its 8 windows; the others lose 3 each.
     assert (w[:, 0] == 2).sum() == 8 and (w[:, 0] == 0).sum() == 5
+
+
+def test_paired_differences_see_a_consistent_gap_that_marginal_intervals_hide():
+    from pijepa_trl.evaluation.open_loop import paired_differences
+
+    g = torch.Generator().manual_seed(0)
+    base = torch.rand(50, 3, generator=g) * 2.0  # widely spread per-window errors (N, S)
+    errors = {
+        "PiJEPA": {"ate_xy_final": base},
+        "worse": {"ate_xy_final": base + 0.05},
+        "same": {"ate_xy_final": base.clone()},
+    }
+    paired = paired_differences(
+        errors, reference="PiJEPA", error_keys=("ate_xy_final",), generator=g
+    )
+    worse = paired["worse"]["ate_xy_final"]
+    assert worse["mean"] == pytest.approx(0.05, abs=1e-6)
+    assert 0.0 < worse["low"] <= worse["high"]  # significant, though the margins overlap
+    assert worse["wins"] == 1.0
+    same = paired["same"]["ate_xy_final"]
+    assert same["mean"] == 0.0 and same["wins"] == 0.0
+    assert set(paired) == {"worse", "same"}
+    with pytest.raises(ValueError, match="reference"):
+        paired_differences(errors, reference="Octo")
