@@ -40,6 +40,9 @@ from pijepa_trl.navworld import Renderer, RendererConfig, WorldConfig, make_worl
 from pijepa_trl.planners import OctoWMBaseline, PolicyPrior, PolicyPriorMPPIPlanner
 from pijepa_trl.world_model import JEPAWorldModelEnv
 
+#: Windows planned per call, as ``run_open_loop`` does (same chunks, same random draws).
+CHUNK = 64
+
 
 class OracleLatentEnv(JEPAWorldModelEnv):
     """A world-model env whose candidate costs use the TRUE final latents.
@@ -47,7 +50,7 @@ class OracleLatentEnv(JEPAWorldModelEnv):
     ``candidate_costs(state, actions)`` integrates each candidate from the
     window's start pose, renders the frame there, encodes it and returns the
     paper's terminal cost against the goal latent. Row ``i`` of the state is
-    window ``windows[i]`` of ``store``; plan the windows as one batch.
+    window ``windows[i]`` of ``store`` (set ``windows`` to the planned rows).
     """
 
     def __init__(self, *, predictor, store, windows, encoder, normalizer, context: int) -> None:
@@ -119,12 +122,26 @@ def run(out: Path, windows: int, seeds: list[int], progress: bool = True) -> dic
             oracle_env, prior=prior, config=context.mppi, generator=g
         ),
     }
+    chunks = [slice(i, i + CHUNK) for i in range(0, len(batch.windows), CHUNK)]
+
+    def plan_all(method) -> torch.Tensor:
+        """Plans (W, H, A), chunk by chunk as the main job plans (so the same draws)."""
+        plans = []
+        for sl in chunks:
+            oracle_env.windows = batch.windows[sl]
+            with torch.no_grad():
+                plans.append(method(batch.observations[sl].clone())[keys.PLAN])
+        return torch.cat(plans)
+
+    def draw_samples(td) -> torch.Tensor:
+        return prior.samples(td, horizon=horizon, generator=g)
+
     rows: dict[str, list[dict]] = {}
     bar = tqdm(total=len(seeds) * (len(methods) + 1), desc="oracle", disable=not progress)
     for seed in seeds:
-        g.manual_seed(seed)  # the policy draws the same samples as the methods below
+        g.manual_seed(seed)  # the policy draws the same samples as Octo-WM below
         with torch.no_grad():
-            samples = prior.samples(batch.observations.clone(), horizon=horizon, generator=g)
+            samples = torch.cat([draw_samples(batch.observations[sl].clone()) for sl in chunks])
         poses = plan_to_poses(samples, normalizer)  # (W, N_pi, H, 3)
         gt = batch.gt_poses[:, None].expand_as(poses)
         final = (poses[..., -1, :2] - gt[..., -1, :2]).norm(dim=-1)  # (W, N_pi)
@@ -137,8 +154,7 @@ def run(out: Path, windows: int, seeds: list[int], progress: bool = True) -> dic
         bar.update()
         for name, method in methods.items():
             g.manual_seed(seed)
-            with torch.no_grad():
-                plan = method(batch.observations.clone())[keys.PLAN]
+            plan = plan_all(method)
             rows.setdefault(name, []).append(
                 _errors(plan_to_poses(plan, normalizer), batch.gt_poses)
             )
