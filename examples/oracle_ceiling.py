@@ -21,6 +21,7 @@ protocol does (no wall collisions).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -94,9 +95,12 @@ class OracleLatentEnv(JEPAWorldModelEnv):
         return torch.stack(costs)  # (W, N)
 
 
-def run(out: Path, windows: int, seeds: list[int], progress: bool = True) -> dict:
+def run(
+    out: Path, windows: int, seeds: list[int], mppi: dict | None = None, progress: bool = True
+) -> dict:
     config = PlanCastConfig.from_run(out)
     config.budget.windows, config.progress = windows, False
+    config.budget.mppi = {**config.budget.mppi, **(mppi or {})}
     context = EvaluationContext(config)
     store, batch = context.store, context.open_loop_batch
     predictor, normalizer, policy = context.models
@@ -184,6 +188,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="runs/plan_cast", help="a finished plan_cast.py output folder")
     p.add_argument("--windows", type=int, default=200, help="validation windows (the main job's)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument(
+        "--mppi",
+        nargs="*",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="MPPIConfig overrides for PiJEPA, e.g. std_max=0.2 num_samples=64",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument(
         "--json", default=None, help="also write the table here (default: OUT/oracle.json)"
@@ -194,7 +205,13 @@ def main(argv: list[str] | None = None) -> int:
     if not (out / "summary.json").is_file():
         p.error(f"{out} holds no trained world model: run examples/plan_cast.py --out {out} first")
     torch.set_num_threads(a.threads)
-    result = run(out, a.windows, a.seeds, progress=not a.quiet)
+    mppi = {}
+    for item in a.mppi:
+        field, sep, value = item.partition("=")
+        if not sep:
+            p.error(f"--mppi: expected FIELD=VALUE, found {item!r}")
+        mppi[field] = json.loads(value) if value[:1] in "-.0123456789tfn[{" else value
+    result = run(out, a.windows, a.seeds, mppi=mppi, progress=not a.quiet)
     print(f"{result['windows']} windows x {len(a.seeds)} seeds (mean over windows, then seeds)")
     print("| Method | ATE XY RMSE (m) | ATE XY Final (m) | ATE Hdg RMSE (deg) |")
     print("|---|---|---|---|")
