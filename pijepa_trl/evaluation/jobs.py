@@ -23,7 +23,7 @@ import multiprocessing
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import torch
@@ -67,7 +67,14 @@ def evaluation_units(config, *, navworld: bool) -> list[Unit]:
 
 
 def file_digest(path: Path) -> str:
-    """SHA-256 of a file's bytes (checkpoints and cache manifests are a few MB at most)."""
+    """SHA-256 of a file's bytes (checkpoints and cache manifests are tens of MB at most)."""
+    stat = Path(path).stat()
+    return _digest(str(Path(path).resolve()), stat.st_mtime_ns, stat.st_size)
+
+
+@lru_cache(maxsize=64)
+def _digest(path: str, mtime_ns: int, size: int) -> str:
+    """Hash of ``path`` as of (mtime, size): each file is read once per process."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):

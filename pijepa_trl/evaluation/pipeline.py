@@ -7,6 +7,8 @@ cached under ``config.out`` and skipped when its result is already there:
     out/features/<encoder>/       feature cache (one per encoder)
     out/world_model/checkpoint.pt world model + its local-frame action statistics
     out/policy/checkpoint.pt      policy + its start-frame action statistics
+    out/evaluation/               one result per evaluation unit, with its fingerprint
+                                  (see :mod:`pijepa_trl.evaluation.jobs`)
     out/results.md, results.csv, trajectories.png, instruction_following.csv,
     out/closed_loop.csv, out/summary.json
 """
