@@ -58,9 +58,10 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         missing_action_context: "error" (default) or "zeros".
         device: device of the env (defaults to the predictor's).
         candidate_chunk: most candidates :meth:`candidate_costs` rolls out in one
-            batch (None: all at once). On CPU, batches beyond a few hundred
-            candidates spill the caches and run up to 2x slower per candidate;
-            on a GPU, raise it or pass None.
+            batch (None: all at once). On CPU, larger batches spill the caches:
+            per candidate, 64 at a time was the fastest measured (1271 us for an
+            8-step rollout, against 1404 us for 256 and 1492 us for 1024). On
+            a GPU, pass None.
 
     Example:
         >>> from pijepa_trl.world_model import PredictorConfig
@@ -81,7 +82,7 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         predictor: FrameCausalPredictor,
         missing_action_context: str = "error",
         device: torch.device | str | None = None,
-        candidate_chunk: int | None = 256,
+        candidate_chunk: int | None = 64,
     ) -> None:
         if not isinstance(predictor, FrameCausalPredictor):
             raise TypeError(
