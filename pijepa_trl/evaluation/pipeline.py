@@ -265,7 +265,9 @@ def train_world_model_stage(config: PlanCastConfig, store_root: Path, cache_dir:
     from pijepa_trl.world_model.train import train_world_model
 
     out = Path(config.out) / "world_model"
-    if _finished(out / "checkpoint.pt", config.budget.wm_steps):
+    if _finished(
+        out / "checkpoint.pt", config.budget.wm_steps, _expected_settings(config, "world_model")
+    ):
         return
     _set_threads(config)
     _log(config, "training the world model")
@@ -293,7 +295,9 @@ def train_policy_stage(config: PlanCastConfig, store_root: Path, cache_dir: Path
     from pijepa_trl.policy.train import PolicyTrainingConfig, train_policy
 
     out = Path(config.out) / "policy"
-    if _finished(out / "checkpoint.pt", config.budget.policy_steps):
+    if _finished(
+        out / "checkpoint.pt", config.budget.policy_steps, _expected_settings(config, "policy")
+    ):
         return
     _set_threads(config)
     _log(config, "training the policy")
@@ -331,7 +335,7 @@ def train_stages(
             (train_world_model_stage, wm_cache, "world_model", config.budget.wm_steps),
             (train_policy_stage, policy_cache, "policy", config.budget.policy_steps),
         )
-        if not _finished(out / folder / "checkpoint.pt", steps)
+        if not _finished(out / folder / "checkpoint.pt", steps, _expected_settings(config, folder))
     ]
     if not config.parallel_training or len(jobs) < 2:
         for fn, cache in jobs:
@@ -393,12 +397,40 @@ def _tokens_shape(cache_dir: Path) -> tuple[int, int]:
     return tuple(FeatureCache(cache_dir).tokens_shape)
 
 
-def _finished(checkpoint: Path, steps: int) -> bool:
-    """True when ``checkpoint`` holds a run that reached ``steps``."""
+def _finished(checkpoint: Path, steps: int, expected: dict | None = None) -> bool:
+    """True when ``checkpoint`` holds a run that reached ``steps``.
+
+    ``expected`` maps dotted paths in the checkpoint (``"trainer_config.batch_size"``)
+    to the values this budget asks for. A checkpoint trained otherwise is
+    neither reused nor overwritten: the error names the differences.
+    """
     if not checkpoint.exists():
         return False
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    differ = []
+    for dotted, want in (expected or {}).items():
+        found = state
+        for part in dotted.split("."):
+            found = found.get(part) if isinstance(found, dict) else None
+        if found != want:
+            differ.append(f"{dotted}: checkpoint={found!r} asked={want!r}")
+    if differ:
+        raise ValueError(
+            f"{checkpoint} was trained with other settings ({'; '.join(differ)}); "
+            "use another --out, or delete that folder to retrain"
+        )
     return int(state.get("step", 0)) >= steps
+
+
+def _expected_settings(config: PlanCastConfig, stage: str) -> dict:
+    """The settings a reusable checkpoint of ``stage`` must have been trained with."""
+    budget = config.budget
+    if stage == "world_model":
+        return {
+            "trainer_config.batch_size": budget.wm_batch_size,
+            "extras.loss_config.rollout_steps": budget.wm_rollout_steps,
+        }
+    return {"trainer_config.batch_size": budget.policy_batch_size}
 
 
 # --------------------------------------------------------------------------- evaluation

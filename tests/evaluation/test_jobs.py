@@ -87,3 +87,28 @@ def test_run_units_computes_once_then_reads_the_cache(tmp_path):
     changed = _CountingContext(config)
     run_units(changed, units, processes=1, progress=False)
     assert sorted(changed.calls) == [("open_loop", "MPPI"), ("open_loop", "PiJEPA")]
+
+
+def _fake_checkpoint(path, *, step, batch_size, rollout_steps=None):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {"step": step, "trainer_config": {"batch_size": batch_size}, "extras": {}}
+    if rollout_steps is not None:
+        state["extras"]["loss_config"] = {"rollout_steps": rollout_steps}
+    torch.save(state, path)
+
+
+def test_finished_checkpoints_are_reused_only_when_trained_with_the_same_settings(tmp_path):
+    import pytest
+
+    from pijepa_trl.evaluation.pipeline import train_stages
+
+    budget = Budget()
+    config = PlanCastConfig(out=str(tmp_path), budget=budget, progress=False)
+    wm, policy = tmp_path / "world_model" / "checkpoint.pt", tmp_path / "policy" / "checkpoint.pt"
+    _fake_checkpoint(wm, step=budget.wm_steps, batch_size=budget.wm_batch_size, rollout_steps=8)
+    _fake_checkpoint(policy, step=budget.policy_steps, batch_size=budget.policy_batch_size)
+    train_stages(config, tmp_path, tmp_path, tmp_path)  # both finished: nothing to train
+    config.budget.wm_rollout_steps = 4
+    with pytest.raises(ValueError, match="rollout_steps: checkpoint=8 asked=4"):
+        train_stages(config, tmp_path, tmp_path, tmp_path)
+    assert wm.is_file() and policy.is_file()  # nothing written over
