@@ -8,7 +8,7 @@ before it or in which process. Hence:
 
 * results are cached per unit in ``out/evaluation/<kind>-<method>.pt`` with a
   fingerprint of everything they depend on (checkpoint and feature-cache
-  digests, the budget, the MPPI settings, the seed, the package version); a
+  digests, the budget, the MPPI settings, the seed, the package's source); a
   rerun with the same inputs loads them, and changing, say, the MPPI settings
   re-runs only the MPPI-based units;
 * units run in ``processes`` spawned workers (one torch thread each by
@@ -82,6 +82,17 @@ def _digest(path: str, mtime_ns: int, size: int) -> str:
     return h.hexdigest()
 
 
+@lru_cache(maxsize=1)
+def code_digest() -> str:
+    """SHA-256 of the package's Python sources: editing the code invalidates cached results."""
+    root = Path(__file__).resolve().parents[1]  # the pijepa_trl package
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
 def unit_fingerprint(config, unit: Unit) -> str:
     """What a unit's result depends on, hashed: models, features, budget, seed, version."""
     from pijepa_trl import __version__
@@ -92,6 +103,7 @@ def unit_fingerprint(config, unit: Unit) -> str:
     inputs = {
         "unit": list(unit),
         "version": __version__,
+        "code": code_digest(),
         "world_model": file_digest(out / "world_model" / "checkpoint.pt"),
         "policy": file_digest(out / "policy" / "checkpoint.pt"),
         "features": [

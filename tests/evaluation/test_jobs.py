@@ -51,6 +51,16 @@ def test_fingerprint_follows_what_a_unit_depends_on(tmp_path):
     assert unit_fingerprint(config, octo) != base[octo]
 
 
+def test_fingerprint_follows_the_source_code(tmp_path, monkeypatch):
+    from pijepa_trl.evaluation import jobs
+
+    config = _config(tmp_path)
+    unit = ("open_loop", "Octo")
+    before = unit_fingerprint(config, unit)
+    monkeypatch.setattr(jobs, "code_digest", lambda: "edited")
+    assert unit_fingerprint(config, unit) != before
+
+
 def test_result_cache_round_trip_and_refusals(tmp_path):
     cache = ResultCache(tmp_path / "evaluation")
     unit = ("open_loop", "Octo")
