@@ -104,8 +104,9 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
             generator=self.generator,
         )
         check_prior_output(out, td.batch_size, cfg.horizon, self.action_dim)
-        mean = out.mean.clamp(cfg.action_low, cfg.action_high)
-        std = out.std.clamp(cfg.std_min, cfg.std_max)
+        device = self.env.device  # a TensorDict without a device gives the prior's on CPU
+        mean = out.mean.to(device).clamp(cfg.action_low, cfg.action_high)
+        std = out.std.to(device).clamp(cfg.std_min, cfg.std_max)
         return PriorOutput(mean=mean, std=std)
 
     def sample(self, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
