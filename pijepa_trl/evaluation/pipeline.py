@@ -63,7 +63,7 @@ class Budget:
     """Closed-loop NavWorld tasks per method."""
     closed_loop_methods: tuple[str, ...] = ("Octo", "PiJEPA")
     """Methods driven closed loop (each replans every step; MPPI-based ones cost the most)."""
-    latency_repeats: int = 5
+    latency_repeats: int = 10
     """Timed plans per method (after 2 warm-up plans)."""
     report_starts: int | None = None
     """Counterfactual starts of the instruction-following report (None: all)."""
