@@ -375,7 +375,14 @@ def run_units(
             results[unit] = cached
     pending.sort(key=lambda u: -UNIT_COST.get(u, 1.0))
     total = sum(UNIT_COST.get(u, 1.0) for u in pending)
-    bar = tqdm(total=total, desc="evaluation", disable=not progress or not pending, leave=False)
+    bar = tqdm(
+        total=total,
+        desc=f"evaluation ({len(pending)} units)",
+        unit="cost",
+        bar_format="{l_bar}{bar}| {elapsed}<{remaining}{postfix}",  # cost units, not iterations
+        disable=not progress or not pending,
+        leave=False,
+    )
 
     def finish(unit: Unit, result) -> None:
         cache.save(unit, fingerprints[unit], result)
