@@ -280,6 +280,7 @@ class EvaluationContext:
             generator=self.generator,
             seeds=self.config.budget.seeds,
             progress=progress,
+            device=self.config.device,
         )
         return result.poses[name]  # (S, N, H, 3)
 

@@ -228,6 +228,7 @@ def run_open_loop(
     batch_size: int = 64,
     prepare: Callable[[TensorDictBase], TensorDictBase] | None = None,
     progress: bool = True,
+    device: torch.device | str | None = None,
 ) -> OpenLoopResult:
     """Run every method on every window for every seed and score its plans.
 
@@ -240,6 +241,7 @@ def run_open_loop(
         seeds: planner seeds.
         batch_size: windows planned per call (all planners plan a batch in one call).
         prepare: maps an observation TensorDict to the methods' input (e.g. ``env.reset``).
+        device: where the methods run (observations are moved there, plans back to the CPU).
     """
     if not methods:
         raise ValueError("methods: expected at least one method, found none")
@@ -255,11 +257,13 @@ def run_open_loop(
             plans = []
             for sl in chunks:
                 td = batch.observations[sl].clone()
+                if device is not None:
+                    td = td.to(device)
                 if prepare is not None:
                     td = prepare(td)
                 with torch.no_grad():
                     out = method(td)
-                plans.append(out[keys.PLAN].detach().to(batch.gt_poses.dtype))
+                plans.append(out[keys.PLAN].detach().to("cpu", batch.gt_poses.dtype))
                 bar.update()
             per_seed.append(plan_to_poses(torch.cat(plans), wm_normalizer))  # (N, H, 3)
         poses[name] = torch.stack(per_seed)  # (S, N, H, 3)

@@ -490,10 +490,10 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
     # Latency of one plan, the whole pipeline (encoding both frames included), after warm-up.
     t = time.perf_counter()
     windows = batch.windows
-    one = batch.observations[:1].clone()
+    one = batch.observations[:1].clone().to(config.device)
     frames = torch.from_numpy(
         store.frames(int(windows[0, 0]), int(windows[0, 1]), int(windows[0, 1]) + 2)
-    )
+    )  # on the host, like camera frames: the encoder's timed call moves them
 
     def encode() -> None:
         with torch.no_grad():

@@ -175,3 +175,38 @@ def test_paired_differences_see_a_consistent_gap_that_marginal_intervals_hide():
     assert set(paired) == {"worse", "same"}
     with pytest.raises(ValueError, match="reference"):
         paired_differences(errors, reference="Octo")
+
+
+class StillOn(Still):
+    """``Still``, checking that its input arrived on ``device``; plans there."""
+
+    def __init__(self, normalizer, device):
+        super().__init__(normalizer)
+        self.device = torch.device(device)
+
+    def forward(self, td):
+        assert td[keys.LATENT].device.type == self.device.type
+        return super().forward(td.to("cpu")).to(self.device)
+
+
+CUDA = pytest.param(
+    "cuda",
+    marks=[
+        pytest.mark.gpu,
+        pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device"),
+    ],
+)
+
+
+@pytest.mark.parametrize("device", ["cpu", CUDA])
+def test_open_loop_runs_methods_on_the_device_and_scores_on_the_cpu(store, device):
+    norm = BoundsNormalizer(low=torch.full((4,), -1.5), high=torch.full((4,), 1.5))
+    windows = eval_windows(store, split="val", context=CONTEXT, horizon=HORIZON, count=6, seed=0)
+    batch = build_open_loop_batch(
+        store, PoseLatents(store), windows, context=CONTEXT, horizon=HORIZON, wm_normalizer=norm
+    )
+    common = dict(wm_normalizer=norm, generator=torch.Generator(), seeds=(0,), progress=False)
+    here = run_open_loop({"Still": Still(norm)}, batch, **common)
+    there = run_open_loop({"Still": StillOn(norm, device)}, batch, device=device, **common)
+    assert there.poses["Still"].device.type == "cpu"
+    torch.testing.assert_close(there.poses["Still"], here.poses["Still"])
