@@ -249,17 +249,18 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         cache = self._get(
             state, keys.WM_CACHE, cfg.cache_shape, "(*B, depth, 2, heads, (w-1)*n, Dh)"
         )
-        last = (
-            lc[..., -1, :, :].reshape(-1, 1, n, d).expand(-1, N, n, d).reshape(-1, n, d)
-        )  # (B*N, n, d)
-        cache = cache.reshape(-1, 1, *cfg.cache_shape).expand(-1, N, *cfg.cache_shape)
-        cache = cache.reshape(-1, *cfg.cache_shape)  # (B*N, depth, 2, h, (w-1)*n, Dh)
-        actions = actions.reshape(-1, H, A)  # (B*N, H, A)
+        last = lc[..., -1, :, :].reshape(-1, n, d)  # (B, n, d) one per episode
+        cache = cache.reshape(-1, *cfg.cache_shape)  # (B, depth, 2, h, (w-1)*n, Dh)
+        actions = actions.reshape(-1, H, A)  # (B*N, H, A), candidate r of episode r // N
         rows = actions.shape[0] if self.candidate_chunk is None else self.candidate_chunk
         finals = []
         for i in range(0, actions.shape[0], rows):  # chunks of candidates: same result, less memory
             part = slice(i, i + rows)
-            rollout = self.predictor.iter_rollout(last[part], actions[part], cache[part])
+            episode = torch.arange(i, min(i + rows, actions.shape[0]), device=actions.device) // N
+            # each chunk copies only its own rows of the episodes' context and cache
+            rollout = self.predictor.iter_rollout(
+                last.index_select(0, episode), actions[part], cache.index_select(0, episode)
+            )
             (z,) = deque(rollout, maxlen=1)  # the last prediction (rows, n, d)
             finals.append(z)
         return torch.cat(finals).reshape(*batch, N, n, d)
