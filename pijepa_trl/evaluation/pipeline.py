@@ -406,7 +406,8 @@ def _finished(checkpoint: Path, steps: int, expected: dict | None = None) -> boo
     """
     if not checkpoint.exists():
         return False
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    # mmap: only the small entries read below are loaded, not the weights and optimiser state
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False, mmap=True)
     differ = []
     for dotted, want in (expected or {}).items():
         found = state
