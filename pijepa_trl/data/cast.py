@@ -36,7 +36,12 @@ from pathlib import Path
 import numpy as np
 
 from pijepa_trl.data.episodes import SPLITS, Episode, safe_episode_id
-from pijepa_trl.data.importer import ImportReport, SkippedEpisode, import_episodes
+from pijepa_trl.data.importer import (
+    ImportReport,
+    SkippedEpisode,
+    check_image_size,
+    import_episodes,
+)
 from pijepa_trl.data.rlds import RLDSDataset, resolve_dataset_dir
 
 #: The two main CAST datasets; atomic ones are found by their ``atomic_`` prefix.
@@ -61,11 +66,7 @@ class CastConfig:
     """Step feature holding the padded instruction slots."""
 
     def __post_init__(self) -> None:
-        if self.image_size is not None:
-            size = tuple(int(v) for v in self.image_size)
-            if len(size) != 2 or min(size) < 1:
-                raise ValueError(f"image_size: expected (H, W) positive, found {self.image_size!r}")
-            self.image_size = size
+        self.image_size = check_image_size(self.image_size)
         if not 0 <= int(self.white_threshold) <= 255:
             raise ValueError(f"white_threshold: expected 0..255, found {self.white_threshold!r}")
 

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from pijepa_trl.data.episodes import SPLITS, Episode
-from pijepa_trl.data.importer import ImportReport, import_episodes
+from pijepa_trl.data.importer import ImportReport, check_image_size, import_episodes
 
 #: Split folder names of GNM's data_splits and the store split they map to.
 GNM_SPLIT_NAMES = {"train": "train", "val": "val", "validation": "val", "test": "test"}
@@ -59,11 +59,7 @@ class GNMConfig:
     """Trajectories with fewer frames are skipped."""
 
     def __post_init__(self) -> None:
-        if self.image_size is not None:
-            size = tuple(int(v) for v in self.image_size)
-            if len(size) != 2 or min(size) < 1:
-                raise ValueError(f"image_size: expected (H, W) positive, found {self.image_size!r}")
-            self.image_size = size
+        self.image_size = check_image_size(self.image_size)
         for name in ("default_split", "test_as"):
             if getattr(self, name) not in SPLITS:
                 raise ValueError(f"{name}: expected one of {SPLITS}, found {getattr(self, name)!r}")

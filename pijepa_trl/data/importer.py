@@ -54,6 +54,16 @@ class ImportReport:
     """Episodes written per split."""
 
 
+def check_image_size(value) -> tuple[int, int] | None:
+    """An importer's ``image_size`` option as ``(H, W)`` ints (None keeps the stored size)."""
+    if value is None:
+        return None
+    size = tuple(int(v) for v in value)
+    if len(size) != 2 or min(size) < 1:
+        raise ValueError(f"image_size: expected (H, W) positive, found {value!r}")
+    return size
+
+
 def episode_nbytes(episode: Episode) -> int:
     """Bytes of an episode's arrays (what it costs in memory while being imported)."""
     return int(
