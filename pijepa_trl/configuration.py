@@ -20,7 +20,10 @@ than ``--budget.windows``), and the attribute docstrings we already write as
 Flag spelling: field ``wm_steps`` is ``--wm-steps``; a field of nested config
 ``trainer`` is ``--trainer.lr`` unless ``trainer`` is flattened; a bool field
 ``progress`` (default True) is ``--progress / --no-progress``; ``None`` is
-written ``none``; tuples take several values; dicts take JSON.
+written ``none``; tuples take several values (a union with a tuple, such as
+``tuple[int, int] | int | None``, is set in its tuple form); dicts take JSON.
+A field with no default is a required flag; a field whose ``metadata`` has
+``positional=True`` (see :data:`POSITIONAL`) is a positional argument.
 
 Fields whose ``metadata`` has ``runtime=True`` (see :data:`RUNTIME`) do not
 change a result (progress bars, logging cadence, the device): they are saved
@@ -62,6 +65,8 @@ from pijepa_trl.io import atomic_write_json
 
 #: ``field(metadata=RUNTIME)``: a setting that never changes a result (ignored by reuse checks).
 RUNTIME = types.MappingProxyType({"runtime": True})
+#: ``field(metadata=POSITIONAL)``: a positional argument rather than a flag (``pijepa data info DIR``).
+POSITIONAL = types.MappingProxyType({"positional": True})
 #: Name of the resolved config written beside a run's outputs.
 CONFIG_NAME = "config.json"
 
@@ -104,6 +109,15 @@ def _strip_optional(tp) -> tuple[Any, bool]:
         rest = [a for a in args if a is not type(None)]
         return (rest[0] if len(rest) == 1 else tp), True
     return tp, False
+
+
+def _tuple_member(tp):
+    """The tuple type of a union that has one (``tuple[int, int] | int``), else ``tp``."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        tuples = [a for a in typing.get_args(tp) if typing.get_origin(a) is tuple]
+        if tuples:
+            return tuples[0]
+    return tp
 
 
 def _is_dataclass_type(tp) -> bool:
@@ -205,8 +219,12 @@ def add_arguments(
             )
             continue
         help_text = docs.get(f.name, "")
-        shown = "none" if value is None else ("required" if value == "" else value)
+        required = value is dataclasses.MISSING
+        shown = "none" if value is None else ("required" if required or value == "" else value)
         kwargs: dict[str, Any] = {"dest": path, "default": argparse.SUPPRESS}
+        if required:
+            kwargs["required"] = True
+        tp = _tuple_member(tp)
         origin = typing.get_origin(tp)
         if tp is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
@@ -229,7 +247,15 @@ def add_arguments(
             shown = " ".join(str(v) for v in shown)
         note = "required" if shown == "required" else f"default: {shown}"
         kwargs["help"] = f"{help_text} ({note})".replace("%", "%%")
-        parser.add_argument(_flag(flag), **kwargs)
+        if f.metadata.get("positional"):
+            # argparse names a positional by its dest; required unless the field has a default
+            del kwargs["dest"]
+            if not kwargs.pop("required", False):
+                kwargs.setdefault("nargs", "?")
+            kwargs["metavar"] = f.name.upper()
+            parser.add_argument(path, **kwargs)
+        else:
+            parser.add_argument(_flag(flag), **kwargs)
 
 
 def from_namespace(cls: type, namespace: argparse.Namespace | Mapping, *, default=None, dest=""):
@@ -381,6 +407,7 @@ def check_reuse(folder: str | Path, sections: Mapping[str, Any], *, what: str) -
 
 __all__ = [
     "CONFIG_NAME",
+    "POSITIONAL",
     "RUNTIME",
     "ReuseRefused",
     "add_arguments",

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 import pytest
 
 from pijepa_trl.configuration import (
+    POSITIONAL,
     RUNTIME,
     ReuseRefused,
     add_arguments,
@@ -112,3 +113,27 @@ def test_round_trip_and_the_reuse_rule(tmp_path):
 
 def to_dict_section(config):
     return {"stage": to_dict(config)}
+
+
+@dataclass(kw_only=True)
+class Command:
+    src: str = field(metadata=POSITIONAL)
+    """Where from."""
+    out: str
+    """Where to."""
+    size: tuple[int, int] | int | None = None
+    """A size, in its tuple form on the command line."""
+
+
+def test_positional_required_and_tuple_union_fields(capsys):
+    p = argparse.ArgumentParser(prog="cmd")
+    add_arguments(p, Command)
+    text = " ".join(p.format_help().split())
+    assert "SRC Where from. (required)" in text and "--out STR Where to. (required)" in text
+    assert from_namespace(Command, p.parse_args(["a", "--out", "b", "--size", "3", "4"])) == (
+        Command(src="a", out="b", size=(3, 4))
+    )
+    for argv, missing in ((["a"], "--out"), (["--out", "b"], "SRC")):
+        with pytest.raises(SystemExit) as e:
+            p.parse_args(argv)
+        assert e.value.code == 2 and missing in capsys.readouterr().err
