@@ -1,5 +1,18 @@
 """``pijepa data ...``: import datasets into an episode store, and summarise a store.
 
+The flags are generated from :class:`ImportCommand` and :class:`InfoCommand`.
+``data import`` nests the importers' own configs,
+:class:`~pijepa_trl.data.cast.CastConfig` and :class:`~pijepa_trl.data.gnm.GNMConfig`
+(their fields flat: ``--white-threshold``, ``--holdout-fraction``,
+``--labels.horizon``), so their defaults exist once; ``--image-size`` and
+``--resize`` apply to both formats.
+
+An import writes no ``config.json``: several imports may go into one store
+(one CAST dataset after another, or GNM datasets side by side), each recorded
+with its settings in the store's ``import.json``, and a resumed import checks
+episode by episode that what is stored is what it would write (other options:
+an error naming the episode, or ``--overwrite``).
+
 Examples::
 
     pijepa data import --format cast ~/CAST --out data/cast --image-size 128 128
@@ -13,87 +26,126 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
 
+from pijepa_trl.configuration import POSITIONAL, add_arguments, check_writable, from_namespace
+from pijepa_trl.data.cast import CastConfig, import_cast
 from pijepa_trl.data.episodes import EpisodeStore
+from pijepa_trl.data.gnm import GNMConfig, import_gnm
+from pijepa_trl.data.info import format_summary, store_summary
+from pijepa_trl.data.resize import DEFAULT_RESIZE
+
+#: Importer fields set from the command's own (shared by both formats).
+SHARED = ("image_size", "resize")
 
 
-def _positive_int(text: str) -> int:
-    """argparse type: an integer >= 1 (refused up front, before any work)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, found {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, found {value}")
-    return value
+@dataclass(kw_only=True)
+class ImportCommand:
+    """What ``pijepa data import`` runs."""
+
+    src: str = field(metadata=POSITIONAL)
+    """CAST: a dataset folder or a folder of datasets; GNM: a dataset folder of trajectories."""
+    format: Literal["cast", "gnm"]
+    """Source format: ``cast`` (RLDS / TFRecord) or ``gnm`` (trajectory folders)."""
+    out: str
+    """Episode store folder (created; running again resumes)."""
+    image_size: tuple[int, int] | None = None
+    """Bring frames to H W with --resize (None keeps the stored size)."""
+    resize: str = DEFAULT_RESIZE
+    """How --image-size is reached: ``crop`` (centre crop to the aspect ratio, then resize)
+    or ``squash``."""
+    overwrite: bool = False
+    """Rewrite episodes already in the store (otherwise they are checked and skipped)."""
+    memory_budget_mb: float | None = None
+    """Refuse any single episode larger than this in memory (MiB; None: no limit)."""
+    progress: bool = True
+    """Show progress."""
+    datasets: tuple[str, ...] | None = None
+    """CAST only: import these dataset names (None: every one found)."""
+    rlds_splits: tuple[str, ...] | None = None
+    """CAST only: import these RLDS splits (None: all)."""
+    cast: CastConfig = field(default_factory=CastConfig)
+    """CAST conversion options (--format cast)."""
+    gnm: GNMConfig = field(default_factory=GNMConfig)
+    """GNM conversion options (--format gnm)."""
+
+    def __post_init__(self) -> None:
+        if self.format not in ("cast", "gnm"):
+            raise ValueError(f"format: expected cast or gnm, found {self.format!r}")
+        if self.memory_budget_mb is not None and not self.memory_budget_mb > 0:
+            raise ValueError(
+                f"memory_budget_mb: expected none or > 0, found {self.memory_budget_mb}"
+            )
+        self.import_config()  # validates image_size and resize
+
+    def import_config(self) -> CastConfig | GNMConfig:
+        """The importer's config of :attr:`format`, with the shared ``image_size`` and ``resize``."""
+        base = self.cast if self.format == "cast" else self.gnm
+        return dataclasses.replace(base, image_size=self.image_size, resize=self.resize)
 
 
-def _fraction(text: str) -> float:
-    """argparse type: a number strictly between 0 and 1."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), found {text!r}") from None
-    if not 0 < value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), found {value}")
-    return value
+@dataclass(kw_only=True)
+class InfoCommand:
+    """What ``pijepa data info`` prints."""
+
+    dir: str = field(metadata=POSITIONAL)
+    """Episode store folder."""
+    json: bool = False
+    """Print JSON rather than text."""
+    actions: bool = True
+    """Include the action statistics of the train split (--no-actions is faster)."""
 
 
-def _import(args: argparse.Namespace) -> int:
-    budget = None if args.memory_budget_mb is None else int(args.memory_budget_mb * 2**20)
-    size = tuple(args.image_size) if args.image_size else None
-    if args.format == "cast":
-        from pijepa_trl.data.cast import CastConfig, import_cast
+def _build_import(args: argparse.Namespace) -> ImportCommand:
+    command = from_namespace(ImportCommand, args)
+    if not Path(command.src).exists():
+        raise FileNotFoundError(f"src: expected an existing folder, found {command.src!r}")
+    splits = command.gnm.splits if command.format == "gnm" else None
+    if splits is not None and not Path(splits).is_dir():
+        raise FileNotFoundError(f"splits: expected a folder of split files, found {splits!r}")
+    check_writable(command.out)
+    return command
 
+
+def _run_import(command: ImportCommand) -> int:
+    budget = None if command.memory_budget_mb is None else int(command.memory_budget_mb * 2**20)
+    common = dict(
+        config=command.import_config(),
+        overwrite=command.overwrite,
+        memory_budget_bytes=budget,
+        progress=command.progress,
+    )
+    if command.format == "cast":
         report = import_cast(
-            args.src,
-            args.out,
-            datasets=args.datasets,
-            splits=args.rlds_splits,
-            config=CastConfig(
-                image_size=size, resize=args.resize, white_threshold=args.white_threshold
-            ),
-            overwrite=args.overwrite,
-            memory_budget_bytes=budget,
-            progress=not args.quiet,
+            command.src,
+            command.out,
+            datasets=command.datasets,
+            splits=command.rlds_splits,
+            **common,
         )
     else:
-        from pijepa_trl.data.gnm import GNMConfig, import_gnm
-
-        report = import_gnm(
-            args.src,
-            args.out,
-            config=GNMConfig(
-                dataset=args.dataset,
-                image_size=size,
-                resize=args.resize,
-                metres_per_step=args.metres_per_step,
-                test_as=args.test_as,
-                holdout_fraction=args.holdout_fraction,
-                holdout_seed=args.holdout_seed,
-                label_instructions=not args.no_labels,
-                trim_to_shorter=args.trim_to_shorter,
-                ignore_missing_listed=args.ignore_missing_listed,
-            ),
-            splits_dir=args.splits,
-            overwrite=args.overwrite,
-            memory_budget_bytes=budget,
-            progress=not args.quiet,
-        )
+        report = import_gnm(command.src, command.out, **common)
     print(
-        f"{args.out}: wrote {report.written} episodes ({report.steps} steps), "
+        f"{command.out}: wrote {report.written} episodes ({report.steps} steps), "
         f"skipped {report.skipped} already present; per split {report.per_split}; "
         f"largest episode {report.peak_episode_bytes / 2**20:.1f} MiB"
     )
     return 0
 
 
-def _info(args: argparse.Namespace) -> int:
-    from pijepa_trl.data.info import format_summary, store_summary
+def _build_info(args: argparse.Namespace) -> tuple[InfoCommand, EpisodeStore]:
+    command = from_namespace(InfoCommand, args)
+    return command, EpisodeStore(command.dir)  # "not an episode store" otherwise
 
-    summary = store_summary(EpisodeStore(args.dir), actions=not args.no_actions)
-    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+
+def _run_info(built: tuple[InfoCommand, EpisodeStore]) -> int:
+    command, store = built
+    summary = store_summary(store, actions=command.actions)
+    print(json.dumps(summary, indent=2) if command.json else format_summary(summary))
     return 0
 
 
@@ -105,93 +157,21 @@ def register(subparsers) -> None:
     sub = data.add_subparsers(dest="data_command", metavar="ACTION", required=True)
 
     imp = sub.add_parser(
-        "import", help="convert CAST (RLDS/TFRecord) or GNM folders into an episode store"
+        "import",
+        help="convert CAST (RLDS/TFRecord) or GNM folders into an episode store",
+        description=(
+            "Convert CAST (RLDS / TFRecord) or GNM trajectory folders into an episode store, "
+            "streaming one episode at a time. Resumable: run again with the same --out."
+        ),
     )
-    imp.add_argument(
-        "src",
-        help="CAST: a dataset folder or a folder of datasets; GNM: a dataset folder of trajectories",
-    )
-    imp.add_argument("--format", choices=("cast", "gnm"), required=True)
-    imp.add_argument(
-        "--out", required=True, help="episode store folder (created; re-running resumes)"
-    )
-    imp.add_argument(
-        "--image-size",
-        type=_positive_int,
-        nargs=2,
-        metavar=("H", "W"),
-        help="bring frames to H W with --resize",
-    )
-    imp.add_argument(
-        "--resize",
-        default="crop",
-        choices=("crop", "squash"),
-        help="how --image-size is reached: centre crop to the aspect ratio then resize, or squash",
-    )
-    imp.add_argument(
-        "--overwrite", action="store_true", help="rewrite episodes already in the store"
-    )
-    imp.add_argument(
-        "--memory-budget-mb",
-        type=float,
-        default=None,
-        help="refuse any single episode larger than this in memory",
-    )
-    imp.add_argument(
-        "--no-progress", "--quiet", dest="quiet", action="store_true", help="no progress output"
-    )
-    cast = imp.add_argument_group("cast")
-    cast.add_argument(
-        "--datasets", nargs="+", help="only these dataset names (default: every one found)"
-    )
-    cast.add_argument("--rlds-splits", nargs="+", help="only these RLDS splits (default: all)")
-    cast.add_argument(
-        "--white-threshold", type=int, default=250, help="placeholder if every pixel >= this"
-    )
-    gnm = imp.add_argument_group("gnm")
-    gnm.add_argument(
-        "--dataset", default="gnm", help="source name of the episodes (recon, scand...)"
-    )
-    gnm.add_argument(
-        "--splits", help="folder with <split>/traj_names.txt files (GNM data_splits/<dataset>)"
-    )
-    gnm.add_argument(
-        "--metres-per-step", type=float, help="GNM metric waypoint spacing, kept in metadata"
-    )
-    gnm.add_argument(
-        "--test-as",
-        default="test",
-        choices=("val", "test"),
-        help="store split of GNM 'test' lists ('val': validate on GNM's test split)",
-    )
-    gnm.add_argument(
-        "--holdout-fraction",
-        type=_fraction,
-        default=0.1,
-        help="without --splits: fraction of trajectories held out as val (at least one)",
-    )
-    gnm.add_argument("--holdout-seed", type=int, default=0, help="seed of that hold-out")
-    gnm.add_argument(
-        "--no-labels",
-        action="store_true",
-        help="do not label atomic instructions from the poses (the store then has no language)",
-    )
-    gnm.add_argument(
-        "--ignore-missing-listed",
-        action="store_true",
-        help="allow split files to list trajectories the folder does not hold",
-    )
-    gnm.add_argument(
-        "--trim-to-shorter",
-        action="store_true",
-        help="keep the common prefix when a trajectory's image and pose counts differ",
-    )
-    imp.set_defaults(handler=_import)
+    add_arguments(imp, ImportCommand, exclude=("cast", "gnm"))
+    for name, config in (("cast", CastConfig), ("gnm", GNMConfig)):
+        group = imp.add_argument_group(name, f"{name.upper()} conversion (--format {name} only)")
+        add_arguments(group, config, dest=f"{name}.", exclude=[f"{name}.{s}" for s in SHARED])
+    imp.set_defaults(build=_build_import, run=_run_import, parser=imp)
 
     info = sub.add_parser(
         "info", help="episodes/steps per split, instructions, placeholders, action statistics"
     )
-    info.add_argument("dir", help="episode store folder")
-    info.add_argument("--json", action="store_true", help="print JSON")
-    info.add_argument("--no-actions", action="store_true", help="skip the action statistics")
-    info.set_defaults(handler=_info)
+    add_arguments(info, InfoCommand)
+    info.set_defaults(build=_build_info, run=_run_info, parser=info)

@@ -15,10 +15,8 @@ from tests.data.datahelpers import (
 def test_data_import_and_info_cast(tmp_path, capsys):
     cast_mini = cast_mini_dir()
     out = tmp_path / "store"
-    assert (
-        main(["data", "import", "--format", "cast", str(cast_mini), "--out", str(out), "--quiet"])
-        == 0
-    )
+    imp = ["data", "import", "--format", "cast", str(cast_mini), "--out", str(out)]
+    assert main([*imp, "--no-progress"]) == 0
     assert "wrote 10 episodes (229 steps)" in capsys.readouterr().out
     assert main(["data", "info", str(out), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
@@ -60,18 +58,16 @@ def test_data_import_gnm_and_errors(tmp_path, capsys):
         "--out",
         str(tmp_path / "s"),
     ]
-    assert main([*args, "--dataset", "recon", "--image-size", "8", "8", "--quiet"]) == 0
+    assert main([*args, "--dataset", "recon", "--image-size", "8", "8", "--no-progress"]) == 0
     assert "wrote 2 episodes (10 steps)" in capsys.readouterr().out
     assert main(["data", "info", str(tmp_path / "s"), "--json", "--no-actions"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["image_shapes"] == [[8, 8, 3]] and info["sources"] == {"recon": 2}
-    assert main(["data", "info", str(tmp_path / "nothing")]) == 1
+    assert main(["data", "info", str(tmp_path / "nothing")]) == 2  # checked before any work
     assert "not an episode store" in capsys.readouterr().err
 
 
 def test_data_import_gnm_options_and_bad_values(tmp_path, capsys):
-    import pytest
-
     rng = np.random.default_rng(1)
     for k in range(4):
         pose = random_walk(rng, 12)
@@ -84,20 +80,20 @@ def test_data_import_gnm_options_and_bad_values(tmp_path, capsys):
         )
     base = ["data", "import", "--format", "gnm", str(tmp_path / "gnm")]
     out = ["--out", str(tmp_path / "s")]
-    with pytest.raises(SystemExit) as e:  # refused by argparse before any work
-        main([*base, *out, "--image-size", "0", "8"])
-    assert e.value.code == 2 and "positive integer" in capsys.readouterr().err
+    # refused before any work: one error line, exit status 2, nothing written
+    assert main([*base, *out, "--image-size", "0", "8"]) == 2
+    assert "image_size: expected a positive int" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
-    with pytest.raises(SystemExit):
-        main([*base, *out, "--holdout-fraction", "1.5"])
-    capsys.readouterr()
+    assert main([*base, *out, "--holdout-fraction", "1.5"]) == 2
+    assert "holdout_fraction: expected in (0, 1), found 1.5" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
     assert main([*base, *out, "--holdout-fraction", "0.5", "--image-size", "8", "8"]) == 0
     assert "held out 2 of 4 trajectories as 'val'" in capsys.readouterr().err
     assert main(["data", "info", str(tmp_path / "s"), "--no-actions"]) == 0
     text = capsys.readouterr().out
     assert "starts per labelled behaviour" in text
     assert "val = seeded hold-out (50%, seed 0); instructions labelled from poses" in text
-    no_labels = ["--out", str(tmp_path / "s2"), "--no-labels", "--quiet"]
+    no_labels = ["--out", str(tmp_path / "s2"), "--no-label-instructions", "--no-progress"]
     assert main([*base, *no_labels, "--resize", "squash"]) == 0
     capsys.readouterr()
     assert main(["data", "info", str(tmp_path / "s2"), "--json", "--no-actions"]) == 0
