@@ -45,6 +45,11 @@ from pijepa_trl.io import atomic_write_json
 
 CACHE_FORMAT = "pijepa_trl.features/1"
 _DTYPES = {"float16": np.float16, "float32": np.float32}
+#: Storage dtypes of a feature cache.
+CACHE_DTYPES = tuple(_DTYPES)
+#: :func:`encode_store`'s defaults (also ``pijepa encode``'s): frames per call, storage dtype.
+DEFAULT_BATCH_SIZE = 64
+DEFAULT_DTYPE = "float16"
 
 
 class FeatureCache:
@@ -212,8 +217,8 @@ def encode_store(
     encoder,
     out: str | os.PathLike,
     *,
-    batch_size: int = 64,
-    dtype: str = "float16",
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    dtype: str = DEFAULT_DTYPE,
     rank: int | None = None,
     world_size: int | None = None,
     progress: bool = True,

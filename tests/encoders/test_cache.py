@@ -138,16 +138,25 @@ def test_cli(tiny_store, tmp_path, capsys):
         str(out),
         "--encoder",
         "navworld",
-        "--quiet",
+        "--no-progress",
     ]
-    args += ["--option", "grid=[2,2]", "--option", "dim=8", "--dtype", "float32"]
+    args += ["--options", '{"grid": [2, 2], "dim": 8}', "--dtype", "float32"]
     assert pijepa_main(args) == 0
     assert "5/5 episodes, 4 x 8 tokens" in capsys.readouterr().out
     cache = FeatureCache(out)
     assert cache.complete and cache.dtype == np.float32
-    assert (
-        pijepa_main(["encode", "--data", str(tiny_store), "--out", str(out), "--quiet"]) == 1
-    )  # other encoder
+    assert (out / "config.json").is_file()
+    # the same settings resume (the batch size is free); other ones are refused up front
+    assert pijepa_main([*args, "--batch-size", "3"]) == 0
+    capsys.readouterr()
+    other = ["encode", "--data", str(tiny_store), "--out", str(out), "--no-progress"]
+    assert pijepa_main(other) == 2
+    err = capsys.readouterr().err
+    assert "encode.dtype: saved='float32' asked='float16'" in err and "encode.options" in err
+    # a cache with no config.json (written by the library) still refuses another encoder
+    (out / "config.json").unlink()
+    assert pijepa_main(other) == 1
+    assert "differs from this run" in capsys.readouterr().err
 
 
 def test_torchrun_two_cpu_ranks(tiny_store, tmp_path):
@@ -161,9 +170,9 @@ def test_torchrun_two_cpu_ranks(tiny_store, tmp_path):
         str(tiny_store),
         "--out",
         str(out),
-        "--quiet",
+        "--no-progress",
     ]
-    cmd += ["--option", "grid=[2,2]", "--option", "dim=8", "--device", "cpu"]
+    cmd += ["--options", '{"grid": [2, 2], "dim": 8}', "--device", "cpu"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
     assert res.returncode == 0, res.stderr[-3000:]

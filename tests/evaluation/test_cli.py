@@ -125,7 +125,8 @@ def tiny_store(tmp_path_factory):
     root = tmp_path_factory.mktemp("cli_store")
     args = ["navworld", "generate", "--out", str(root / "data"), "--episodes", "2"]
     assert main([*args, "--resolution", "32", "--workers", "1", "--no-progress"]) == 0
-    assert main(["encode", "--data", str(root / "data"), "--out", str(root / "f"), "--quiet"]) == 0
+    encode = ["encode", "--data", str(root / "data"), "--out", str(root / "f"), "--no-progress"]
+    assert main(encode) == 0
     return root
 
 

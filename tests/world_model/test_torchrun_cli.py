@@ -44,8 +44,8 @@ def navworld_cache(tmp_path_factory):
     generate = ["navworld", "generate", "--out", str(data), "--episodes", "12"]
     generate += ["--resolution", "32", "--val-fraction", "0.25", "--workers", "1", "--no-progress"]
     assert cli_main(generate) == 0
-    encode = ["encode", "--data", str(data), "--out", str(cache), "--quiet"]
-    encode += ["--option", "grid=[2,2]", "--option", "dim=8", "--device", "cpu"]
+    encode = ["encode", "--data", str(data), "--out", str(cache), "--no-progress"]
+    encode += ["--options", '{"grid": [2, 2], "dim": 8}', "--device", "cpu"]
     assert cli_main(encode) == 0
     return data, cache
 
