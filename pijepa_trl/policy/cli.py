@@ -1,8 +1,10 @@
 """``pijepa train-policy``: train the Octo-style policy on cached features.
 
-The flags are generated from :class:`~pijepa_trl.policy.train.PolicyTrainingConfig`
-(its fields and its trainer's flat: ``--preset``, ``--horizon``, ``--steps``),
-the same config the main job's policy stage reads. Mirrors ``pijepa train-wm``.
+The flags are generated from :class:`~pijepa_trl.training.inputs.TrainingInputs`
+(``--data``, ``--features``, ``--out``, ``--threads``) and
+:class:`~pijepa_trl.policy.train.PolicyTrainingConfig` (its fields and its
+trainer's flat: ``--preset``, ``--horizon``, ``--steps``), the same config the
+main job's policy stage reads. Mirrors ``pijepa train-wm``.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import torch
 from pijepa_trl.configuration import add_arguments, from_namespace
 from pijepa_trl.policy.train import PolicyTrainingConfig, train_policy
 from pijepa_trl.training.distributed import process_rank, shutdown_distributed
-from pijepa_trl.world_model.cli import add_data_arguments, open_inputs
+from pijepa_trl.training.inputs import TrainingInputs
 
 
 def register(subparsers) -> None:
@@ -30,18 +32,19 @@ def register(subparsers) -> None:
             "settings). Under torchrun, trains data-parallel (gloo on CPU)."
         ),
     )
-    add_data_arguments(p)
+    add_arguments(p, TrainingInputs)
     add_arguments(p, PolicyTrainingConfig, flatten=("trainer",), exclude=("trainer.out_dir",))
     p.set_defaults(build=_build, run=_run, parser=p)
 
 
 def _build(args: argparse.Namespace):
-    store, features = open_inputs(args)
+    inputs = from_namespace(TrainingInputs, args)
+    store, features = inputs.open()
     config = from_namespace(PolicyTrainingConfig, args)
     config = dataclasses.replace(
-        config, trainer=dataclasses.replace(config.trainer, out_dir=args.out)
+        config, trainer=dataclasses.replace(config.trainer, out_dir=inputs.out)
     )
-    return store, features, config, args.threads
+    return store, features, config, inputs.threads
 
 
 def _run(built) -> int:
