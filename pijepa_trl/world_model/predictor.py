@@ -69,6 +69,36 @@ def biased_attention(
     return torch.matmul(logits.softmax(dim=-1), v)
 
 
+def _frame_windows(x: torch.Tensor, frames: int, n: int, w: int) -> torch.Tensor:
+    """(B, h, T*n, Dh) -> (B, h, T, w*n, Dh): for each frame, the tokens of it and the w-1 before.
+
+    Frames before the first are zeros (their logits are masked by the band's bias).
+    """
+    B, h, _, Dh = x.shape
+    padded = F.pad(x, (0, 0, (w - 1) * n, 0)).view(B, h, frames + w - 1, n, Dh)
+    windows = padded.unfold(2, w, 1)  # (B, h, T, n, Dh, w): window slot last
+    return windows.permute(0, 1, 2, 5, 3, 4).reshape(B, h, frames, w * n, Dh)
+
+
+def banded_attention(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor, *, n: int, w: int
+) -> torch.Tensor:
+    """Frame-causal sliding-window attention computed only inside the band.
+
+    q, k, v (B, h, T*n, Dh) of T frames with no cached frame before them;
+    ``bias`` (h, T, 1, w*n) is the relative-time bias of each frame's window
+    (-inf on the slots before frame 0). Equal to :func:`biased_attention` with the
+    full (T*n, T*n) mask, but computes T*n x w*n logits instead of (T*n)^2: the
+    teacher-forced pass of training is about 3x cheaper in attention at T=10, w=3.
+    """
+    B, h, L, Dh = q.shape
+    T = L // n
+    kw, vw = _frame_windows(k, T, n, w), _frame_windows(v, T, n, w)  # (B, h, T, w*n, Dh)
+    qf = q.view(B, h, T, n, Dh) * (Dh**-0.5)
+    logits = torch.matmul(qf, kw.transpose(-1, -2)) + bias  # (B, h, T, n, w*n)
+    return torch.matmul(logits.softmax(dim=-1), vw).reshape(B, h, L, Dh)
+
+
 class _Block(nn.Module):
     """Pre-norm transformer block with AdaLN-Zero modulation and a KV cache."""
 
@@ -89,9 +119,14 @@ class _Block(nn.Module):
         mod: torch.Tensor,
         kv: tuple[torch.Tensor, torch.Tensor],
         bias: torch.Tensor,
+        window: int | None = None,
     ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
         """x (B, T, n, D), mod (B, T, 6, D), kv: cached keys and values (B, h, Lc, Dh) each,
-        bias (h, T*n, Lc+T*n) -> x, (keys, values) (B, h, Lc+T*n, Dh) each."""
+        bias (h, T*n, Lc+T*n) -> x, (keys, values) (B, h, Lc+T*n, Dh) each.
+
+        With ``window`` (only when nothing is cached), ``bias`` is the band's
+        (h, T, 1, w*n) and attention runs on the band (:func:`banded_attention`).
+        """
         B, T, n, D = x.shape
         # mod holds (shift, 1 + scale, gate) x 2; addcmul fuses each modulation into one op
         shift1, scale1, gate1, shift2, scale2, gate2 = mod[:, :, :, None].unbind(2)  # (B, T, 1, D)
@@ -103,7 +138,10 @@ class _Block(nn.Module):
         q, k, v = qkv.unbind(0)  # (B, h, T*n, Dh)
         k = torch.cat((kv[0], k), dim=2)  # (B, h, Lc+T*n, Dh)
         v = torch.cat((kv[1], v), dim=2)
-        att = biased_attention(q, k, v, bias)  # (B, h, T*n, Dh)
+        if window is None:
+            att = biased_attention(q, k, v, bias)  # (B, h, T*n, Dh)
+        else:
+            att = banded_attention(q, k, v, bias, n=n, w=window)
         att = att.transpose(1, 2).reshape(B, T, n, D)
         x = torch.addcmul(x, gate1, self.proj(att))
         h = torch.addcmul(shift2, self.norm2(x), scale2)
@@ -207,6 +245,21 @@ class FrameCausalPredictor(nn.Module):
             dtype=dtype or p.dtype,
         )
 
+    def _band_bias(self, T: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+        """Per-layer band biases (depth, h, T, 1, w*n) for T frames with nothing cached.
+
+        Window slot j of frame t holds frame t - (w-1) + j, at offset w-1-j;
+        slots before frame 0 get -inf.
+        """
+        cfg, n, w = self.config, self.config.num_tokens, self.config.window
+        slots = torch.arange(w, device=device)
+        delta = w - 1 - slots  # (w,)
+        valid = torch.arange(T, device=device)[:, None] - delta[None, :] >= 0  # (T, w)
+        bias = self.time_bias[:, :, None, :].expand(-1, -1, T, -1)  # (depth, h, T, w)
+        bias = bias[:, :, :, delta].masked_fill(~valid, float("-inf")).to(dtype)
+        L, h = cfg.depth, cfg.heads
+        return bias[..., None].expand(L, h, T, w, n).reshape(L, h, T, 1, w * n)
+
     def _attn_bias(self, T: int, Tc: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
         """Per-layer float masks (depth, h, T*n, (Tc+T)*n): relative-time bias, -inf outside the window."""
         cfg, n = self.config, self.config.num_tokens
@@ -252,12 +305,17 @@ class FrameCausalPredictor(nn.Module):
         x = self.in_proj(z) + self.spatial_pos  # (B, T, n, D)
         mods = self.modulation(self.action_encoder(actions))  # (B, T, (6*depth+2)*D)
         mods = mods.view(B, T, cfg.depth * _MODS_PER_BLOCK + 2, D) + self._scale_offset
-        bias = self._attn_bias(T, Tc, x.device, x.dtype)  # (depth, h, T*n, Tk*n)
+        # Long windows with nothing cached (teacher forcing): attention on the band only.
+        banded = Tc == 0 and cfg.window < T
+        if banded:
+            bias = self._band_bias(T, x.device, x.dtype)  # (depth, h, T, 1, w*n)
+        else:
+            bias = self._attn_bias(T, Tc, x.device, x.dtype)  # (depth, h, T*n, Tk*n)
         keep = (Tc + T if keep_all else min(cfg.window - 1, Tc + T)) * n  # tokens kept in the cache
         new_layers = []
         for i, block in enumerate(self.blocks):
             mod = mods[:, :, i * _MODS_PER_BLOCK : (i + 1) * _MODS_PER_BLOCK]  # (B, T, 6, D)
-            x, (k, v) = block(x, mod, layers[i], bias[i])
+            x, (k, v) = block(x, mod, layers[i], bias[i], cfg.window if banded else None)
             drop = k.shape[-2] - keep  # evict the oldest frames
             new_layers.append((k[..., drop:, :], v[..., drop:, :]))
         shift, scale = mods[:, :, -2:, None].unbind(2)  # (B, T, 1, D)

@@ -111,3 +111,35 @@ def test_bad_inputs_raise_clear_errors(predictor):
         predictor.predict(z, a[:1])
     with pytest.raises(ValueError, match="latent stats"):
         predictor.set_latent_stats(torch.zeros(3), torch.ones(3))
+
+
+@pytest.mark.parametrize("window", [1, 2, 3])
+def test_banded_teacher_forcing_equals_the_full_mask(window):
+    """Training's band-only attention gives the full-mask forward's values and gradients."""
+    model = make_predictor(window=window, depth=2)
+    with torch.no_grad():
+        model.time_bias.normal_()
+    z, a = _seq(T=7)
+    B, T, n, _ = z.shape
+    empty = model._layers(model.empty_cache(B))
+
+    def forward(banded: bool) -> torch.Tensor:
+        x = model.in_proj((z - model.latent_mean) / model.latent_std) + model.spatial_pos
+        mods = model.modulation(model.action_encoder(a)).view(B, T, -1, x.shape[-1])
+        mods = mods + model._scale_offset
+        band = model._band_bias(T, z.device, z.dtype)
+        full = model._attn_bias(T, 0, z.device, z.dtype)
+        for i, block in enumerate(model.blocks):
+            mod = mods[:, :, 6 * i : 6 * (i + 1)]
+            if banded:
+                x, _ = block(x, mod, empty[i], band[i], window)
+            else:
+                x, _ = block(x, mod, empty[i], full[i])
+        return x
+
+    band, full = forward(True), forward(False)
+    torch.testing.assert_close(band, full, rtol=1e-5, atol=1e-5)
+    (g_band,) = torch.autograd.grad(band.square().sum(), model.time_bias)
+    (g_full,) = torch.autograd.grad(full.square().sum(), model.time_bias)
+    torch.testing.assert_close(g_band, g_full, rtol=1e-4, atol=1e-4)
+    assert g_band.abs().max() > 0
