@@ -13,8 +13,17 @@ before it or in which process. Hence:
   comments left out), so editing the report, a docstring or an unrelated
   module re-runs nothing, and changing the MPPI settings re-runs only the
   MPPI-based units;
-* units run in ``processes`` spawned workers (one torch thread each by
-  default), longest first; the merged results equal a serial run (tested).
+* units are tasks of a :mod:`~pijepa_trl.evaluation.graph` (:func:`unit_tasks`):
+  each waits only for the trainings of the models it loads (``Octo`` and the
+  instruction-following report need the policy alone, ``MPPI`` the world
+  model alone), loads them lazily, and runs in one of ``processes`` spawned
+  workers (one torch thread each by default), the longest critical path
+  first; the merged results equal a serial run (tested).
+
+A unit that does not run the world model still plans in its action space and
+context (:class:`~pijepa_trl.evaluation.stages.WorldModelInterface`): that is
+what its fingerprint holds of the world model, so it can run, and be cached,
+while the world model trains.
 
 See ``docs/architecture.md``, "Evaluation".
 """
@@ -26,9 +35,7 @@ import dataclasses
 import hashlib
 import importlib.util
 import json
-import multiprocessing
-from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path
@@ -42,13 +49,26 @@ from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.evaluation.closed_loop import ClosedLoopResult, run_closed_loop
 from pijepa_trl.evaluation.config import Budget
+from pijepa_trl.evaluation.graph import Task, run_graph
 from pijepa_trl.evaluation.layout import RunLayout
-from pijepa_trl.evaluation.methods import METHOD_SPECS, METHODS, build_methods
+from pijepa_trl.evaluation.methods import (
+    METHOD_SPECS,
+    METHODS,
+    POLICY,
+    SPECS,
+    WORLD_MODEL,
+    build_methods,
+)
 from pijepa_trl.evaluation.open_loop import MethodPlans, build_open_loop_batch, run_open_loop
-from pijepa_trl.evaluation.stages import load_models, set_threads
+from pijepa_trl.evaluation.stages import (
+    WorldModelInterface,
+    set_threads,
+    world_model_interface_of_checkpoint,
+)
 from pijepa_trl.evaluation.windows import instructed_eval_windows
 from pijepa_trl.io import atomic_torch_save, file_digest
 from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig
+from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
 from pijepa_trl.policy.report import (
@@ -56,16 +76,19 @@ from pijepa_trl.policy.report import (
     counterfactual_starts,
     instruction_following_report,
 )
+from pijepa_trl.policy.train import load_policy
 from pijepa_trl.progress import progress_bar
 from pijepa_trl.training.checkpoint import safe_torch_load
 from pijepa_trl.world_model import JEPAWorldModelEnv
+from pijepa_trl.world_model.train import load_world_model
 
 KINDS = ("open_loop", "closed_loop", "instruction_following")
-#: Relative cost of each unit on CPU (used to run the longest first), from the method registry.
+#: Rough seconds of each unit on CPU (the graph runs the longest critical path first), from
+#: the method registry.
 UNIT_COST = {
     **{("open_loop", m.name): m.open_loop_cost for m in METHOD_SPECS},
     **{("closed_loop", m.name): m.closed_loop_cost for m in METHOD_SPECS},
-    ("instruction_following", "policy"): 2.0,
+    ("instruction_following", "policy"): 1.0,
 }
 #: The work UNIT_COST was measured at: open-loop windows x seeds, closed-loop tasks.
 _COST_AT = {"open_loop": 200 * 3, "closed_loop": 32}
@@ -117,6 +140,17 @@ UNIT_LEAVES = (
 Unit = tuple[str, str]
 
 
+def unit_needs(unit: Unit) -> tuple[str, ...]:
+    """The trained models a unit loads (``"world_model"``, ``"policy"``): it waits for them."""
+    kind, name = unit
+    return (POLICY,) if kind == "instruction_following" else SPECS[name].needs
+
+
+def unit_task_name(unit: Unit) -> str:
+    """The unit's name in the job's graph: ``"open_loop PiJEPA"``."""
+    return f"{unit[0]} {unit[1]}"
+
+
 class Models(NamedTuple):
     """The trained models a run's units use."""
 
@@ -160,6 +194,9 @@ class EvaluationSetup:
     """Where the models run."""
     threads: int | None = 1
     """torch CPU threads per process."""
+    world_model_interface: WorldModelInterface | None = None
+    """The world model's window and action normaliser when known before its checkpoint
+    (the main job, while it trains); None: read from the checkpoint."""
 
     @property
     def cross_encoder(self) -> bool:
@@ -255,21 +292,72 @@ def code_digest(entries: tuple[str, ...], leaves: tuple[str, ...] = ()) -> str:
     return h.hexdigest()
 
 
+def _plain_digest(h, value) -> None:
+    """Feed plain data (dicts, lists, tensors, numbers, strings) into the hash ``h``, exactly."""
+    if isinstance(value, torch.Tensor):
+        t = value.detach().cpu().contiguous()
+        h.update(f"tensor{t.dtype}{tuple(t.shape)}".encode())
+        h.update(t.numpy().tobytes())
+    elif isinstance(value, Mapping):
+        for key in sorted(value, key=str):
+            h.update(f"key:{key}".encode())
+            _plain_digest(h, value[key])
+    elif isinstance(value, (list, tuple)):
+        h.update(f"list{len(value)}".encode())
+        for item in value:
+            _plain_digest(h, item)
+    else:
+        h.update(json.dumps(value, default=str).encode())
+
+
+def interface_digest(interface: WorldModelInterface) -> str:
+    """SHA-256 of a world model's window and normaliser (what policy-only units read of it)."""
+    h = hashlib.sha256()
+    _plain_digest(h, {"window": interface.window, "normalizer": interface.normalizer})
+    return h.hexdigest()
+
+
+def interface_of(setup: EvaluationSetup) -> WorldModelInterface:
+    """The world model's interface of a run: given by the setup, else from its checkpoint."""
+    if setup.world_model_interface is not None:
+        return setup.world_model_interface
+    return world_model_interface_of_checkpoint(setup.layout.world_model_checkpoint)
+
+
 def unit_code_digest(unit: Unit) -> str:
     """:func:`code_digest` of what ``unit`` runs: its kind's modules, this module's own code."""
     return code_digest(UNIT_MODULES[unit[0]], UNIT_LEAVES)
 
 
+def warm_fingerprints(units: Iterable[Unit]) -> None:
+    """Compute (and keep) the code digests of ``units``: the slow part of a fingerprint."""
+    for unit in units:
+        unit_code_digest(unit)
+
+
 def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
-    """What a unit's result depends on, hashed: models, features, budget, seed, code."""
+    """What a unit's result depends on, hashed: models, features, budget, seed, code.
+
+    Only the checkpoints of the models the unit loads count (:func:`unit_needs`);
+    an open- or closed-loop unit without the world model counts its interface
+    (window and normaliser) instead, so retraining the world model leaves
+    ``Octo`` cached, and retraining the policy leaves ``MPPI`` cached.
+    """
     layout, budget = setup.layout, setup.budget
     kind, _ = unit
+    needs = unit_needs(unit)
+    if WORLD_MODEL in needs:
+        world_model = file_digest(layout.world_model_checkpoint)
+    elif kind != "instruction_following":
+        world_model = {"interface": interface_digest(interface_of(setup))}
+    else:
+        world_model = None
     inputs = {
         "unit": list(unit),
         "version": pijepa_trl.__version__,
         "code": unit_code_digest(unit),
-        "world_model": file_digest(layout.world_model_checkpoint),
-        "policy": file_digest(layout.policy_checkpoint),
+        "world_model": world_model,
+        "policy": file_digest(layout.policy_checkpoint) if POLICY in needs else None,
         "features": [
             file_digest(layout.features(name) / "cache.json")
             for name in sorted({setup.wm_encoder, setup.policy_encoder})
@@ -353,7 +441,11 @@ class ResultCache:
 
 @dataclass
 class EvaluationContext:
-    """Everything the units need, built once per process from the trained checkpoints."""
+    """Everything the units need, built once per process, each part when first used.
+
+    The models load lazily and one by one: a process that runs only policy
+    units never reads the world-model checkpoint (it may still be training).
+    """
 
     setup: EvaluationSetup
 
@@ -376,14 +468,46 @@ class EvaluationContext:
         return torch.Generator().manual_seed(self.setup.seed)
 
     @cached_property
-    def models(self) -> Models:
-        """The trained world model, its action normaliser and the policy."""
-        predictor, normalizer, policy = load_models(
-            self.setup.layout, device=self.setup.device, generator=self.generator
+    def interface(self) -> WorldModelInterface:
+        """The world model's window and action normaliser (no weights loaded)."""
+        return interface_of(self.setup)
+
+    @cached_property
+    def normalizer(self) -> BoundsNormalizer:
+        """The world model's local-frame action normaliser."""
+        return BoundsNormalizer.from_state_dict(self.interface.normalizer)
+
+    @cached_property
+    def predictor(self) -> torch.nn.Module:
+        """The trained world model; its window and normaliser must be the interface's."""
+        path = self.setup.layout.world_model_checkpoint
+        predictor = load_world_model(path, map_location=self.setup.device)
+        found = WorldModelInterface(predictor.config.window, predictor.normalizer.state_dict())
+        if interface_digest(found) != interface_digest(self.interface):
+            raise ValueError(
+                f"{path}: expected the window ({self.interface.window}) and the action "
+                "normaliser the units without the world model planned with (fitted on the "
+                f"train split before its training), found window {found.window} and "
+                "another normaliser"
+            )
+        return predictor.to(self.setup.device)
+
+    @cached_property
+    def policy(self) -> torch.nn.Module:
+        """The trained policy (``OctoPolicyModule``), sampling with :attr:`generator`."""
+        policy = load_policy(
+            self.setup.layout.policy_checkpoint,
+            device=self.setup.device,
+            generator=self.generator,
         )
         if self.setup.cross_encoder and policy.policy.config.history != 1:
             raise ValueError("cross-encoder planning needs a policy with history=1")
-        return Models(predictor.to(self.setup.device), normalizer, policy)
+        return policy
+
+    @property
+    def models(self) -> Models:
+        """The trained world model, its action normaliser and the policy (both loaded)."""
+        return Models(self.predictor, self.normalizer, self.policy)
 
     @cached_property
     def mppi(self) -> MPPIConfig:
@@ -391,20 +515,39 @@ class EvaluationContext:
 
     @cached_property
     def methods(self) -> Methods:
-        """The methods by name, and the timed policy wrapper."""
-        models = self.models
+        """Every method by name (both models loaded), and the timed policy wrapper."""
         by_name, timed_policy = build_methods(
-            wm_env=JEPAWorldModelEnv(predictor=models.predictor),
-            policy=models.policy,
-            wm_normalizer=models.normalizer,
+            wm_env=JEPAWorldModelEnv(predictor=self.predictor),
+            policy=self.policy,
+            wm_normalizer=self.normalizer,
             generator=self.generator,
             mppi=self.mppi,
         )
         return Methods(by_name, timed_policy)
 
+    @cached_property
+    def _one_method(self) -> dict:
+        return {}
+
+    def method(self, name: str):
+        """One method, built from the models it needs only (loading them if needed)."""
+        if name not in self._one_method:
+            needs = SPECS[name].needs
+            wm_env = JEPAWorldModelEnv(predictor=self.predictor) if WORLD_MODEL in needs else None
+            built, _ = build_methods(
+                wm_env=wm_env,
+                policy=self.policy if POLICY in needs else None,
+                wm_normalizer=self.normalizer,
+                generator=self.generator,
+                mppi=self.mppi,
+                names=(name,),
+            )
+            self._one_method[name] = built[name]
+        return self._one_method[name]
+
     @property
     def context_frames(self) -> int:
-        return self.models.predictor.config.window
+        return self.interface.window
 
     @cached_property
     def windows(self) -> torch.Tensor:
@@ -425,7 +568,7 @@ class EvaluationContext:
             self.windows,
             context=self.context_frames,
             horizon=self.mppi.horizon,
-            wm_normalizer=self.models.normalizer,
+            wm_normalizer=self.normalizer,
             instruction_seed=self.setup.seed,
             policy_latents=self.features.policy if self.setup.cross_encoder else None,
         )
@@ -452,9 +595,9 @@ class EvaluationContext:
 
     def _open_loop(self, name: str, progress: bool) -> MethodPlans:
         result = run_open_loop(
-            {name: self.methods.by_name[name]},
+            {name: self.method(name)},
             self.open_loop_batch,
-            wm_normalizer=self.models.normalizer,
+            wm_normalizer=self.normalizer,
             generator=self.generator,
             seeds=self.setup.budget.seeds,
             batch_size=self.setup.budget.open_loop_batch,
@@ -465,7 +608,7 @@ class EvaluationContext:
 
     def _closed_loop(self, name: str, progress: bool):
         setup = self.setup
-        normalizer = self.models.normalizer
+        normalizer = self.normalizer
         n = setup.budget.closed_loop_episodes
         batch = min(n, 16)
         env = NavWorldEnv(
@@ -480,7 +623,7 @@ class EvaluationContext:
             seed=setup.seed,
         )
         planner = ClosedLoopPlanner(
-            planner=self.methods.by_name[name],
+            planner=self.method(name),
             encoder=self.wm_encoder,
             normalizer=normalizer,
             context=self.context_frames,
@@ -500,7 +643,7 @@ class EvaluationContext:
         if self.setup.budget.report_starts is not None:
             starts = starts[: self.setup.budget.report_starts]
         return instruction_following_report(
-            self.models.policy,
+            self.policy,
             self.store,
             self.features.policy,
             split="val",
@@ -513,7 +656,8 @@ class EvaluationContext:
 _WORKER: EvaluationContext | None = None
 
 
-def _init_worker(setup: EvaluationSetup) -> None:
+def init_worker(setup: EvaluationSetup) -> None:
+    """Build the worker's context (the units' graph initializer)."""
     global _WORKER
     set_threads(setup.threads)
     _WORKER = EvaluationContext(setup)
@@ -521,6 +665,85 @@ def _init_worker(setup: EvaluationSetup) -> None:
 
 def _run_in_worker(unit: Unit):
     return _WORKER.run(unit)
+
+
+def unit_tasks(
+    context: EvaluationContext,
+    units: Iterable[Unit],
+    *,
+    after: Mapping[str, str] | None = None,
+    progress: bool = True,
+) -> tuple[list[Task], dict[Unit, object]]:
+    """The units as graph tasks, and the dict their results land in as they finish.
+
+    ``after`` maps a model (``"world_model"``, ``"policy"``) to the task that
+    trains it: a unit waits for the trainings of the models it loads. Once
+    they are done, its fingerprint is computed and a cached result with that
+    fingerprint is used; else it runs (in a worker: ``context.setup`` is
+    rebuilt there; here: ``context.run``) and is written to the cache.
+    """
+    setup, after = context.setup, dict(after or {})
+    units = list(units)
+    cache = ResultCache(setup.layout.evaluation)
+    results: dict[Unit, object] = {}
+    fingerprints: dict[Unit, str] = {}
+    cost = {unit: unit_cost(unit, setup.budget) for unit in units}
+    bar = None
+    advanced = 0.0  # estimated seconds of the units finished (cached or computed)
+
+    def open_bar() -> None:
+        nonlocal bar
+        if bar is None:  # at the first unit that has to run
+            bar = progress_bar(
+                total=sum(cost.values()),
+                initial=advanced,
+                desc=f"evaluation ({len(units)} units)",
+                unit="s",
+                bar_format="{l_bar}{bar}| {elapsed}<{remaining}{postfix}",  # est. seconds
+                disable=not progress,
+                leave=False,
+            )
+
+    def advance(unit: Unit, note: str) -> None:
+        nonlocal advanced
+        advanced += cost[unit]
+        if bar is not None:
+            bar.set_postfix_str(f"{unit[0]} {unit[1]} {note}")
+            bar.update(cost[unit])
+            if len(results) == len(units):
+                bar.close()
+
+    def lookup(unit: Unit):
+        fingerprints[unit] = unit_fingerprint(setup, unit)
+        cached = cache.load(unit, fingerprints[unit])
+        if cached is None:
+            open_bar()
+        else:
+            results[unit] = cached
+            advance(unit, "cached")
+        return cached
+
+    def done(unit: Unit, result) -> None:
+        if unit in results:  # the cached result
+            return
+        cache.save(unit, fingerprints[unit], result)
+        results[unit] = result
+        advance(unit, "done")
+
+    tasks = [
+        Task(
+            unit_task_name(unit),
+            _run_in_worker,
+            (unit,),
+            needs=tuple(after[m] for m in unit_needs(unit) if m in after),
+            cost=cost[unit],
+            local=lambda unit=unit: context.run(unit),
+            lookup=lambda unit=unit: lookup(unit),
+            done=lambda result, unit=unit: done(unit, result),
+        )
+        for unit in units
+    ]
+    return tasks, results
 
 
 def run_units(
@@ -534,51 +757,18 @@ def run_units(
 
     Computed units run longest first, in ``processes`` spawned workers (or in
     this process when ``processes <= 1`` or only one unit is left), and are
-    written to the cache as they finish.
+    written to the cache as they finish (:func:`unit_tasks` on a graph of
+    units alone).
     """
-    setup = context.setup
-    cache = ResultCache(setup.layout.evaluation)
-    results, pending = {}, []
-    fingerprints = {unit: unit_fingerprint(setup, unit) for unit in units}
-    for unit, fp in fingerprints.items():
-        cached = cache.load(unit, fp)
-        if cached is None:
-            pending.append(unit)
-        else:
-            results[unit] = cached
-    cost = {unit: unit_cost(unit, setup.budget) for unit in pending}
-    pending.sort(key=lambda u: -cost[u])  # the longest first, so the workers end together
-    total = sum(cost.values())
-    bar = progress_bar(
-        total=total,
-        desc=f"evaluation ({len(pending)} units)",
-        unit="cost",
-        bar_format="{l_bar}{bar}| {elapsed}<{remaining}{postfix}",  # cost units, not iterations
-        disable=not progress or not pending,
-        leave=False,
+    units = list(units)
+    tasks, results = unit_tasks(context, units, progress=progress)
+    run_graph(
+        tasks,
+        processes=processes,
+        initializer=init_worker,
+        initargs=(context.setup,),
+        prepare=lambda: warm_fingerprints(units),
     )
-
-    def finish(unit: Unit, result) -> None:
-        cache.save(unit, fingerprints[unit], result)
-        results[unit] = result
-        bar.set_postfix_str(f"{unit[0]} {unit[1]} done")
-        bar.update(cost[unit])
-
-    if processes <= 1 or len(pending) <= 1:
-        for unit in pending:
-            finish(unit, context.run(unit))
-    else:
-        spawn = multiprocessing.get_context("spawn")  # no forked torch state in the workers
-        with ProcessPoolExecutor(
-            max_workers=min(processes, len(pending)),
-            mp_context=spawn,
-            initializer=_init_worker,
-            initargs=(setup,),
-        ) as pool:
-            futures = {pool.submit(_run_in_worker, unit): unit for unit in pending}
-            for future in as_completed(futures):
-                finish(futures[future], future.result())  # re-raises a worker's error here
-    bar.close()
     return results
 
 
@@ -593,6 +783,13 @@ __all__ = [
     "UNIT_COST",
     "evaluation_units",
     "file_digest",
+    "init_worker",
+    "interface_digest",
+    "interface_of",
     "run_units",
     "unit_fingerprint",
+    "unit_needs",
+    "unit_task_name",
+    "unit_tasks",
+    "warm_fingerprints",
 ]

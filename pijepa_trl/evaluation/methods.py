@@ -9,8 +9,9 @@ All four read an observation TensorDict and write ``keys.PLAN`` (..., H, 4):
 normalised world-model (local-frame) actions.
 
 :data:`METHOD_SPECS` is the one registry of methods: a new method is one
-entry (its builder, whether it reads the MPPI settings, its relative cost);
-the evaluation units, their fingerprints and the tables follow from it.
+entry (its builder, which trained models it needs, whether it reads the MPPI
+settings, its cost); the evaluation units, their fingerprints, their place in
+the main job's graph and the tables follow from it.
 """
 
 from __future__ import annotations
@@ -33,15 +34,22 @@ from pijepa_trl.planners import (
     PolicyPriorMPPIPlanner,
 )
 
+#: The trained models a method may need.
+WORLD_MODEL, POLICY = "world_model", "policy"
+
 
 @dataclass(frozen=True)
 class MethodParts:
     """What a method is built from: one world-model env, one policy prior, one generator."""
 
     wm_env: object
-    prior: PolicyPrior
+    """The world-model env (None when no method built needs the world model)."""
+    prior: PolicyPrior | None
+    """The policy prior (None when no method built needs the policy)."""
     mppi: MPPIConfig
     generator: torch.Generator
+    normalizer: BoundsNormalizer
+    """The world model's local-frame action normaliser."""
 
 
 @dataclass(frozen=True)
@@ -52,12 +60,16 @@ class MethodSpec:
     """Its name in the tables."""
     build: Callable[[MethodParts], TensorDictModuleBase]
     """Builds the planner from the shared parts."""
+    needs: tuple[str, ...]
+    """The trained models it runs (:data:`WORLD_MODEL`, :data:`POLICY`): its units wait for
+    their trainings, and only their checkpoints count in the units' fingerprints."""
     uses_mppi: bool
     """Its result depends on the MPPI settings (beyond the horizon)."""
     open_loop_cost: float
-    """Rough relative CPU cost of its open-loop unit (the longest run first)."""
+    """Rough seconds of its open-loop unit (200 windows x 3 seeds, one thread, the 2-core
+    reference CPU): the graph runs the longest critical path first."""
     closed_loop_cost: float
-    """Rough relative CPU cost of its closed-loop unit."""
+    """Rough seconds of its closed-loop unit (32 tasks)."""
 
 
 #: The methods, in the paper's table order.
@@ -65,9 +77,10 @@ METHOD_SPECS = (
     MethodSpec(
         "Octo",
         lambda p: OctoBaseline(prior=p.prior, horizon=p.mppi.horizon, generator=p.generator),
+        needs=(POLICY,),
         uses_mppi=False,
-        open_loop_cost=1.0,
-        closed_loop_cost=1.5,
+        open_loop_cost=2.0,
+        closed_loop_cost=8.0,
     ),
     MethodSpec(
         "MPPI",
@@ -76,33 +89,38 @@ METHOD_SPECS = (
             prior=GaussianPrior(),
             config=p.mppi,
             generator=p.generator,
-            normalizer=p.prior.normalizer,
+            normalizer=p.normalizer,
         ),
+        needs=(WORLD_MODEL,),
         uses_mppi=True,
-        open_loop_cost=10.0,
-        closed_loop_cost=8.0,
+        open_loop_cost=57.0,
+        closed_loop_cost=36.0,
     ),
     MethodSpec(
         "Octo-WM",
         lambda p: OctoWMBaseline(
             p.wm_env, prior=p.prior, horizon=p.mppi.horizon, generator=p.generator
         ),
+        needs=(WORLD_MODEL, POLICY),
         uses_mppi=False,
-        open_loop_cost=1.5,
-        closed_loop_cost=2.0,
+        open_loop_cost=3.0,
+        closed_loop_cost=10.0,
     ),
     MethodSpec(
         "PiJEPA",
         lambda p: PolicyPriorMPPIPlanner(
             p.wm_env, prior=p.prior, config=p.mppi, generator=p.generator
         ),
+        needs=(WORLD_MODEL, POLICY),
         uses_mppi=True,
-        open_loop_cost=11.0,
-        closed_loop_cost=8.0,
+        open_loop_cost=100.0,
+        closed_loop_cost=64.0,
     ),
 )
 #: Method names in the paper's table order.
 METHODS = tuple(m.name for m in METHOD_SPECS)
+#: Each method's spec by name.
+SPECS = {m.name: m for m in METHOD_SPECS}
 
 
 class TimedModule(TensorDictModuleBase):
@@ -127,24 +145,34 @@ class TimedModule(TensorDictModuleBase):
 
 def build_methods(
     *,
-    wm_env,
-    policy: TensorDictModuleBase,
+    wm_env=None,
+    policy: TensorDictModuleBase | None = None,
     wm_normalizer: BoundsNormalizer,
     generator: torch.Generator,
     mppi: MPPIConfig | None = None,
     names: tuple[str, ...] = METHODS,
-) -> tuple[dict[str, TensorDictModuleBase], TimedModule]:
+) -> tuple[dict[str, TensorDictModuleBase], TimedModule | None]:
     """The methods, sharing one world-model env, one policy and one generator.
 
-    Returns the methods and the timed wrapper around the policy (set its
-    ``timer`` to time the policy stage of every method that uses it).
+    ``wm_env`` and ``policy`` may be left out when none of ``names`` needs
+    them (``MethodSpec.needs``): ``Octo`` alone builds from the policy and the
+    world model's normaliser. Returns the methods and the timed wrapper around
+    the policy (None without a policy; set its ``timer`` to time the policy
+    stage of every method that uses it).
     """
     unknown = sorted(set(names) - set(METHODS))
     if unknown:
         raise ValueError(f"names: unknown methods {unknown}; expected a subset of {METHODS}")
+    given = {WORLD_MODEL: wm_env is not None, POLICY: policy is not None}
+    for spec in METHOD_SPECS:
+        lacking = [n for n in spec.needs if not given[n]] if spec.name in names else []
+        if lacking:
+            raise ValueError(f"{spec.name}: needs the {' and the '.join(lacking)}, found none")
     mppi = mppi or MPPIConfig()
-    timed_policy = TimedModule(policy, stage="policy")
-    prior = PolicyPrior(timed_policy, normalizer=wm_normalizer)
-    parts = MethodParts(wm_env=wm_env, prior=prior, mppi=mppi, generator=generator)
+    timed_policy = TimedModule(policy, stage="policy") if policy is not None else None
+    prior = PolicyPrior(timed_policy, normalizer=wm_normalizer) if policy is not None else None
+    parts = MethodParts(
+        wm_env=wm_env, prior=prior, mppi=mppi, generator=generator, normalizer=wm_normalizer
+    )
     built = {m.name: m.build(parts) for m in METHOD_SPECS if m.name in names}
     return built, timed_policy

@@ -6,16 +6,20 @@ This module only orchestrates: the settings are in
 :mod:`pijepa_trl.evaluation.stages`, the evaluation units in
 :mod:`pijepa_trl.evaluation.jobs` and the reports in
 :mod:`pijepa_trl.evaluation.report`. Imports go one way (config -> layout ->
-stages -> jobs -> pipeline), see ``docs/architecture.md``.
+graph -> stages -> jobs -> pipeline), see ``docs/architecture.md``.
 
 * :func:`run_plan_cast` (``pijepa plan``, ``examples/plan_cast.py``) runs or
-  resumes every stage under ``config.out``;
+  resumes every stage under ``config.out``: data and features, then one task
+  graph (:mod:`pijepa_trl.evaluation.graph`) of the two trainings and the
+  evaluation units on two workers, each unit waiting only for the models it
+  loads (``docs/architecture.md``, "The main job's schedule");
 * :func:`evaluate_checkpoints` (``pijepa evaluate``) scores existing
   checkpoints on any episode store and writes the same reports.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -35,11 +39,14 @@ from pijepa_trl.evaluation.config import (
     PlanCastConfig,
 )
 from pijepa_trl.evaluation.diagnostics import window_behaviours
+from pijepa_trl.evaluation.graph import GraphRun, Task, run_graph
 from pijepa_trl.evaluation.jobs import (
     EvaluationContext,
     EvaluationSetup,
     evaluation_units,
-    run_units,
+    init_worker,
+    unit_tasks,
+    warm_fingerprints,
 )
 from pijepa_trl.evaluation.latency import measure_latency
 from pijepa_trl.evaluation.layout import RunLayout
@@ -47,11 +54,13 @@ from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.evaluation.open_loop import OpenLoopResult
 from pijepa_trl.evaluation.report import write_reports
 from pijepa_trl.evaluation.stages import (
+    TRAINING_TASKS,
     log,
     prepare_features,
     prepare_store,
     set_threads,
-    train_stages,
+    training_tasks,
+    world_model_interface,
 )
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.training.checkpoint import safe_torch_load
@@ -99,12 +108,13 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
         policy_encoder = encoder_with_features(config.policy_encoder_name, config.policy_weights)
     stage_times = {"data_and_features_s": time.perf_counter() - t0}
 
-    t = time.perf_counter()
-    train_stages(config, layout)
-    stage_times["training_s"] = time.perf_counter() - t
-
+    started = time.perf_counter()
+    training = training_tasks(config, layout)  # both reuse checks, before any work
+    setup = dataclasses.replace(
+        setup_of(config), world_model_interface=world_model_interface(config, layout)
+    )
     return _evaluate(
-        setup_of(config),
+        setup,
         store,
         wm_encoder=wm_encoder,
         policy_encoder=policy_encoder,
@@ -114,6 +124,9 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
         stage_times=stage_times,
         t0=t0,
         config=config,
+        training=training,
+        parallel_training=config.parallel_training,
+        started=started,
     )
 
 
@@ -217,26 +230,58 @@ def _evaluate(
     stage_times: dict,
     t0: float,
     config,
+    training: list[Task] | None = None,
+    parallel_training: bool = True,
+    started: float | None = None,
 ) -> dict:
-    """Evaluation units (cached, in parallel), latency, reports: shared by both entry points."""
-    t = time.perf_counter()
+    """The trainings (main job) and the evaluation units (cached), latency, reports.
+
+    Shared by both entry points. With ``parallel`` and ``parallel_training``
+    alike, the trainings and the units are one graph (on 2 workers, or in this
+    process one after the other); else the trainings run first, then the units.
+    ``started``: when the main job's training stage began (its reuse checks).
+    """
+    entered = time.perf_counter()
+    t = entered if started is None else started
+    main_job, training = training is not None, list(training or [])
     context = EvaluationContext(setup)
     context.wm_encoder = wm_encoder  # reuse the encoder loaded above (cached_property slot)
     units = evaluation_units(setup, navworld=navworld)
-    batch = context.open_loop_batch
+    one_graph = parallel == parallel_training or not training
+    trains = {task.name for task in training}
+    after = {m: name for m, name in TRAINING_TASKS.items() if name in trains and one_graph}
+    tasks, results = unit_tasks(context, units, after=after, progress=progress)
     log(
         config,
-        f"evaluation: {len(batch.windows)} windows x {len(setup.budget.seeds)} seeds open loop"
-        + (", closed loop and the policy report" if len(units) > len(METHODS) else ""),
+        (f"training ({', '.join(sorted(trains))}) and " if trains else "")
+        + f"evaluation: {setup.budget.windows} windows x {len(setup.budget.seeds)} seeds open "
+        + "loop"
+        + (", closed loop and the policy report" if len(units) > len(METHODS) else "")
+        + (" in one graph" if trains and one_graph else ""),
     )
-    results = run_units(context, units, processes=2 if parallel else 1, progress=progress)
+    options = dict(
+        initializer=init_worker,
+        initargs=(setup,),
+        log=lambda m: log(config, m),
+        prepare=lambda: warm_fingerprints(units),  # while the workers train
+    )
+    if one_graph:
+        phases = [(training + tasks, 2 if parallel else 1)]
+    else:
+        phases = [(training, 2 if parallel_training else 1), (tasks, 2 if parallel else 1)]
+    runs = [run_graph(graph, processes=processes, **options) for graph, processes in phases]
+    trained = [end for run in runs if (end := run.end_of(sorted(trains))) is not None]
+    training_end = max(trained, default=entered)
+    if main_job:
+        stage_times["training_s"] = training_end - t  # reuse checks included, as before
+    batch = context.open_loop_batch
     plans = {name: results["open_loop", name] for name in METHODS}  # the paper's order
     open_loop = OpenLoopResult.from_poses(
         {name: p.poses for name, p in plans.items()},
         batch.gt_poses,
         {name: p.diagnostics for name, p in plans.items()},
     )
-    stage_times["evaluation_s"] = time.perf_counter() - t
+    stage_times["evaluation_s"] = time.perf_counter() - training_end
 
     # Latency of one plan, the whole pipeline (encoding both frames included), after warm-up.
     t = time.perf_counter()
@@ -265,7 +310,10 @@ def _evaluate(
     stage_times["latency_s"] = time.perf_counter() - t
     stage_times["total_s"] = time.perf_counter() - t0
 
-    extra = {"training_throughput": _training_throughput(setup.layout)}
+    extra = {
+        "training_throughput": _training_throughput(setup.layout),
+        "schedule": schedule_summary(runs, origin=t0, one_graph=one_graph),
+    }
     if ("instruction_following", "policy") in results:
         extra["instruction_following"] = results["instruction_following", "policy"]
     closed = {name: r for (kind, name), r in results.items() if kind == "closed_loop"}
@@ -288,6 +336,30 @@ def _evaluate(
         config=config,
         behaviours=window_behaviours(store, batch.windows),
     )
+
+
+def schedule_summary(runs: list[GraphRun], *, origin: float, one_graph: bool) -> dict:
+    """How the graph(s) used the workers: busy seconds per worker, utilisation, task spans.
+
+    ``utilisation`` is the busy share of ``workers`` x ``wall_s`` (the graphs'
+    wall time, data, features and latency excluded). Spans are seconds since
+    the job started; cached units take no worker (``worker`` None, ``cached``).
+    """
+    workers = max(run.workers for run in runs)
+    busy = [0.0] * workers
+    for run in runs:
+        for i, seconds in enumerate(run.busy_s()):
+            busy[i] += seconds
+    wall = sum(run.wall_s for run in runs)
+    tasks = [task for run in runs for task in run.summary(origin)["tasks"]]
+    return {
+        "graph": "one" if one_graph else "training, then evaluation",
+        "workers": workers,
+        "wall_s": wall,
+        "busy_s": busy,
+        "utilisation": sum(busy) / (workers * wall) if wall > 0 else 1.0,
+        "tasks": tasks,
+    }
 
 
 def _training_throughput(layout: RunLayout) -> dict:
@@ -315,5 +387,6 @@ __all__ = [
     "evaluate_checkpoints",
     "layout_of",
     "run_plan_cast",
+    "schedule_summary",
     "setup_of",
 ]

@@ -45,6 +45,15 @@ def instruction_following_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def schedule_line(schedule: dict) -> str:
+    """One line on how busy the workers of the job's graph were."""
+    busy = ", ".join(f"{b:.0f} s" for b in schedule["busy_s"])
+    return (
+        f"- workers: {schedule['workers']}, busy {schedule['utilisation']:.0%} of the "
+        f"graph's {schedule['wall_s']:.1f} s ({busy})"
+    )
+
+
 def write_reports(
     out: Path,
     *,
@@ -142,6 +151,8 @@ def write_reports(
         if name in extra and extra[name].get("markdown"):
             md += [extra[name]["markdown"]]
     md += ["\n## Stage times (s)\n", "\n".join(f"- {k}: {v:.1f}" for k, v in stage_times.items())]
+    if extra.get("schedule"):
+        md += [schedule_line(extra["schedule"])]
     atomic_write_text(out / "results.md", "\n".join(md) + "\n")
 
     result = {

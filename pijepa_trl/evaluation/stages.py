@@ -5,14 +5,14 @@ and its :class:`~pijepa_trl.evaluation.layout.RunLayout`. Each is skipped when
 its result is already there; whether a finished training may be reused is
 decided by :func:`pijepa_trl.configuration.check_reuse` alone (the saved,
 resolved config against the requested one; a refusal names the fields that
-differ). See ``docs/architecture.md``.
+differ). The two trainings are :class:`~pijepa_trl.evaluation.graph.Task` objects
+(:func:`training_tasks`) of the main job's graph. See ``docs/architecture.md``.
 """
 
 from __future__ import annotations
 
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 
@@ -20,9 +20,11 @@ from pijepa_trl.configuration import ReuseRefused, check_reuse
 from pijepa_trl.data.cast import import_cast
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import import_gnm
+from pijepa_trl.data.windows import fit_action_normalizer
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache, encode_store
 from pijepa_trl.evaluation.config import PlanCastConfig
+from pijepa_trl.evaluation.graph import Task, run_graph
 from pijepa_trl.evaluation.layout import RunLayout
 from pijepa_trl.navworld import generate_dataset
 from pijepa_trl.policy.train import CHECKPOINT_KIND as POLICY
@@ -144,29 +146,47 @@ def train_policy_stage(config: PlanCastConfig, layout: RunLayout) -> None:
     )
 
 
+#: Graph task name of each training (the evaluation units that load a model wait for it).
+TRAINING_TASKS = {WORLD_MODEL: "train world_model", POLICY: "train policy"}
+#: Seconds of each training at its reference size, one torch thread on the 2-core reference
+#: CPU (the default run: 1000 steps x 32 windows, 1500 steps x 64 windows; README).
+TRAINING_COST = {WORLD_MODEL: 277.0, POLICY: 189.0}
+_TRAINING_COST_AT = {WORLD_MODEL: 1000 * 32, POLICY: 1500 * 64}
+
+
+def training_cost(kind: str, trainer) -> float:
+    """Estimated seconds of a training: :data:`TRAINING_COST` scaled by steps x batch size."""
+    return TRAINING_COST[kind] * trainer.steps * trainer.batch_size / _TRAINING_COST_AT[kind]
+
+
+def training_tasks(config: PlanCastConfig, layout: RunLayout) -> list[Task]:
+    """The graph tasks of the trainings still to run (none when both are finished).
+
+    Both reuse checks run here, so a refusal comes before any training.
+    """
+    wm = resolved_world_model_config(config, layout)
+    tasks = []
+    for kind, fn, resolved in (
+        (WORLD_MODEL, train_world_model_stage, wm),
+        (POLICY, train_policy_stage, config.policy),
+    ):
+        folder = layout.world_model_dir if kind == WORLD_MODEL else layout.policy_dir
+        if not training_done(folder, kind, resolved):
+            cost = training_cost(kind, resolved.trainer)
+            tasks.append(Task(TRAINING_TASKS[kind], fn, (config, layout), cost=cost))
+    return tasks
+
+
 def train_stages(config: PlanCastConfig, layout: RunLayout) -> None:
     """Train the world model and the policy, side by side in two processes when allowed.
 
     The two trainings are independent and each uses ``config.threads`` threads,
     so on a 2-core CPU running them at once halves the wall-clock time. Both
-    reuse checks run here first, so a refusal comes before any training.
+    reuse checks run here first, so a refusal comes before any training. (The
+    main job runs them in its one graph with the evaluation units instead.)
     """
-    jobs = []
-    if not training_done(
-        layout.world_model_dir, WORLD_MODEL, resolved_world_model_config(config, layout)
-    ):
-        jobs.append(train_world_model_stage)
-    if not training_done(layout.policy_dir, POLICY, config.policy):
-        jobs.append(train_policy_stage)
-    if not config.parallel_training or len(jobs) < 2:
-        for fn in jobs:
-            fn(config, layout)
-        return
-    context = multiprocessing.get_context("spawn")  # no forked torch state in the workers
-    with ProcessPoolExecutor(max_workers=2, mp_context=context) as pool:
-        futures = [pool.submit(fn, config, layout) for fn in jobs]
-        for future in futures:
-            future.result()  # re-raises a worker's error here
+    processes = 2 if config.parallel_training else 1
+    run_graph(training_tasks(config, layout), processes=processes)
 
 
 # --------------------------------------------------------------------------- loading
@@ -180,7 +200,46 @@ def load_models(layout: RunLayout, *, device: str, generator: torch.Generator):
     return predictor, normalizer, policy
 
 
+class WorldModelInterface(NamedTuple):
+    """What the units that do not run the world model read of it.
+
+    Octo and the policy prior plan in the world model's action space and its
+    context: the policy-only units need these, not its weights, so they can
+    run while the world model trains.
+    """
+
+    window: int
+    """Context frames of the predictor (``PredictorConfig.window``)."""
+    normalizer: dict
+    """State of its local-frame action normaliser (``BoundsNormalizer.state_dict()``)."""
+
+
+def world_model_interface_of_checkpoint(path: Path) -> WorldModelInterface:
+    """The interface of a trained world model, read from its checkpoint (weights not loaded)."""
+    state = safe_torch_load(path, map_location="cpu", mmap=True)
+    extras = state.get("extras", {})
+    normalizer = extras["normalizer"] if "normalizer" in extras else extras["action_normalizer"]
+    return WorldModelInterface(int(state["model_config"]["window"]), normalizer)
+
+
+def world_model_interface(config: PlanCastConfig, layout: RunLayout) -> WorldModelInterface:
+    """The world model's interface before (or without) its training.
+
+    From the checkpoint when the training is finished; else its window from
+    the config and its normaliser fitted as :func:`~pijepa_trl.world_model.train.train_world_model`
+    fits it (local frame, train split). The units that load the world model
+    check that its checkpoint agrees.
+    """
+    wm = resolved_world_model_config(config, layout)
+    if training_done(layout.world_model_dir, WORLD_MODEL, wm):
+        return world_model_interface_of_checkpoint(layout.world_model_checkpoint)
+    normalizer = fit_action_normalizer(EpisodeStore(layout.store), frame="local", split="train")
+    return WorldModelInterface(int(wm.predictor.window), normalizer.state_dict())
+
+
 __all__ = [
+    "TRAINING_TASKS",
+    "WorldModelInterface",
     "load_models",
     "log",
     "prepare_features",
@@ -190,5 +249,9 @@ __all__ = [
     "train_policy_stage",
     "train_stages",
     "train_world_model_stage",
+    "training_cost",
     "training_done",
+    "training_tasks",
+    "world_model_interface",
+    "world_model_interface_of_checkpoint",
 ]

@@ -12,13 +12,17 @@ from pijepa_trl.evaluation.jobs import (
     unit_fingerprint,
 )
 from pijepa_trl.evaluation.layout import RunLayout
+from pijepa_trl.evaluation.stages import WorldModelInterface
+
+#: The world model's window and normaliser state (the stand-in checkpoints hold neither).
+INTERFACE = WorldModelInterface(3, {"low": torch.zeros(4), "high": torch.ones(4)})
 
 
 class _Config:
     """A mutable stand-in: the tests change the budget between fingerprints."""
 
     def __init__(self, out, budget):
-        self.out, self.budget = out, budget
+        self.out, self.budget, self.interface = out, budget, INTERFACE
 
 
 def _setup(config) -> EvaluationSetup:
@@ -27,6 +31,7 @@ def _setup(config) -> EvaluationSetup:
         budget=config.budget,
         wm_encoder="navworld",
         policy_encoder="navworld",
+        world_model_interface=config.interface,
     )
 
 
@@ -69,8 +74,42 @@ def test_fingerprint_follows_what_a_unit_depends_on(tmp_path):
     config.budget.windows = 17  # open-loop windows: every open-loop unit changes
     assert unit_fp(config, octo) != base[octo]
     config.budget.windows = 200
+
+
+def test_fingerprint_counts_only_the_models_a_unit_loads(tmp_path):
+    """Octo and the report read the policy, MPPI the world model: retraining one keeps the rest."""
+    config = _config(tmp_path)
+    units = [
+        ("open_loop", "Octo"),
+        ("closed_loop", "Octo"),
+        ("instruction_following", "policy"),
+        ("open_loop", "MPPI"),
+        ("open_loop", "Octo-WM"),
+        ("open_loop", "PiJEPA"),
+    ]
+    base = {u: unit_fp(config, u) for u in units}
     (tmp_path / "run" / "world_model" / "checkpoint.pt").write_bytes(b"retrained")
-    assert unit_fp(config, octo) != base[octo]
+    changed = {u for u in units if unit_fp(config, u) != base[u]}
+    assert changed == {("open_loop", "MPPI"), ("open_loop", "Octo-WM"), ("open_loop", "PiJEPA")}
+    base = {u: unit_fp(config, u) for u in units}
+    (tmp_path / "run" / "policy" / "checkpoint.pt").write_bytes(b"retrained")
+    changed = {u for u in units if unit_fp(config, u) != base[u]}
+    assert changed == set(units) - {("open_loop", "MPPI")}
+    # what the units without the world model read of it: its window and its normaliser
+    base = {u: unit_fp(config, u) for u in units}
+    low = INTERFACE.normalizer["low"].clone()
+    low[0] = 1e-7
+    for other in (
+        INTERFACE._replace(window=4),
+        INTERFACE._replace(normalizer={**INTERFACE.normalizer, "low": low}),
+    ):
+        config.interface = other
+        changed = {u for u in units if unit_fp(config, u) != base[u]}
+        assert changed == {("open_loop", "Octo"), ("closed_loop", "Octo")}
+    config.interface = WorldModelInterface(
+        3, {k: v.clone() for k, v in INTERFACE.normalizer.items()}
+    )
+    assert unit_fp(config, ("open_loop", "Octo")) == base["open_loop", "Octo"]  # by value
 
 
 def test_fingerprint_follows_the_source_code(tmp_path, monkeypatch):
@@ -163,4 +202,4 @@ def test_unit_cost_scales_with_the_budget():
     unit = ("closed_loop", "PiJEPA")
     assert unit_cost(unit, large) == 4 * unit_cost(unit, small)
     assert unit_cost(unit, large) > unit_cost(("open_loop", "PiJEPA"), large)
-    assert unit_cost(("instruction_following", "policy"), large) == 2.0
+    assert unit_cost(("instruction_following", "policy"), large) == 1.0
