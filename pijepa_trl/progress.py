@@ -30,6 +30,8 @@ import sys
 import time
 from typing import Any, TextIO
 
+from tqdm.auto import tqdm
+
 #: Seconds between two lines of a :class:`LineProgress` (``PIJEPA_PROGRESS_INTERVAL``).
 DEFAULT_INTERVAL = 5.0
 
@@ -202,8 +204,6 @@ def progress_bar(*args, **kwargs):
         raise ValueError(f"PIJEPA_PROGRESS: expected 'bar' or 'lines', found {style!r}")
     stream = kwargs.get("file") or sys.stderr
     if style == "bar" or (style == "" and _is_terminal(stream)):
-        from tqdm.auto import tqdm
-
         return tqdm(*args, **kwargs)
     return LineProgress(*args, interval=interval, **kwargs)
 

@@ -37,7 +37,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
+from tensordict import TensorDict
 
+from pijepa_trl import keys
 from pijepa_trl.data.store_index import IndexStats, append_entry, open_index
 from pijepa_trl.io import atomic_path, atomic_write_json
 
@@ -170,11 +173,6 @@ class Episode:
 
         Instructions and metadata are not per step; read them from the episode.
         """
-        import torch
-        from tensordict import TensorDict
-
-        from pijepa_trl import keys
-
         return TensorDict(
             {
                 keys.PIXELS: torch.from_numpy(np.ascontiguousarray(self.pixels)),

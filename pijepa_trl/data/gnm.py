@@ -52,6 +52,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from pijepa_trl.data.episodes import SPLITS, Episode
@@ -165,8 +166,6 @@ def load_traj_data(path: str | os.PathLike) -> dict:
 
 
 def _read_frame(path: Path, size: tuple[int, int] | None, policy: str) -> np.ndarray:
-    import cv2
-
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError(f"{path}: not a readable image")
@@ -413,8 +412,6 @@ def write_gnm_trajectory(
     root: str | os.PathLike, name: str, frames: np.ndarray, position: np.ndarray, yaw: np.ndarray
 ) -> Path:
     """Write one trajectory in GNM layout (JPEG frames + ``traj_data.pkl``); for tests and tools."""
-    import cv2
-
     folder = Path(root) / name
     folder.mkdir(parents=True, exist_ok=True)
     for i, frame in enumerate(np.asarray(frames)):

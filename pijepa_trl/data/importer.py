@@ -35,6 +35,7 @@ from pijepa_trl.data.episodes import (
 )
 from pijepa_trl.data.resize import check_image_size  # noqa: F401  (re-exported for importers)
 from pijepa_trl.io import atomic_write_json
+from pijepa_trl.progress import progress_bar
 
 
 @dataclass(frozen=True)
@@ -136,8 +137,6 @@ def import_episodes(
         ValueError: an episode over ``memory_budget_bytes``, or no episode at all
             (an import that finds nothing is an error, never an empty success).
     """
-    from pijepa_trl.progress import progress_bar
-
     out = Path(out)
     _init_store(out)
     report = ImportReport()

@@ -23,7 +23,9 @@ Example:
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
+import torch.nn.functional as F
 
 #: The resize policies (see the module docstring).
 RESIZE_POLICIES = ("crop", "squash")
@@ -75,8 +77,6 @@ def resize_frames(
     frames: np.ndarray, size: tuple[int, int] | None, policy: str = DEFAULT_RESIZE
 ) -> np.ndarray:
     """uint8 ``(..., H, W, 3)`` frames resized to ``size = (h, w)`` with ``policy`` (None: unchanged)."""
-    import cv2
-
     check_resize_policy(policy)
     frames = np.asarray(frames)
     if size is None or tuple(frames.shape[-3:-1]) == tuple(size):
@@ -100,8 +100,6 @@ def resize_tensor(
     x, size: tuple[int, int], policy: str = DEFAULT_RESIZE, *, mode: str = "bilinear"
 ):
     """Float ``(B, C, H, W)`` images resized to ``size`` with ``policy`` (torch, any device)."""
-    import torch.nn.functional as F
-
     check_resize_policy(policy)
     size = (int(size[0]), int(size[1]))
     if tuple(x.shape[-2:]) == size:

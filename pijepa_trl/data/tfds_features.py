@@ -33,7 +33,10 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
+import torch
+from tensordict import NonTensorData, NonTensorStack, TensorDict
 
 from pijepa_trl.data.episodes import read_json_file
 from pijepa_trl.data.example_proto import Feature
@@ -210,8 +213,6 @@ def _nested(items: list, shape: tuple) -> list | str:
 
 def decode_image(data: bytes, spec: FeatureSpec) -> np.ndarray:
     """(H, W, C) array of one encoded image, RGB(A) channel order."""
-    import cv2
-
     flag = cv2.IMREAD_UNCHANGED
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flag)
     if img is None:
@@ -441,9 +442,6 @@ class _Node:
 
 
 def _to_value(value, batch: list[int]):
-    import torch
-    from tensordict import NonTensorData, NonTensorStack
-
     if isinstance(value, _Node):
         return _node_to_td(value, batch)
     if isinstance(value, np.ndarray):
@@ -463,8 +461,6 @@ def _to_value(value, batch: list[int]):
 
 
 def _node_to_td(node: _Node, batch: list[int]):
-    from tensordict import TensorDict
-
     if node.sequence:
         batch = [*batch, node.length]
     if node.leaf:
