@@ -42,6 +42,7 @@ import torch
 
 from pijepa_trl.data.episodes import EpisodeStore, read_json_file, safe_episode_id
 from pijepa_trl.io import atomic_write_json
+from pijepa_trl.progress import progress_bar
 
 CACHE_FORMAT = "pijepa_trl.features/1"
 _DTYPES = {"float16": np.float16, "float32": np.float32}
@@ -252,8 +253,6 @@ def encode_store(
         ValueError: ``out`` holds a cache made with another encoder, dtype or store
             (or, with ``on_change="refuse"``, from other content of the same episodes).
     """
-    from pijepa_trl.progress import progress_bar
-
     if not isinstance(store, EpisodeStore):
         store = EpisodeStore(store)
     if dtype not in _DTYPES:

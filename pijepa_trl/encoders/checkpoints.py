@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import fields
 from pathlib import Path
 
 import torch
@@ -30,7 +31,7 @@ def read_state_dict(path: str | os.PathLike, *, key: str | None = None) -> dict[
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint file not found")
     if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
+        from safetensors.torch import load_file  # optional (the hf extra)
 
         obj = load_file(str(path))
     else:
@@ -124,7 +125,7 @@ def load_exact(
 @contextmanager
 def quiet_transformers() -> Iterator[None]:
     """Silence transformers' progress bars while loading a local folder (restored afterwards)."""
-    from transformers.utils import logging as hf_logging
+    from transformers.utils import logging as hf_logging  # optional (the hf extra)
 
     was_enabled = hf_logging.is_progress_bar_enabled()
     hf_logging.disable_progress_bar()
@@ -140,8 +141,6 @@ def arch_config(name: str, overrides: dict, *, archs: Mapping[str, dict], config
 
     Raises a ``ValueError`` naming the unknown model or the unknown options.
     """
-    from dataclasses import fields
-
     if name not in archs:
         raise ValueError(f"unknown {family} model {name!r}; expected one of {sorted(archs)}")
     allowed = {f.name for f in fields(config_cls)}

@@ -31,6 +31,17 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from pijepa_trl.data.episodes import EpisodeStore
+from pijepa_trl.geometry import wrap_angle
+from pijepa_trl.navworld import (
+    ROBOT_RADIUS,
+    Renderer,
+    RendererConfig,
+    make_world,
+    renderer_of,
+    world_of,
+)
+
 
 @dataclass
 class PoseMetricConfig:
@@ -81,8 +92,6 @@ def sample_pose_pairs(
     world, n: int, config: PoseMetricConfig, rng: np.random.Generator
 ) -> np.ndarray:
     """(n, 2, 3) pose pairs in ``world`` as described in the module docstring."""
-    from pijepa_trl.navworld import ROBOT_RADIUS
-
     rows, cols = world.grid.shape
     pairs = []
     tries = 0
@@ -114,9 +123,6 @@ def random_pose_spearman(encoder, config: PoseMetricConfig | None = None) -> dic
         dict with ``spearman`` (pose distance), ``spearman_xy``, ``spearman_heading``,
         ``pairs`` and the config.
     """
-    from pijepa_trl.geometry import wrap_angle
-    from pijepa_trl.navworld import Renderer, RendererConfig, make_world
-
     config = config or PoseMetricConfig()
     rng = np.random.default_rng(config.seed)
     renderer = Renderer(config=RendererConfig(resolution=config.resolution))
@@ -178,8 +184,6 @@ def trajectory_pair_spearman(
     Returns:
         dict with ``spearman``, ``spearman_xy``, ``spearman_heading``, ``pairs``, ``episodes``.
     """
-    from pijepa_trl.data.episodes import EpisodeStore
-
     if group not in ("episode", "world"):
         raise ValueError(f"group must be 'episode' or 'world', found {group!r}")
     if not isinstance(store, EpisodeStore):
@@ -269,9 +273,6 @@ def selection_recovery(encoder, store, config: SelectionProbeConfig | None = Non
     best candidate every time. (The real one, over the policy's own samples,
     is ``pijepa_trl.evaluation``'s oracle stage.)
     """
-    from pijepa_trl.data.episodes import EpisodeStore
-    from pijepa_trl.navworld import renderer_of, world_of
-
     config = config or SelectionProbeConfig()
     if not isinstance(store, EpisodeStore):
         store = EpisodeStore(store)

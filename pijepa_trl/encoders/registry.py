@@ -28,7 +28,11 @@ import os
 import torch
 
 from pijepa_trl.data.resize import check_image_size
+from pijepa_trl.encoders.dinov2 import DINOV2_ARCHS, build_dinov2
 from pijepa_trl.encoders.frozen import EncoderSpec, FrozenEncoder, FrozenEncoderConfig
+from pijepa_trl.encoders.learned_encoder import SHIPPED_WEIGHTS, load_backbone
+from pijepa_trl.encoders.navworld_encoder import NavWorldEncoderConfig, RandomConvBackbone
+from pijepa_trl.encoders.vjepa2 import VJEPA2_ARCHS, build_vjepa2
 from pijepa_trl.io import file_digest
 
 _FROZEN_FIELDS = {f.name for f in dataclasses.fields(FrozenEncoderConfig)} - {"out_dtype"}
@@ -45,9 +49,6 @@ def _jsonable(value):
 
 def available_encoders() -> list[str]:
     """The names :func:`load_encoder` accepts."""
-    from pijepa_trl.encoders.dinov2 import DINOV2_ARCHS
-    from pijepa_trl.encoders.vjepa2 import VJEPA2_ARCHS
-
     return ["navworld", "navworld_learned", *DINOV2_ARCHS, *VJEPA2_ARCHS]
 
 
@@ -86,8 +87,6 @@ def load_encoder(name: str, weights: str | os.PathLike | None = None, **options)
     frozen_kwargs = {k: options.pop(k) for k in list(options) if k in _FROZEN_FIELDS}
 
     if name == "navworld":
-        from pijepa_trl.encoders.navworld_encoder import NavWorldEncoderConfig, RandomConvBackbone
-
         if weights is not None:
             raise ValueError(
                 f"encoder 'navworld' is embedded and takes no weights, found {weights!r}"
@@ -98,8 +97,6 @@ def load_encoder(name: str, weights: str | os.PathLike | None = None, **options)
         frozen_kwargs["image_size"] = cfg.image_size
         backbone = RandomConvBackbone(config=cfg)
     elif name == "navworld_learned":
-        from pijepa_trl.encoders.learned_encoder import SHIPPED_WEIGHTS, load_backbone
-
         expected = options.pop("weights_sha256", None)
         _check_options(name, options, set())
         path = SHIPPED_WEIGHTS if weights is None else weights
@@ -114,14 +111,10 @@ def load_encoder(name: str, weights: str | os.PathLike | None = None, **options)
         spec.options["weights_sha256"] = digest
         frozen_kwargs.setdefault("image_size", backbone.config.image_size)
     elif name.startswith("dinov2_"):
-        from pijepa_trl.encoders.dinov2 import build_dinov2
-
         backbone, default_size = build_dinov2(name, weights, **options)
         frozen_kwargs.setdefault("image_size", default_size)
         frozen_kwargs.setdefault("resize_mode", "bicubic")
     elif name.startswith("vjepa2_"):
-        from pijepa_trl.encoders.vjepa2 import build_vjepa2
-
         backbone, default_size = build_vjepa2(name, weights, **options)
         frozen_kwargs.setdefault("image_size", default_size)
         frozen_kwargs.setdefault("resize_mode", "bicubic")

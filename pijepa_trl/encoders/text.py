@@ -28,6 +28,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from pijepa_trl.encoders.checkpoints import quiet_transformers
+
 _WORD = re.compile(r"[a-z0-9]+")
 
 
@@ -181,8 +183,6 @@ class T5TextEncoder(TextEncoder):
             raise ValueError(f"length must be >= 1, found {length}")
         self.folder, self.length = folder, int(length)
         self.tokenizer = AutoTokenizer.from_pretrained(folder, local_files_only=True)
-        from pijepa_trl.encoders.checkpoints import quiet_transformers
-
         with quiet_transformers():
             model = T5EncoderModel.from_pretrained(folder, local_files_only=True, dtype=dtype)
         self.dim = int(model.config.d_model)
