@@ -1,10 +1,12 @@
-"""NavWorld: the embedded navigation benchmark (worlds, renderer, expert, generator, TorchRL env).
-
-The TorchRL environment is imported lazily so that the generator's worker
-processes do not pay for importing torch.
-"""
+"""NavWorld: the embedded navigation benchmark (worlds, renderer, expert, generator, TorchRL env)."""
 
 from pijepa_trl.navworld.checker import follows_instruction
+from pijepa_trl.navworld.env import (
+    NavWorldEnv,
+    NavWorldEnvConfig,
+    NavWorldExpertPolicy,
+    expert_action_normalizer,
+)
 from pijepa_trl.navworld.expert import ExpertConfig, Segment, feasible_segments, run_behaviour
 from pijepa_trl.navworld.generator import (
     DEFAULT_EPISODES,
@@ -22,22 +24,6 @@ from pijepa_trl.navworld.renderer import (
 )
 from pijepa_trl.navworld.robot import METRES_PER_STEP, ROBOT_RADIUS, move, unicycle_step
 from pijepa_trl.navworld.world import World, WorldConfig, make_world, world_of
-
-_LAZY = {
-    "NavWorldEnv": "pijepa_trl.navworld.env",
-    "NavWorldEnvConfig": "pijepa_trl.navworld.env",
-    "NavWorldExpertPolicy": "pijepa_trl.navworld.env",
-    "expert_action_normalizer": "pijepa_trl.navworld.env",
-}
-
-
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'pijepa_trl.navworld' has no attribute {name!r}")
-
 
 __all__ = [
     "BEHAVIOURS",

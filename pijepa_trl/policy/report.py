@@ -30,10 +30,14 @@ from tensordict import TensorDict
 
 from pijepa_trl import keys
 from pijepa_trl.data.episodes import EpisodeStore
+from pijepa_trl.data.windows import eval_windows, window_poses
 from pijepa_trl.geometry import actions_to_poses, relative_poses
 from pijepa_trl.io import atomic_write_text
 from pijepa_trl.metrics import aggregate, trajectory_errors
+from pijepa_trl.navworld.checker import follows_instruction
+from pijepa_trl.navworld.world import world_of
 from pijepa_trl.policy.data import instruction_start, observation_latents
+from pijepa_trl.policy.train import mean_forward_step
 
 #: Columns of ``instruction_following.csv``.
 CSV_COLUMNS = ("behaviour", "n", "accuracy")
@@ -114,8 +118,6 @@ class _Worlds:
     def __call__(self, meta: dict):
         if "world_seed" not in meta:
             return None
-        from pijepa_trl.navworld.world import world_of
-
         return world_of(meta)
 
 
@@ -155,8 +157,6 @@ def instruction_following_report(
         Rows sorted by behaviour (then ``"all"``).
     """
     if checker is None:
-        from pijepa_trl.navworld.checker import follows_instruction
-
         worlds = _Worlds()
 
         def checker(info, start_pose, poses):
@@ -269,14 +269,10 @@ def open_loop_ate(
         ``{"policy": aggregate(errors), "straight": aggregate(errors)}``, each
         ``{error_key: {"mean", "low", "high", "n"}}`` (see :func:`pijepa_trl.metrics.aggregate`).
     """
-    from pijepa_trl.data.windows import eval_windows, window_poses
-
     horizon = policy.policy.config.horizon
     if forward_step is None:
         forward_step = (getattr(policy, "extras", None) or {}).get("mean_forward_step")
     if forward_step is None:
-        from pijepa_trl.policy.train import mean_forward_step
-
         forward_step = mean_forward_step(store, "train")
     generator = generator if generator is not None else torch.Generator().manual_seed(seed)
     first = (lambda i: instruction_start(store.info(i))) if skip_prefix else None
