@@ -1,6 +1,6 @@
 """The inputs of a training command: ``--data``, ``--features``, ``--out``, ``--threads``.
 
-``pijepa train-policy`` (and ``pijepa train-wm``) generate these flags from
+``pijepa train-wm`` and ``pijepa train-policy`` generate these flags from
 :class:`TrainingInputs` with :func:`pijepa_trl.configuration.add_arguments`;
 the training settings themselves come from the training config.
 """

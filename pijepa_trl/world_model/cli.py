@@ -1,9 +1,11 @@
 """``pijepa train-wm``: train the JEPA world model on a feature cache.
 
-The flags are generated from :class:`~pijepa_trl.world_model.train.WorldModelTrainingConfig`
-(predictor, loss and trainer fields flat: ``--width``, ``--rollout-steps``,
-``--steps``; validation dotted: ``--eval.horizon``), the same config the
-main job's world-model stage reads. Mirrors ``pijepa train-policy``.
+The flags are generated from :class:`~pijepa_trl.training.inputs.TrainingInputs`
+(``--data``, ``--features``, ``--out``, ``--threads``) and
+:class:`~pijepa_trl.world_model.train.WorldModelTrainingConfig` (predictor, loss
+and trainer fields flat: ``--width``, ``--rollout-steps``, ``--steps``;
+validation dotted: ``--eval.horizon``), the same config the main job's
+world-model stage reads. Mirrors ``pijepa train-policy``.
 """
 
 from __future__ import annotations
@@ -14,10 +16,9 @@ import json
 
 import torch
 
-from pijepa_trl.configuration import add_arguments, check_writable, from_namespace
-from pijepa_trl.data.episodes import EpisodeStore
-from pijepa_trl.encoders.cache import FeatureCache
+from pijepa_trl.configuration import add_arguments, from_namespace
 from pijepa_trl.training.distributed import process_rank, shutdown_distributed
+from pijepa_trl.training.inputs import TrainingInputs
 from pijepa_trl.world_model.train import WorldModelTrainingConfig, train_world_model
 
 #: Set from the feature cache (token shape), the predictor (context) or --out.
@@ -27,31 +28,6 @@ EXCLUDE = (
     "loss.context",
     "trainer.out_dir",
 )
-
-
-def add_data_arguments(p: argparse.ArgumentParser) -> None:
-    """``--data``, ``--features``, ``--out``, ``--threads``: shared by train-wm and train-policy."""
-    p.add_argument("--data", required=True, help="episode store folder")
-    p.add_argument(
-        "--features", required=True, help="feature cache of that store (`pijepa encode`)"
-    )
-    p.add_argument("--out", required=True, help="output folder (checkpoint.pt, config.json, logs)")
-    p.add_argument(
-        "--threads",
-        type=int,
-        default=None,
-        help="torch CPU threads (default: torch's); 1 is much faster on a busy 2-core machine",
-    )
-
-
-def open_inputs(args: argparse.Namespace):
-    """(store, feature cache) of ``--data`` / ``--features``, validated (``ValueError`` if not)."""
-    if args.threads is not None and args.threads < 1:
-        raise ValueError(f"threads: expected >= 1, found {args.threads}")
-    store = EpisodeStore(args.data)
-    features = FeatureCache(args.features, store=store)
-    check_writable(args.out)
-    return store, features
 
 
 def register(subparsers) -> None:
@@ -65,7 +41,7 @@ def register(subparsers) -> None:
             "and the same settings. Under torchrun, trains data-parallel (gloo on CPU)."
         ),
     )
-    add_data_arguments(p)
+    add_arguments(p, TrainingInputs)
     add_arguments(
         p,
         WorldModelTrainingConfig,
@@ -76,12 +52,13 @@ def register(subparsers) -> None:
 
 
 def _build(args: argparse.Namespace):
-    store, features = open_inputs(args)
-    config = from_namespace(WorldModelTrainingConfig, args)
+    inputs = from_namespace(TrainingInputs, args)
+    config = from_namespace(WorldModelTrainingConfig, args)  # checked before --out is created
+    store, features = inputs.open()
     config = dataclasses.replace(
-        config, trainer=dataclasses.replace(config.trainer, out_dir=args.out)
+        config, trainer=dataclasses.replace(config.trainer, out_dir=inputs.out)
     )
-    return store, features, config.resolve(features), args.threads
+    return store, features, config.resolve(features), inputs.threads
 
 
 def _run(built) -> int:
