@@ -1,10 +1,12 @@
 """``pijepa train-encoder``: train the embedded learned encoder on an episode store's frames.
 
-Flags are generated from :class:`~pijepa_trl.encoders.self_supervised.EncoderTrainingConfig`
-and :class:`~pijepa_trl.encoders.learned_encoder.LearnedEncoderConfig` (``--arch.dim``...).
-The shipped weights (``pijepa_trl/encoders/weights/navworld_learned.pt``) were made by the
-command recorded in their metadata; ``load_encoder("navworld_learned", weights=OUT)``
-loads a file this command writes.
+Flags are generated from :class:`TrainEncoderCommand`: its own fields (``--data``,
+``--out``, ``--progress / --no-progress``), the fields of
+:class:`~pijepa_trl.encoders.self_supervised.EncoderTrainingConfig` (flat: ``--steps``,
+``--threads``...) and of :class:`~pijepa_trl.encoders.learned_encoder.LearnedEncoderConfig`
+(``--arch.dim``...). The shipped weights (``pijepa_trl/encoders/weights/navworld_learned.pt``)
+were made by the command recorded in their metadata; ``load_encoder("navworld_learned",
+weights=OUT)`` loads a file this command writes.
 """
 
 from __future__ import annotations
@@ -17,18 +19,40 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pijepa_trl.configuration import add_arguments, from_namespace
+from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders.learned_encoder import LearnedEncoderConfig
-from pijepa_trl.encoders.self_supervised import EncoderTrainingConfig
+from pijepa_trl.encoders.self_supervised import EncoderTrainingConfig, train_encoder
 
 
-@dataclass
+@dataclass(kw_only=True)
 class TrainEncoderCommand:
     """What ``pijepa train-encoder`` runs."""
 
+    data: str
+    """Episode store folder (NavWorld or any)."""
+    out: str
+    """Weights file to write (.pt; its folder must exist)."""
     training: EncoderTrainingConfig = field(default_factory=EncoderTrainingConfig)
     """Loss, batches and optimisation."""
     arch: LearnedEncoderConfig = field(default_factory=LearnedEncoderConfig)
     """Architecture of the encoder."""
+    progress: bool = True
+    """Show progress."""
+
+    def __post_init__(self) -> None:
+        if Path(self.out).suffix != ".pt":
+            raise ValueError(f"out: expected a .pt file path, found {self.out!r}")
+        # EncoderTrainingConfig does not check its runtime setting (torch refuses it later)
+        threads = self.training.threads
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads: expected none or >= 1, found {threads}")
+
+    def open(self) -> EpisodeStore:
+        """The episode store, checked; ``out``'s folder must exist (``FileNotFoundError``)."""
+        folder = Path(self.out).parent
+        if not folder.is_dir():
+            raise FileNotFoundError(f"out: expected an existing folder, found {str(folder)!r}")
+        return EpisodeStore(self.data)
 
 
 def register(subparsers) -> None:
@@ -42,36 +66,23 @@ def register(subparsers) -> None:
             "temporal contrastive loss: no poses or actions reach the loss."
         ),
     )
-    p.add_argument("--data", required=True, help="episode store folder (NavWorld or any)")
-    p.add_argument("--out", required=True, help="weights file to write (.pt)")
     add_arguments(p, TrainEncoderCommand, flatten=("training",))
-    p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(build=_build, run=_run, parser=p)
 
 
 def _build(args: argparse.Namespace):
-    from pijepa_trl.data.episodes import EpisodeStore
-
     command = from_namespace(TrainEncoderCommand, args)
-    out = Path(args.out)
-    if out.suffix != ".pt":
-        raise ValueError(f"--out: expected a .pt file path, found {str(out)!r}")
-    if not out.parent.exists():
-        raise FileNotFoundError(f"--out: folder {str(out.parent)!r} does not exist")
-    store = EpisodeStore(args.data)
-    return store, out, command, not args.quiet
+    return command.open(), command
 
 
 def _run(built) -> int:
-    from pijepa_trl.encoders.self_supervised import train_encoder
-
-    store, out, command, progress = built
+    store, command = built
     summary = train_encoder(
         store,
-        out,
+        command.out,
         config=command.training,
         encoder_config=command.arch,
-        progress=progress,
+        progress=command.progress,
         command="pijepa " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
     )
     print(json.dumps({k: v for k, v in summary.items() if k != "training"}))

@@ -21,10 +21,15 @@ from pijepa_trl.data.cli import SHARED, ImportCommand, InfoCommand
 from pijepa_trl.data.gnm import GNMConfig
 from pijepa_trl.encoders.cache import DEFAULT_BATCH_SIZE, DEFAULT_DTYPE
 from pijepa_trl.encoders.cli import EncodeCommand
+from pijepa_trl.encoders.learned_encoder import LearnedEncoderConfig
+from pijepa_trl.encoders.self_supervised import EncoderTrainingConfig
+from pijepa_trl.encoders.train_cli import TrainEncoderCommand
 from pijepa_trl.navworld.cli import GenerateCommand
 from pijepa_trl.navworld.generator import GeneratorConfig
-from pijepa_trl.policy.cli import TrainingInputs
 from pijepa_trl.policy.train import PolicyTrainingConfig
+from pijepa_trl.training.inputs import TrainingInputs
+from pijepa_trl.world_model.cli import EXCLUDE as WM_EXCLUDE
+from pijepa_trl.world_model.train import WorldModelTrainingConfig
 
 #: (command words, [(dataclass, flattened paths, excluded paths, namespace prefix)]).
 COMMANDS = {
@@ -36,6 +41,11 @@ COMMANDS = {
     ],
     "data info": [(InfoCommand, set(), set(), "")],
     "encode": [(EncodeCommand, set(), set(), "")],
+    "train-encoder": [(TrainEncoderCommand, {"training"}, set(), "")],
+    "train-wm": [
+        (TrainingInputs, set(), set(), ""),
+        (WorldModelTrainingConfig, {"predictor", "loss", "trainer"}, set(WM_EXCLUDE), ""),
+    ],
     "train-policy": [
         (TrainingInputs, set(), set(), ""),
         (PolicyTrainingConfig, {"trainer"}, {"trainer.out_dir"}, ""),
@@ -96,6 +106,21 @@ def test_defaults_are_the_librarys_own(tmp_path):
     assert encode.encoder_options() == {}  # the cache records only the options given
     info = from_namespace(InfoCommand, _parse("data info", ["d"]))
     assert info == InfoCommand(dir="d", json=False, actions=True)
+    inputs = ["--data", "d", "--features", "f", "--out", "x"]
+    for words, cls in (
+        ("train-wm", WorldModelTrainingConfig),
+        ("train-policy", PolicyTrainingConfig),
+    ):
+        args = _parse(words, inputs)
+        assert from_namespace(TrainingInputs, args) == TrainingInputs(
+            data="d", features="f", out="x"
+        )
+        assert from_namespace(cls, args) == cls()
+    train = from_namespace(
+        TrainEncoderCommand, _parse("train-encoder", ["--data", "d", "--out", "e.pt"])
+    )
+    assert (train.training, train.arch) == (EncoderTrainingConfig(), LearnedEncoderConfig())
+    assert train.progress
 
 
 def test_cli_store_equals_the_librarys(tmp_path):
@@ -113,6 +138,7 @@ def test_cli_store_equals_the_librarys(tmp_path):
 
 
 GNM = "data import {out} --format gnm --out {out}/s"
+TRAIN = "--data {out} --features {out} --out {out}/s"
 
 
 @pytest.mark.parametrize(
@@ -127,6 +153,16 @@ GNM = "data import {out} --format gnm --out {out}/s"
         ("data info {out}", "not an episode store"),
         ("encode --data {out} --out {out}/f", "not an episode store"),
         ("encode --data {out} --out {out}/f --dtype int8", "dtype: expected"),
+        (f"train-wm {TRAIN} --threads 0", "threads: expected"),
+        (f"train-wm {TRAIN} --width 0", "width"),
+        (f"train-wm {TRAIN}", "not an episode store"),
+        (f"train-policy {TRAIN} --threads 0", "threads: expected"),
+        ("train-encoder --data {out} --out {out}/f", "out: expected a .pt file"),
+        ("train-encoder --data {out} --out {out}/f/e.pt", "out: expected an existing folder"),
+        ("train-encoder --data {out} --out {out}/e.pt --threads 0", "threads: expected"),
+        ("train-encoder --data {out} --out {out}/e.pt --steps 0", "steps: expected"),
+        ("train-encoder --data {out} --out {out}/e.pt --arch.pool 3", "divisible"),
+        ("train-encoder --data {out} --out {out}/e.pt", "not an episode store"),
     ],
 )
 def test_a_bad_value_is_one_error_line_and_status_2(tmp_path, capsys, argv, expected):
@@ -144,6 +180,8 @@ def test_a_bad_value_is_one_error_line_and_status_2(tmp_path, capsys, argv, expe
         ["data", "import", "src", "--format", "rlds", "--out", "x"],
         ["data", "info"],  # DIR is required
         ["encode", "--data", "d", "--out", "x", "--options", "[1]"],
+        ["train-wm", "--data", "d", "--out", "x"],  # --features is required
+        ["train-encoder", "--data", "d", "--quiet"],  # --quiet is now --no-progress
     ],
 )
 def test_argparse_refusals_are_status_2_too(argv, capsys):
