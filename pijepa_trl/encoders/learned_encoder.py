@@ -26,6 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pijepa_trl.io import atomic_torch_save
+
 #: The shipped weights (reproduced by the command in their ``metadata``).
 SHIPPED_WEIGHTS = Path(__file__).with_name("weights") / "navworld_learned.pt"
 
@@ -102,8 +104,6 @@ class LearnedConvBackbone(nn.Module):
 
 def save_backbone(path: str | Path, backbone: LearnedConvBackbone, metadata: dict) -> None:
     """Write ``{"config", "state_dict", "metadata"}`` atomically (plain types only)."""
-    from pijepa_trl.io import atomic_torch_save
-
     state = {
         "format": "pijepa_trl.learned_encoder/1",
         "config": dataclasses.asdict(backbone.config),

@@ -34,12 +34,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders.frozen import IMAGENET_MEAN, IMAGENET_STD
 from pijepa_trl.encoders.learned_encoder import (
     LearnedConvBackbone,
     LearnedEncoderConfig,
     save_backbone,
 )
+from pijepa_trl.navworld import ROBOT_RADIUS, renderer_of, world_of
+from pijepa_trl.progress import progress_bar
 
 
 @dataclass
@@ -134,8 +137,6 @@ def exploration_poses(world, sequences: int, length: int, rng: np.random.Generat
     and the mixed moves that expert episodes lack. Only the *frames* at these
     poses, and their order, reach the loss.
     """
-    from pijepa_trl.navworld import ROBOT_RADIUS
-
     rows, cols = world.grid.shape
     out = np.empty((sequences, length, 3))
     for s in range(sequences):
@@ -186,8 +187,6 @@ class _TrainFrames:
             gid = groups.setdefault(meta.get("group", f"episode-{index}"), len(groups))
             self._add(np.asarray(store.pixels(index))[keep], keep, gid)
         if exploration and worlds:
-            from pijepa_trl.navworld import renderer_of, world_of
-
             rng = rng or np.random.default_rng(0)
             group = len(groups)  # each exploration sequence is a group of its own
             for _, meta in sorted(worlds.items()):
@@ -259,9 +258,6 @@ def train_encoder(
 
     Returns a summary dict (final loss, temperature, seconds, frames).
     """
-    from pijepa_trl.data.episodes import EpisodeStore
-    from pijepa_trl.progress import progress_bar
-
     config = config or EncoderTrainingConfig()
     encoder_config = encoder_config or LearnedEncoderConfig()
     if not isinstance(store, EpisodeStore):

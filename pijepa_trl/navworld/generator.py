@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pijepa_trl.data.episodes import Episode, safe_episode_id, write_episode
+from pijepa_trl.data.episodes import Episode, _init_store, safe_episode_id, write_episode
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.navworld.expert import (
     ExpertConfig,
@@ -40,6 +40,7 @@ from pijepa_trl.navworld.expert import (
 from pijepa_trl.navworld.instructions import paraphrases
 from pijepa_trl.navworld.renderer import SUPPORTED_RESOLUTIONS, Renderer, RendererConfig
 from pijepa_trl.navworld.world import World, WorldConfig, make_world
+from pijepa_trl.progress import progress_bar
 
 #: Default number of episodes of ``pijepa navworld generate``.
 DEFAULT_EPISODES = 512
@@ -315,10 +316,7 @@ def generate_dataset(
     out = Path(out)
     _check_existing(out, config)
     out.mkdir(parents=True, exist_ok=True)
-    # Create store.json before workers write episodes.
-    from pijepa_trl.data.episodes import _init_store
-
-    _init_store(out)
+    _init_store(out)  # store.json, before workers write episodes
     atomic_write_json(out / _META_FILE, {"format": _FORMAT, "config": config.to_dict()})
     jobs = _jobs(out, config)
     if workers is None:
@@ -327,8 +325,6 @@ def generate_dataset(
         raise ValueError(f"workers: expected >= 1, found {workers}")
     t0 = time.perf_counter()
     written = skipped = 0
-    from pijepa_trl.progress import progress_bar
-
     bar = progress_bar(
         total=config.episodes, desc="navworld episodes", unit="ep", disable=not progress
     )
