@@ -87,6 +87,15 @@ class EncoderTrainingConfig:
             raise ValueError(
                 f"noise and weight_decay: expected >= 0, found {self.noise}, {self.weight_decay}"
             )
+        for name in ("max_shift", "exploration"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: expected >= 0, found {getattr(self, name)}")
+        if self.exploration_length < 2:
+            raise ValueError(
+                f"exploration_length: expected >= 2 frames, found {self.exploration_length}"
+            )
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads: expected None or >= 1, found {self.threads}")
 
 
 def pair_distances(tokens: torch.Tensor) -> torch.Tensor:

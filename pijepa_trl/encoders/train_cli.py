@@ -42,10 +42,6 @@ class TrainEncoderCommand:
     def __post_init__(self) -> None:
         if Path(self.out).suffix != ".pt":
             raise ValueError(f"out: expected a .pt file path, found {self.out!r}")
-        # EncoderTrainingConfig does not check its runtime setting (torch refuses it later)
-        threads = self.training.threads
-        if threads is not None and threads < 1:
-            raise ValueError(f"threads: expected none or >= 1, found {threads}")
 
     def open(self) -> EpisodeStore:
         """The episode store, checked; ``out``'s folder must exist (``FileNotFoundError``)."""

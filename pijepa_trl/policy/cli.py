@@ -39,8 +39,8 @@ def register(subparsers) -> None:
 
 def _build(args: argparse.Namespace):
     inputs = from_namespace(TrainingInputs, args)
+    config = from_namespace(PolicyTrainingConfig, args)  # checked before open() creates --out
     store, features = inputs.open()
-    config = from_namespace(PolicyTrainingConfig, args)
     config = dataclasses.replace(
         config, trainer=dataclasses.replace(config.trainer, out_dir=inputs.out)
     )
