@@ -67,7 +67,8 @@ class MethodSpec:
     """Its result depends on the MPPI settings (beyond the horizon)."""
     open_loop_cost: float
     """Rough seconds of its open-loop unit (200 windows x 3 seeds, one thread, the 2-core
-    reference CPU): the graph runs the longest critical path first."""
+    reference CPU; relative to each other as measured in a default run): the graph runs the
+    longest critical path first."""
     closed_loop_cost: float
     """Rough seconds of its closed-loop unit (32 tasks)."""
 
@@ -79,8 +80,8 @@ METHOD_SPECS = (
         lambda p: OctoBaseline(prior=p.prior, horizon=p.mppi.horizon, generator=p.generator),
         needs=(POLICY,),
         uses_mppi=False,
-        open_loop_cost=2.0,
-        closed_loop_cost=8.0,
+        open_loop_cost=3.0,
+        closed_loop_cost=6.5,
     ),
     MethodSpec(
         "MPPI",
@@ -93,7 +94,7 @@ METHOD_SPECS = (
         ),
         needs=(WORLD_MODEL,),
         uses_mppi=True,
-        open_loop_cost=57.0,
+        open_loop_cost=81.0,
         closed_loop_cost=36.0,
     ),
     MethodSpec(
@@ -103,7 +104,7 @@ METHOD_SPECS = (
         ),
         needs=(WORLD_MODEL, POLICY),
         uses_mppi=False,
-        open_loop_cost=3.0,
+        open_loop_cost=4.5,
         closed_loop_cost=10.0,
     ),
     MethodSpec(
