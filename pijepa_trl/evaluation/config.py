@@ -42,7 +42,7 @@ class Budget:
     The defaults fit the main job in about 9 minutes on 2 CPU cores (measured: 9 min 11 s).
     """
 
-    episodes: int = 512
+    episodes: int = 2048
     """NavWorld episodes to generate (train + val)."""
     mppi: dict = field(default_factory=lambda: dict(MAIN_JOB_MPPI))
     """Overrides of the paper's MPPI hyper-parameters (``MPPIConfig`` fields), as JSON
