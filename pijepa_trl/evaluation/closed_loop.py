@@ -1,6 +1,8 @@
 """The closed-loop protocol on :class:`pijepa_trl.navworld.NavWorldEnv` (docs/architecture.md, "Evaluation").
 
-Every method drives the same tasks (the env is re-seeded before each method):
+Every method drives the same tasks (the env is re-seeded before each round of
+tasks, so a round's tasks depend on the seed and the round only, never on how
+the method drove the rounds before; rounds can also run in separate processes):
 start at a pose, goal = the pose the expert reaches H steps later, replan
 every step, stop at success (within the env's radius and heading tolerance of
 the goal) or after ``max_steps``. Reported per method: the success rate and
@@ -67,11 +69,17 @@ def first_episode_outcome(rollout) -> ClosedLoopResult:
     return ClosedLoopResult(success=success.bool(), final_distance=dist.float(), steps=first + 1)
 
 
+def round_seed(seed: int, round_index: int) -> int:
+    """The env's seed for round ``round_index`` of the tasks of ``seed`` (distinct per pair)."""
+    return seed * 100_003 + round_index
+
+
 def run_closed_loop(
     env,
     policies: Mapping[str, TensorDictModuleBase],
     *,
     rounds: int = 1,
+    first_round: int = 0,
     seed: int = 0,
     generator: torch.Generator | None = None,
     progress: bool = True,
@@ -83,11 +91,20 @@ def run_closed_loop(
             ``success`` and ``goal_distance`` and truncating at ``config.max_steps``).
         policies: ``{name: module}`` writing ``keys.ACTION`` (e.g. a ``ClosedLoopPlanner``).
         rounds: batches of B tasks per method; E = rounds * B episodes.
+        first_round: index of the first round (rounds ``first_round .. first_round + rounds - 1``
+            run; a split of the rounds over processes gives the tasks of one run).
         seed: task seed; every method sees the same tasks.
         generator: the generator the policies sample with, re-seeded per round.
+
+    torchrl resets a sub-env that finishes inside a rollout, and that draw depends
+    on when the method finished; only each env's first task is scored, and the env
+    is re-seeded per round (:func:`round_seed`), so the scored tasks are the same
+    for every method.
     """
-    if rounds < 1:
-        raise ValueError(f"rounds: expected >= 1, found {rounds}")
+    if rounds < 1 or first_round < 0:
+        raise ValueError(
+            f"rounds and first_round: expected >= 1 and >= 0, found {rounds}, {first_round}"
+        )
     max_steps = int(env.config.max_steps)
     results = {}
     bar = progress_bar(
@@ -95,8 +112,8 @@ def run_closed_loop(
     )
     for name, policy in policies.items():
         outcomes = []
-        env.set_seed(seed)
-        for r in range(rounds):
+        for r in range(first_round, first_round + rounds):
+            env.set_seed(round_seed(seed, r))
             if generator is not None:
                 generator.manual_seed(seed * 1000 + r)
             with torch.no_grad():

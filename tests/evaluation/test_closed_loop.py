@@ -4,6 +4,7 @@ from tensordict.nn import TensorDictModuleBase
 from pijepa_trl import keys
 from pijepa_trl.evaluation.closed_loop import closed_loop_table, run_closed_loop
 from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig
+from pijepa_trl.navworld.env import STEP_COUNT
 from pijepa_trl.normalization import BoundsNormalizer
 
 
@@ -63,3 +64,41 @@ def test_paired_closed_loop_compares_the_same_tasks():
     assert paired["Octo"]["final_distance_diff"] < 0 and paired["Octo"]["tasks"] == 4
     assert "| Octo | +0.500" in paired_closed_loop_table(paired, "PiJEPA")
     assert paired_closed_loop({"Octo": theirs}) == {}
+
+
+class RoundStarts(TensorDictModuleBase):
+    """Wraps a policy; records the goal poses the envs show at the start of each rollout
+    (every ``max_steps``-th call: a rollout is max_steps steps, one call each)."""
+
+    def __init__(self, policy, max_steps: int):
+        super().__init__()
+        self.policy, self.in_keys, self.out_keys = policy, policy.in_keys, policy.out_keys
+        self.max_steps, self.calls, self.starts = max_steps, 0, []
+
+    def forward(self, td):
+        if self.calls % self.max_steps == 0:
+            assert bool((td.get(STEP_COUNT) == 0).all())
+            self.starts.append(td.get(keys.GOAL_POSE).clone())
+        self.calls += 1
+        return self.policy(td)
+
+
+def test_every_round_gives_every_method_the_same_tasks():
+    """Sub-envs that finish early are reset inside a rollout; the next round's tasks must
+    not depend on when that happened (the env is re-seeded per round)."""
+    norm = BoundsNormalizer(
+        low=torch.tensor([-0.05, -0.05, -0.35, 0.9]), high=torch.tensor([0.3, 0.05, 0.35, 1.0])
+    )
+    config = NavWorldEnvConfig(resolution=32, max_steps=10, world_pool=2)
+    env = NavWorldEnv(normalizer=norm, batch_size=3, config=config, seed=0)
+    expert, still = RoundStarts(env.expert_policy(), 10), RoundStarts(Still(norm), 10)
+    run_closed_loop(env, {"expert": expert, "still": still}, rounds=3, progress=False)
+    assert len(expert.starts) == len(still.starts) == 3
+    for a, b in zip(expert.starts, still.starts):
+        torch.testing.assert_close(a, b)
+    assert not torch.equal(expert.starts[0], expert.starts[1])
+    # a split of the rounds gives the same tasks as one run
+    late = RoundStarts(Still(norm), 10)
+    run_closed_loop(env, {"late": late}, rounds=2, first_round=1, progress=False)
+    for a, b in zip(late.starts, still.starts[1:]):
+        torch.testing.assert_close(a, b)
