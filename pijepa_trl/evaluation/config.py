@@ -55,6 +55,9 @@ class Budget:
     """Closed-loop NavWorld tasks per method."""
     closed_loop_methods: tuple[str, ...] = ("Octo", "PiJEPA")
     """Methods driven closed loop (each replans every step; MPPI-based ones cost the most)."""
+    closed_loop_parts: int = 2
+    """Units the closed loop of each MPPI-based method is split into (whole rounds of 16
+    tasks each, run by separate workers; the tasks and outcomes are those of one unit)."""
     latency_repeats: int = 10
     """Timed plans per method (after 2 warm-up plans)."""
     report_starts: int | None = None
@@ -63,7 +66,13 @@ class Budget:
     """Windows planned per call in open loop (part of the result: the random draws follow it)."""
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "windows", "latency_repeats", "open_loop_batch"):
+        for name in (
+            "episodes",
+            "windows",
+            "latency_repeats",
+            "open_loop_batch",
+            "closed_loop_parts",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, found {getattr(self, name)}")
         if not self.seeds:

@@ -1,7 +1,11 @@
 """The evaluation as independent units: cached, and spread over processes.
 
 A unit is one ``(kind, method)`` pair: ``("open_loop", "PiJEPA")``,
-``("closed_loop", "Octo")`` or ``("instruction_following", "policy")``. Each
+``("closed_loop", "Octo")`` or ``("instruction_following", "policy")``; the
+closed loop of an MPPI-based method is split into ``Budget.closed_loop_parts``
+units ``("closed_loop", "PiJEPA", part, parts)`` of whole rounds of tasks, so
+that two workers share the longest unit (the parts' outcomes, concatenated,
+are the one unit's: :func:`merge_parts`). Each
 re-seeds its generator itself (per seed, per round), so its result depends
 only on the models, the budget and the seed, never on which other units ran
 before it or in which process. Hence:
@@ -102,7 +106,8 @@ def unit_cost(unit: Unit, budget: Budget) -> float:
         "closed_loop": budget.closed_loop_episodes,
     }
     scale = work[kind] / _COST_AT[kind] if kind in work else 1.0
-    return UNIT_COST.get(unit, 1.0) * scale
+    parts = unit[3] if len(unit) > 2 else 1
+    return UNIT_COST.get(unit[:2], 1.0) * scale / parts
 
 
 #: Methods whose results depend on the MPPI settings beyond the horizon.
@@ -137,18 +142,51 @@ UNIT_LEAVES = (
     "pijepa_trl.policy.train",
 )
 
-Unit = tuple[str, str]
+#: ``(kind, method)``, or ``(kind, method, part, parts)`` for a part of a closed loop.
+Unit = tuple
 
 
 def unit_needs(unit: Unit) -> tuple[str, ...]:
     """The trained models a unit loads (``"world_model"``, ``"policy"``): it waits for them."""
-    kind, name = unit
+    kind, name = unit[:2]
     return (POLICY,) if kind == "instruction_following" else SPECS[name].needs
 
 
 def unit_task_name(unit: Unit) -> str:
-    """The unit's name in the job's graph: ``"open_loop PiJEPA"``."""
-    return f"{unit[0]} {unit[1]}"
+    """The unit's name in the job's graph: ``"open_loop PiJEPA"``, ``"closed_loop PiJEPA 1/2"``."""
+    part = f" {unit[2] + 1}/{unit[3]}" if len(unit) > 2 else ""
+    return f"{unit[0]} {unit[1]}{part}"
+
+
+def closed_loop_rounds(budget: Budget) -> tuple[int, int]:
+    """(tasks per round, rounds) of a closed-loop unit: rounds of up to 16 parallel tasks."""
+    batch = min(budget.closed_loop_episodes, 16)
+    return batch, max(1, -(-budget.closed_loop_episodes // batch))
+
+
+def part_rounds(part: int, parts: int, rounds: int) -> range:
+    """The rounds of part ``part`` of ``parts`` (consecutive, as even as possible)."""
+    return range(part * rounds // parts, (part + 1) * rounds // parts)
+
+
+def merge_parts(results: Mapping[Unit, object]) -> dict[Unit, object]:
+    """``results`` with each split closed loop's parts joined into its ``(kind, method)`` unit."""
+    merged = {unit: r for unit, r in results.items() if len(unit) == 2}
+    parts: dict[tuple, list] = {}
+    for unit, r in results.items():
+        if len(unit) > 2:
+            parts.setdefault(unit[:2], []).append((unit[2], unit[3], r))
+    for unit, rows in parts.items():
+        rows.sort(key=lambda row: row[0])
+        if [row[0] for row in rows] != list(range(rows[0][1])):
+            raise ValueError(f"{unit}: expected parts 0..{rows[0][1] - 1}, found {rows}")
+        merged[unit] = ClosedLoopResult(
+            **{
+                f: torch.cat([getattr(row[2], f) for row in rows])
+                for f in ("success", "final_distance", "steps")
+            }
+        )
+    return merged
 
 
 class Models(NamedTuple):
@@ -209,11 +247,14 @@ def evaluation_units(setup: EvaluationSetup, *, navworld: bool) -> list[Unit]:
     if navworld:
         units.append(("instruction_following", "policy"))
         if setup.budget.closed_loop_episodes > 0 and not setup.cross_encoder:
-            units += [
-                ("closed_loop", name)
-                for name in METHODS
-                if name in setup.budget.closed_loop_methods
-            ]
+            parts = min(setup.budget.closed_loop_parts, closed_loop_rounds(setup.budget)[1])
+            for name in METHODS:
+                if name not in setup.budget.closed_loop_methods:
+                    continue
+                if name in MPPI_METHODS and parts > 1:
+                    units += [("closed_loop", name, i, parts) for i in range(parts)]
+                else:
+                    units.append(("closed_loop", name))
     return units
 
 
@@ -344,7 +385,7 @@ def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
     ``Octo`` cached, and retraining the policy leaves ``MPPI`` cached.
     """
     layout, budget = setup.layout, setup.budget
-    kind, _ = unit
+    kind = unit[0]
     needs = unit_needs(unit)
     if WORLD_MODEL in needs:
         world_model = file_digest(layout.world_model_checkpoint)
@@ -417,8 +458,9 @@ class ResultCache:
         self.folder = Path(folder)
 
     def path(self, unit: Unit) -> Path:
-        kind, name = unit
-        return self.folder / f"{kind}-{name}.pt"
+        kind, name = unit[:2]
+        part = f"-part{unit[2] + 1}of{unit[3]}" if len(unit) > 2 else ""
+        return self.folder / f"{kind}-{name}{part}.pt"
 
     def load(self, unit: Unit, fingerprint: str):
         """The cached result, or None when absent, unreadable or computed from other inputs."""
@@ -584,11 +626,11 @@ class EvaluationContext:
     # ------------------------------------------------------------------ units
     def run(self, unit: Unit, *, progress: bool = False):
         """Compute one unit's result (poses, closed-loop outcomes or report rows)."""
-        kind, name = unit
+        kind, name = unit[:2]
         if kind == "open_loop":
             return self._open_loop(name, progress)
         if kind == "closed_loop":
-            return self._closed_loop(name, progress)
+            return self._closed_loop(name, progress, part=unit[2:] or None)
         if kind == "instruction_following":
             return self._instruction_following()
         raise ValueError(f"unit: expected a kind in {KINDS}, found {kind!r}")
@@ -606,11 +648,12 @@ class EvaluationContext:
         )
         return MethodPlans(result.poses[name], result.diagnostics.get(name, {}))
 
-    def _closed_loop(self, name: str, progress: bool):
+    def _closed_loop(self, name: str, progress: bool, part: tuple[int, int] | None = None):
+        """Every round of tasks, or those of ``part`` = (index, parts)."""
         setup = self.setup
         normalizer = self.normalizer
-        n = setup.budget.closed_loop_episodes
-        batch = min(n, 16)
+        batch, rounds = closed_loop_rounds(setup.budget)
+        todo = range(rounds) if part is None else part_rounds(*part, rounds)
         env = NavWorldEnv(
             normalizer=normalizer,
             batch_size=batch,
@@ -631,7 +674,8 @@ class EvaluationContext:
         results = run_closed_loop(
             env,
             {name: planner},
-            rounds=max(1, -(-n // batch)),
+            rounds=len(todo),
+            first_round=todo.start,
             seed=setup.seed,
             generator=self.generator,
             progress=progress,
@@ -758,7 +802,8 @@ def run_units(
     Computed units run longest first, in ``processes`` spawned workers (or in
     this process when ``processes <= 1`` or only one unit is left), and are
     written to the cache as they finish (:func:`unit_tasks` on a graph of
-    units alone).
+    units alone). The parts of a split closed loop come back joined
+    (:func:`merge_parts`).
     """
     units = list(units)
     tasks, results = unit_tasks(context, units, progress=progress)
@@ -769,7 +814,7 @@ def run_units(
         initargs=(context.setup,),
         prepare=lambda: warm_fingerprints(units),
     )
-    return results
+    return merge_parts(results)
 
 
 __all__ = [
@@ -786,6 +831,7 @@ __all__ = [
     "init_worker",
     "interface_digest",
     "interface_of",
+    "merge_parts",
     "run_units",
     "unit_fingerprint",
     "unit_needs",

@@ -45,6 +45,7 @@ from pijepa_trl.evaluation.jobs import (
     EvaluationSetup,
     evaluation_units,
     init_worker,
+    merge_parts,
     unit_tasks,
     warm_fingerprints,
 )
@@ -270,6 +271,7 @@ def _evaluate(
     else:
         phases = [(training, 2 if parallel_training else 1), (tasks, 2 if parallel else 1)]
     runs = [run_graph(graph, processes=processes, **options) for graph, processes in phases]
+    results = merge_parts(results)  # a split closed loop is one result again
     trained = [end for run in runs if (end := run.end_of(sorted(trains))) is not None]
     training_end = max(trained, default=entered)
     if main_job:
@@ -316,7 +318,7 @@ def _evaluate(
     }
     if ("instruction_following", "policy") in results:
         extra["instruction_following"] = results["instruction_following", "policy"]
-    closed = {name: r for (kind, name), r in results.items() if kind == "closed_loop"}
+    closed = {n: results["closed_loop", n] for n in METHODS if ("closed_loop", n) in results}
     if closed:
         extra["closed_loop"] = {
             name: closed[name].summary(generator=torch.Generator().manual_seed(0))

@@ -137,26 +137,34 @@ def test_main_job_graph_equals_the_sequential_run_and_respects_dependencies(tmp_
     from pijepa_trl.evaluation.pipeline import run_plan_cast, setup_of
     from pijepa_trl.evaluation.stages import TRAINING_TASKS, world_model_interface_of_checkpoint
 
-    graph = run_plan_cast(PlanCastConfig.smoke(out=str(tmp_path / "graph"), progress=False))
+    # 2 rounds of closed-loop tasks: the graph splits the MPPI-based closed loops in 2 parts
+    budget = dataclasses.replace(PlanCastConfig.smoke().budget, closed_loop_episodes=20)
+    graph = run_plan_cast(
+        PlanCastConfig.smoke(out=str(tmp_path / "graph"), progress=False, budget=budget)
+    )
     sequential = run_plan_cast(
         PlanCastConfig.smoke(
             out=str(tmp_path / "seq"),
             progress=False,
             parallel_training=False,
             parallel_evaluation=False,
+            budget=dataclasses.replace(budget, closed_loop_parts=1),
         )
     )
     for key in ("open_loop", "closed_loop", "closed_loop_paired", "instruction_following"):
         assert json.dumps(graph[key], default=str) == json.dumps(sequential[key], default=str), key
+    assert graph["closed_loop"]["PiJEPA"]["episodes"] == 32
     # the schedule: both trainings first, every unit after the trainings of what it loads
     schedule = graph["schedule"]
     assert schedule["graph"] == "one" and schedule["workers"] == 2
     spans = {s["task"]: s for s in schedule["tasks"]}
-    assert set(TRAINING_TASKS.values()) <= set(spans) and len(spans) == 2 + 9
+    parts = {n for n in spans if n.endswith(("1/2", "2/2"))}
+    assert parts == {f"closed_loop {m} {p}/2" for m in ("MPPI", "PiJEPA") for p in (1, 2)}
+    assert set(TRAINING_TASKS.values()) <= set(spans) and len(spans) == 2 + 9 + 2
     for name, span in spans.items():
         if name in TRAINING_TASKS.values():
             continue
-        kind, method = name.split(" ")
+        kind, method = name.split(" ")[:2]
         for model in unit_needs((kind, method)):
             assert span["start_s"] >= spans[TRAINING_TASKS[model]]["end_s"], (name, model)
     assert len(schedule["busy_s"]) == 2 and 0 < schedule["utilisation"] <= 1
@@ -166,7 +174,7 @@ def test_main_job_graph_equals_the_sequential_run_and_respects_dependencies(tmp_
     assert sequential["schedule"]["workers"] == 1
 
     # an Octo unit runs without the world model's checkpoint (it may still be training)
-    config = PlanCastConfig.smoke(out=str(tmp_path / "graph"), progress=False)
+    config = PlanCastConfig.smoke(out=str(tmp_path / "graph"), progress=False, budget=budget)
     setup = setup_of(config)
     interface = world_model_interface_of_checkpoint(setup.layout.world_model_checkpoint)
     setup.layout.world_model_checkpoint.rename(tmp_path / "hidden.pt")

@@ -1,5 +1,6 @@
 """Evaluation units: fingerprints, the per-unit result cache, cached units are not recomputed."""
 
+import pytest
 import torch
 
 from pijepa_trl.evaluation.config import Budget
@@ -56,10 +57,42 @@ def test_units_cover_the_four_methods_and_the_navworld_reports(tmp_path):
     ]
     units = evaluation_units(_setup(config), navworld=True)
     assert ("instruction_following", "policy") in units
+    # 128 tasks = 8 rounds of 16; PiJEPA's (MPPI-based, the longest) in 2 parts of 4 rounds
     assert {u for u in units if u[0] == "closed_loop"} == {
         ("closed_loop", "Octo"),
-        ("closed_loop", "PiJEPA"),
+        ("closed_loop", "PiJEPA", 0, 2),
+        ("closed_loop", "PiJEPA", 1, 2),
     }
+    config.budget.closed_loop_parts = 1
+    assert ("closed_loop", "PiJEPA") in evaluation_units(_setup(config), navworld=True)
+    config.budget.closed_loop_parts, config.budget.closed_loop_episodes = 4, 20  # 2 rounds
+    units = evaluation_units(_setup(config), navworld=True)
+    assert {u for u in units if u[:2] == ("closed_loop", "PiJEPA")} == {
+        ("closed_loop", "PiJEPA", 0, 2),
+        ("closed_loop", "PiJEPA", 1, 2),
+    }
+
+
+def test_parts_of_a_closed_loop_join_into_one_result_in_round_order():
+    from pijepa_trl.evaluation.closed_loop import ClosedLoopResult
+    from pijepa_trl.evaluation.jobs import merge_parts, part_rounds
+
+    assert [list(part_rounds(i, 3, 8)) for i in range(3)] == [[0, 1], [2, 3, 4], [5, 6, 7]]
+
+    def outcome(*steps):
+        steps = torch.tensor(steps)
+        return ClosedLoopResult(steps > 1, steps.float(), steps)
+
+    results = {
+        ("open_loop", "Octo"): "plans",
+        ("closed_loop", "PiJEPA", 1, 2): outcome(3, 4),
+        ("closed_loop", "PiJEPA", 0, 2): outcome(1, 2),
+    }
+    merged = merge_parts(results)
+    assert set(merged) == {("open_loop", "Octo"), ("closed_loop", "PiJEPA")}
+    assert merged["closed_loop", "PiJEPA"].steps.tolist() == [1, 2, 3, 4]
+    with pytest.raises(ValueError, match="expected parts 0..1"):
+        merge_parts({("closed_loop", "PiJEPA", 1, 2): outcome(3)})
 
 
 def test_fingerprint_follows_what_a_unit_depends_on(tmp_path):
