@@ -49,7 +49,7 @@ class WorldModelEvalConfig:
 
 def _world_model_trainer() -> TrainerConfig:
     return TrainerConfig(
-        steps=1500, batch_size=32, lr=2e-3, ckpt_every=500, exp_name=CHECKPOINT_KIND
+        steps=1000, batch_size=32, lr=2e-3, ckpt_every=500, exp_name=CHECKPOINT_KIND
     )
 
 
