@@ -39,11 +39,13 @@ MAIN_JOB_MPPI = {"keep_prior_samples": True, "std_max": 1.0, "heading_on_circle"
 class Budget:
     """How much evaluation work the job does (training sizes are in the nested training configs).
 
-    The defaults fit the main job in about 9 minutes on 2 CPU cores (measured: 9 min 11 s).
+    The defaults fit the main job in under 10 minutes on 2 CPU cores (measured: 9 min 52 s).
     """
 
     episodes: int = 2048
-    """NavWorld episodes to generate (train + val)."""
+    """NavWorld episodes to generate (train + val). 2048 rather than 512: the world model's
+    8-step error relative to copying the last frame fell from 0.65 to 0.50 on tuning worlds
+    (README, "The main job's departures from the paper")."""
     mppi: dict = field(default_factory=lambda: dict(MAIN_JOB_MPPI))
     """Overrides of the paper's MPPI hyper-parameters (``MPPIConfig`` fields), as JSON
     (``{}``: the paper's own; the default is :data:`MAIN_JOB_MPPI`)."""

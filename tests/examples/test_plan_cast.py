@@ -40,6 +40,10 @@ def test_plan_cast_smoke_then_cached(tmp_path):
         assert next(csv.reader(f)) == ["behaviour", "n", "accuracy"]
     assert "ATE XY" in first.stdout
     first_summary = json.loads((out / "summary.json").read_text())
+    quality = first_summary["world_model_quality"]  # the checkpoint's validation rollout
+    assert quality["steps"] == list(range(1, 9)) and len(quality["copy_mse"]) == 8
+    assert quality["final_ratio_to_copy"] == quality["rollout_mse"][-1] / quality["copy_mse"][-1]
+    assert "## The world model on validation windows" in (out / "results.md").read_text()
     # Second run: data, features and checkpoints come from the cache.
     stamp = (out / "world_model" / "checkpoint.pt").stat().st_mtime_ns
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
