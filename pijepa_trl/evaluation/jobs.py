@@ -291,17 +291,22 @@ def _imported_modules(tree: ast.AST) -> tuple[set[str], set[str]]:
 
 
 def _code_of(tree: ast.AST) -> str:
-    """The module's code without docstrings (comments are not in the AST)."""
+    """The module's code without docstrings (comments are not in the AST).
+
+    Every bare string statement goes, not only the first of a body: the field
+    docstrings of dataclasses (attribute docstrings) do nothing at run time either.
+    """
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
-        if (
-            isinstance(body, list)
-            and body
-            and isinstance(body[0], ast.Expr)
-            and isinstance(body[0].value, ast.Constant)
-            and isinstance(body[0].value.value, str)
-        ):
-            body[0] = ast.Pass()
+        if not isinstance(body, list):
+            continue
+        for i, statement in enumerate(body):
+            if (
+                isinstance(statement, ast.Expr)
+                and isinstance(statement.value, ast.Constant)
+                and isinstance(statement.value.value, str)
+            ):
+                body[i] = ast.Pass()
     return ast.dump(tree, annotate_fields=False)
 
 

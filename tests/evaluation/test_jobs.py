@@ -167,6 +167,13 @@ def test_code_digest_reads_what_a_unit_runs_not_docstrings_or_other_modules():
     same = jobs.ast.parse('"""Two."""\nX = 1  # b\n')
     other = jobs.ast.parse('"""One."""\nX = 2\n')
     assert jobs._code_of(tree) == jobs._code_of(same) != jobs._code_of(other)
+    # nor do the field docstrings of a dataclass (bare strings after the fields)
+    fields = 'class C:\n    a: int = 1\n    """{}"""\n    b: int = {}\n'
+    assert (
+        jobs._code_of(jobs.ast.parse(fields.format("A.", 2)))
+        == jobs._code_of(jobs.ast.parse(fields.format("Another.", 2)))
+        != jobs._code_of(jobs.ast.parse(fields.format("A.", 3)))
+    )
     # the report (and the job's orchestration) is not part of an open-loop unit's code
     source = jobs._module_file("pijepa_trl.evaluation.open_loop").read_text()
     closure, _ = jobs._imported_modules(jobs.ast.parse(source))
