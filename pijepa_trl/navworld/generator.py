@@ -314,16 +314,18 @@ def generate_dataset(
         episodes=episodes, seed=seed, resolution=resolution, val_fraction=val_fraction, **options
     )
     out = Path(out)
-    _check_existing(out, config)
-    out.mkdir(parents=True, exist_ok=True)
-    _init_store(out)  # store.json, before workers write episodes
-    atomic_write_json(out / _META_FILE, {"format": _FORMAT, "config": config.to_dict()})
-    jobs = _jobs(out, config)
     if workers is None:
         workers = min(2, os.cpu_count() or 1)
     if workers < 1:
         raise ValueError(f"workers: expected >= 1, found {workers}")
+    _check_existing(out, config)
+    jobs = _jobs(out, config)
     t0 = time.perf_counter()
+    if _complete(out, config):  # a finished run: no world planned again to find its episodes
+        return _summary(out, config, jobs, 0, config.episodes, t0)
+    out.mkdir(parents=True, exist_ok=True)
+    _init_store(out)  # store.json, before workers write episodes
+    atomic_write_json(out / _META_FILE, {"format": _FORMAT, "config": config.to_dict()})
     written = skipped = 0
     bar = progress_bar(
         total=config.episodes, desc="navworld episodes", unit="ep", disable=not progress
@@ -347,6 +349,24 @@ def generate_dataset(
             pool.join()
     finally:
         bar.close()
+    meta = {"format": _FORMAT, "config": config.to_dict(), "complete": True}
+    atomic_write_json(out / _META_FILE, meta)
+    return _summary(out, config, jobs, written, skipped, t0)
+
+
+def _complete(out: Path, config: GeneratorConfig) -> bool:
+    """Whether ``out`` holds a finished run of ``config``: marked complete, every episode there.
+
+    Otherwise every world is planned again to name its episodes, and the missing ones
+    are written (about 10 s for 2048 episodes on 2 cores).
+    """
+    meta = out / _META_FILE
+    if not meta.exists() or not json.loads(meta.read_text()).get("complete"):
+        return False
+    return sum(1 for _ in (out / "episodes").glob("*/episode.json")) == config.episodes
+
+
+def _summary(out: Path, config: GeneratorConfig, jobs, written: int, skipped: int, t0) -> dict:
     return {
         "out": str(out),
         "written": written,

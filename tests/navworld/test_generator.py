@@ -79,6 +79,10 @@ def test_same_seed_same_bytes_and_resume(small, tmp_path):
     shutil.rmtree(victim)
     summary = generate_dataset(again, episodes=14, seed=3, resolution=32, progress=False, workers=1)
     assert summary["written"] == 1 and summary["skipped"] == 13
+    # a complete store is recognised without planning its worlds again
+    summary = generate_dataset(again, episodes=14, seed=3, resolution=32, progress=False)
+    assert summary["written"] == 0 and summary["skipped"] == 14 and summary["worlds"] > 0
+    assert json.loads((again / "navworld.json").read_text())["complete"] is True
     _, mismatch, _ = filecmp.cmpfiles(root, again, [str(f) for f in files], shallow=False)
     assert not mismatch
 
