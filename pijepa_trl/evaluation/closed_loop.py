@@ -28,11 +28,24 @@ GOAL_DISTANCE_KEY = "goal_distance"
 
 @dataclass
 class ClosedLoopResult:
-    """Per-episode outcomes of one method: success (E,) bool, final distance (E,) m, steps (E,)."""
+    """Per-episode outcomes of one method: success (E,) bool, final distance (E,) m, steps (E,),
+    and each task's behaviour (E names; None when the env does not say)."""
 
     success: torch.Tensor
     final_distance: torch.Tensor
     steps: torch.Tensor
+    behaviour: list[str] | None = None
+
+    def by_behaviour(self) -> dict[str, dict[str, float]]:
+        """Tasks and success rate per behaviour (empty without behaviours)."""
+        out = {}
+        for name in sorted(set(self.behaviour or ())):
+            mask = torch.tensor([b == name for b in self.behaviour])
+            out[name] = {
+                "tasks": int(mask.sum()),
+                "success_rate": float(self.success[mask].float().mean()),
+            }
+        return out
 
     def summary(self, *, generator: torch.Generator | None = None) -> dict[str, float]:
         """Success rate and mean final distance with 95% bootstrap intervals."""
@@ -117,16 +130,51 @@ def run_closed_loop(
             if generator is not None:
                 generator.manual_seed(seed * 1000 + r)
             with torch.no_grad():
-                rollout = env.rollout(max_steps, policy, break_when_any_done=False)
-            outcomes.append(first_episode_outcome(rollout))
+                start = env.reset()  # what rollout's own reset would draw; the tasks are known
+                behaviours = [getattr(t, "behaviour", None) for t in getattr(env, "tasks", ())]
+                rollout = env.rollout(
+                    max_steps, policy, auto_reset=False, tensordict=start, break_when_any_done=False
+                )
+            outcome = first_episode_outcome(rollout)
+            if len(behaviours) == outcome.success.numel() and None not in behaviours:
+                outcome.behaviour = behaviours
+            outcomes.append(outcome)
             bar.update()
-        results[name] = ClosedLoopResult(
-            success=torch.cat([o.success for o in outcomes]),
-            final_distance=torch.cat([o.final_distance for o in outcomes]),
-            steps=torch.cat([o.steps for o in outcomes]),
-        )
+        results[name] = join_outcomes(outcomes)
     bar.close()
     return results
+
+
+def join_outcomes(outcomes: list[ClosedLoopResult]) -> ClosedLoopResult:
+    """One result of several batches of tasks, in order (behaviours kept when all have them)."""
+    behaviours = [o.behaviour for o in outcomes]
+    return ClosedLoopResult(
+        success=torch.cat([o.success for o in outcomes]),
+        final_distance=torch.cat([o.final_distance for o in outcomes]),
+        steps=torch.cat([o.steps for o in outcomes]),
+        behaviour=None if None in behaviours else [b for bs in behaviours for b in bs],
+    )
+
+
+def closed_loop_behaviour_table(by_behaviour: Mapping[str, Mapping[str, Mapping]]) -> str:
+    """Markdown: success rate per behaviour (rows) and method (columns), on the same tasks.
+
+    ``by_behaviour``: ``{method: ClosedLoopResult.by_behaviour()}``.
+    """
+    with_behaviour = {n: rows for n, rows in by_behaviour.items() if rows}
+    if not with_behaviour:
+        return ""
+    names = list(with_behaviour)
+    first = with_behaviour[names[0]]
+    lines = [
+        "| Behaviour | tasks | " + " | ".join(names) + " |",
+        "|---|---|" + "---|" * len(names),
+    ]
+    for behaviour, row in first.items():
+        rates = [with_behaviour[n].get(behaviour, {}).get("success_rate") for n in names]
+        cells = " | ".join("" if r is None else f"{r:.2f}" for r in rates)
+        lines.append(f"| {behaviour} | {row['tasks']} | {cells} |")
+    return "\n".join(lines) + "\n"
 
 
 def paired_closed_loop(

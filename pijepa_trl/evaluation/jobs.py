@@ -51,7 +51,7 @@ import pijepa_trl
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache
-from pijepa_trl.evaluation.closed_loop import ClosedLoopResult, run_closed_loop
+from pijepa_trl.evaluation.closed_loop import ClosedLoopResult, join_outcomes, run_closed_loop
 from pijepa_trl.evaluation.config import Budget
 from pijepa_trl.evaluation.graph import Task, run_graph
 from pijepa_trl.evaluation.layout import RunLayout
@@ -180,12 +180,7 @@ def merge_parts(results: Mapping[Unit, object]) -> dict[Unit, object]:
         rows.sort(key=lambda row: row[0])
         if [row[0] for row in rows] != list(range(rows[0][1])):
             raise ValueError(f"{unit}: expected parts 0..{rows[0][1] - 1}, found {rows}")
-        merged[unit] = ClosedLoopResult(
-            **{
-                f: torch.cat([getattr(row[2], f) for row in rows])
-                for f in ("success", "final_distance", "steps")
-            }
-        )
+        merged[unit] = join_outcomes([row[2] for row in rows])
     return merged
 
 

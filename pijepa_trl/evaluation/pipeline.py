@@ -326,6 +326,7 @@ def _evaluate(
             for name in methods
             if name in closed
         }
+        extra["closed_loop_by_behaviour"] = {n: r.by_behaviour() for n, r in closed.items()}
         extra["closed_loop_paired"] = paired_closed_loop(
             closed, generator=torch.Generator().manual_seed(0)
         )

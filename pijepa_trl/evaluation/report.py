@@ -9,7 +9,11 @@ from pathlib import Path
 import torch
 
 from pijepa_trl.configuration import to_dict
-from pijepa_trl.evaluation.closed_loop import closed_loop_table, paired_closed_loop_table
+from pijepa_trl.evaluation.closed_loop import (
+    closed_loop_behaviour_table,
+    closed_loop_table,
+    paired_closed_loop_table,
+)
 from pijepa_trl.evaluation.diagnostics import (
     BEHAVIOUR_PAIR,
     behaviour_rows,
@@ -101,6 +105,9 @@ def write_reports(
                 "each method, paired 95% bootstrap interval:\n\n"
                 + paired_closed_loop_table(extra["closed_loop_paired"], PAIRED_REFERENCE)
             ]
+        table = closed_loop_behaviour_table(extra.get("closed_loop_by_behaviour", {}))
+        if table:
+            md += ["\nSuccess rate per behaviour of the task:\n\n" + table]
         write_csv(out / "closed_loop.csv", [{"method": m, **s} for m, s in cl.items()])
     if "instruction_following" in extra:
         inst = _instruction_rows(extra["instruction_following"])

@@ -2,9 +2,14 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from pijepa_trl import keys
-from pijepa_trl.evaluation.closed_loop import closed_loop_table, run_closed_loop
+from pijepa_trl.evaluation.closed_loop import (
+    closed_loop_behaviour_table,
+    closed_loop_table,
+    run_closed_loop,
+)
 from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig
 from pijepa_trl.navworld.env import STEP_COUNT
+from pijepa_trl.navworld.instructions import BEHAVIOURS
 from pijepa_trl.normalization import BoundsNormalizer
 
 
@@ -92,7 +97,14 @@ def test_every_round_gives_every_method_the_same_tasks():
     config = NavWorldEnvConfig(resolution=32, max_steps=10, world_pool=2)
     env = NavWorldEnv(normalizer=norm, batch_size=3, config=config, seed=0)
     expert, still = RoundStarts(env.expert_policy(), 10), RoundStarts(Still(norm), 10)
-    run_closed_loop(env, {"expert": expert, "still": still}, rounds=3, progress=False)
+    results = run_closed_loop(env, {"expert": expert, "still": still}, rounds=3, progress=False)
+    # each task's behaviour is recorded, the same for every method
+    behaviours = results["expert"].behaviour
+    assert behaviours == results["still"].behaviour and len(behaviours) == 9
+    assert set(behaviours) <= set(BEHAVIOURS)
+    table = closed_loop_behaviour_table({n: r.by_behaviour() for n, r in results.items()})
+    assert table.startswith("| Behaviour | tasks | expert | still |")
+    assert sum(r["tasks"] for r in results["expert"].by_behaviour().values()) == 9
     assert len(expert.starts) == len(still.starts) == 3
     for a, b in zip(expert.starts, still.starts):
         torch.testing.assert_close(a, b)
