@@ -313,8 +313,7 @@ def _evaluate(
     stage_times["total_s"] = time.perf_counter() - t0
 
     extra = {
-        "training_throughput": _training_throughput(setup.layout),
-        "world_model_quality": world_model_quality(setup.layout),
+        **checkpoint_reports(setup.layout),
         "schedule": schedule_summary(runs, origin=t0, one_graph=one_graph),
     }
     if ("instruction_following", "policy") in results:
@@ -366,49 +365,43 @@ def schedule_summary(runs: list[GraphRun], *, origin: float, one_graph: bool) ->
     }
 
 
-def _training_throughput(layout: RunLayout) -> dict:
-    """Samples per second of each training, from its checkpoint (None when not recorded)."""
-    out = {}
-    for name, path in (
-        ("world_model", layout.world_model_checkpoint),
-        ("policy", layout.policy_checkpoint),
-    ):
-        state = safe_torch_load(path, map_location="cpu", mmap=True)
-        out[name] = state.get("samples_per_s")
-    return out
+def checkpoint_reports(layout: RunLayout) -> dict:
+    """What the checkpoints recorded while training, each checkpoint read once.
 
-
-def world_model_quality(layout: RunLayout) -> dict | None:
-    """The world model's validation rollout error per step against copying the last frame.
-
-    Read from the checkpoint's last evaluation (``WorldModelEvalConfig``: validation
-    windows, the planner's horizon); None when the checkpoint has none. The gap to a
-    perfect world model is ``examples/oracle_ceiling.py``'s (it renders every candidate).
+    ``training_throughput``: samples per second of each training (None when not
+    recorded). ``world_model_quality``: the world model's validation rollout error
+    per step against copying the last context frame, from its last evaluation
+    (``WorldModelEvalConfig``: validation windows, the planner's horizon); None when
+    the checkpoint has none. The gap to a perfect world model is
+    ``examples/oracle_ceiling.py``'s (it renders every candidate).
     """
-    state = safe_torch_load(layout.world_model_checkpoint, map_location="cpu", mmap=True)
-    last = state.get("last_eval") or {}
+    states = {
+        name: safe_torch_load(path, map_location="cpu", mmap=True)
+        for name, path in (
+            ("world_model", layout.world_model_checkpoint),
+            ("policy", layout.policy_checkpoint),
+        )
+    }
+    return {
+        "training_throughput": {name: st.get("samples_per_s") for name, st in states.items()},
+        "world_model_quality": _rollout_quality(states["world_model"].get("last_eval") or {}),
+    }
+
+
+def _rollout_quality(last: dict) -> dict | None:
+    """Per-step model and copy errors of a world model's ``rollout_metrics``, and their ratio."""
     steps = sorted(int(k[len("rollout_mse_h") :]) for k in last if k.startswith("rollout_mse_h"))
     if not steps or any(f"copy_mse_h{h}" not in last for h in steps):
         return None
     model = [float(last[f"rollout_mse_h{h}"]) for h in steps]
     copy = [float(last[f"copy_mse_h{h}"]) for h in steps]
     ratio = [m / max(c, 1e-12) for m, c in zip(model, copy)]
-    rows = "\n".join(
-        f"| {h} | {m:.4f} | {c:.4f} | {r:.2f} |" for h, m, c, r in zip(steps, model, copy, ratio)
-    )
-    markdown = (
-        "\n## The world model on validation windows\n\n"
-        "Latent MSE of an open-loop rollout from the true context with the true actions, "
-        "per step, against copying the last context frame (ratio < 1: better than copying).\n\n"
-        "| step | world model | copy last frame | ratio |\n|---|---|---|---|\n" + rows + "\n"
-    )
     return {
         "steps": steps,
         "rollout_mse": model,
         "copy_mse": copy,
         "ratio_to_copy": ratio,
         "final_ratio_to_copy": ratio[-1],
-        "markdown": markdown,
     }
 
 

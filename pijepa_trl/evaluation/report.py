@@ -28,6 +28,7 @@ from pijepa_trl.evaluation.tables import (
     latency_table,
     markdown_table,
     paired_table,
+    world_model_table,
     write_csv,
 )
 from pijepa_trl.io import atomic_write_json, atomic_write_text
@@ -154,9 +155,14 @@ def write_reports(
             "goal than the prior mean alone.\n",
             search_table(search),
         ]
-    for name in ("oracle", "world_model_quality"):
-        if name in extra and extra[name].get("markdown"):
-            md += [extra[name]["markdown"]]
+    if extra.get("world_model_quality"):
+        md += [
+            "\n## The world model on validation windows\n\n"
+            "Latent MSE of an open-loop rollout from the true context with the true actions, "
+            "per step, against copying the last context frame (ratio < 1: better than "
+            "copying).\n",
+            world_model_table(extra["world_model_quality"]),
+        ]
     md += ["\n## Stage times (s)\n", "\n".join(f"- {k}: {v:.1f}" for k, v in stage_times.items())]
     if extra.get("schedule"):
         md += [schedule_line(extra["schedule"])]

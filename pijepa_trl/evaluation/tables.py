@@ -132,3 +132,13 @@ def paired_table(paired: Mapping[str, Mapping[str, Mapping[str, float]]], refere
             cells += [f"{d['mean']:+.4f} [{d['low']:+.4f}, {d['high']:+.4f}]", f"{d['wins']:.0%}"]
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def world_model_table(quality: Mapping) -> str:
+    """Markdown: the world model's and copying's rollout MSE per step, and their ratio."""
+    rows = zip(
+        quality["steps"], quality["rollout_mse"], quality["copy_mse"], quality["ratio_to_copy"]
+    )
+    lines = ["| step | world model | copy last frame | ratio |", "|---|---|---|---|"]
+    lines += [f"| {h} | {m:.4f} | {c:.4f} | {r:.2f} |" for h, m, c, r in rows]
+    return "\n".join(lines) + "\n"

@@ -358,7 +358,7 @@ def _complete(out: Path, config: GeneratorConfig) -> bool:
     """Whether ``out`` holds a finished run of ``config``: marked complete, every episode there.
 
     Otherwise every world is planned again to name its episodes, and the missing ones
-    are written (about 10 s for 2048 episodes on 2 cores).
+    are written (18 s for 2048 episodes on 2 cores, measured).
     """
     meta = out / _META_FILE
     if not meta.exists() or not json.loads(meta.read_text()).get("complete"):

@@ -255,8 +255,8 @@ class FrameCausalPredictor(nn.Module):
         slots = torch.arange(w, device=device)
         delta = w - 1 - slots  # (w,)
         valid = torch.arange(T, device=device)[:, None] - delta[None, :] >= 0  # (T, w)
-        bias = self.time_bias[:, :, None, :].expand(-1, -1, T, -1)  # (depth, h, T, w)
-        bias = bias[:, :, :, delta].masked_fill(~valid, float("-inf")).to(dtype)
+        bias = self.time_bias[:, :, None, delta].expand(-1, -1, T, -1)  # (depth, h, T, w)
+        bias = bias.masked_fill(~valid, float("-inf")).to(dtype)
         L, h = cfg.depth, cfg.heads
         return bias[..., None].expand(L, h, T, w, n).reshape(L, h, T, 1, w * n)
 

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from tensordict import TensorDict
 
 from pijepa_trl import keys
 from pijepa_trl.planners import OctoWMBaseline, PolicyPrior, PolicyPriorMPPIPlanner
 from pijepa_trl.world_model import JEPAWorldModelEnv
+from tests.planners.conftest import latent_observation
 from tests.world_model.conftest import make_predictor
 
 pytestmark = [
@@ -24,16 +24,8 @@ pytestmark = [
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _obs(batch, seed=0, w=3, n=3, d=4):
-    g = torch.Generator().manual_seed(seed)
-    return TensorDict(
-        {
-            keys.LATENT_CONTEXT: torch.randn(*batch, w, n, d, generator=g),
-            keys.ACTION_CONTEXT: torch.rand(*batch, w, 4, generator=g) * 2 - 1,
-            keys.GOAL_LATENT: torch.randn(*batch, n, d, generator=g),
-        },
-        list(batch),
-    )
+def _obs(batch, seed=0):
+    return latent_observation(batch, window=3, tokens=3, dim=4, seed=seed)
 
 
 def test_candidate_costs_on_cuda_match_cpu():
