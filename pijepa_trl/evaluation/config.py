@@ -22,6 +22,7 @@ from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.policy.train import PolicyTrainingConfig
 from pijepa_trl.training import TrainerConfig
 from pijepa_trl.world_model.config import PredictorConfig
+from pijepa_trl.world_model.env import PLAN_COSTS
 from pijepa_trl.world_model.train import WorldModelTrainingConfig
 
 FORMATS = ("navworld", "cast", "gnm", "store")
@@ -57,6 +58,13 @@ class Budget:
     """Closed-loop NavWorld tasks per method."""
     closed_loop_methods: tuple[str, ...] = ("Octo", "PiJEPA")
     """Methods driven closed loop (each replans every step; MPPI-based ones cost the most)."""
+    closed_loop_plan_cost: str = "terminal"
+    """How the world model scores candidates in the closed loop (``JEPAWorldModelEnv``'s
+    ``plan_cost``): "terminal", the paper's cost at the H-th frame (the open loop always
+    uses it), or "min", the smallest latent distance to the goal over the plan's H frames
+    (a task succeeds when the robot reaches the goal at any step). "min" is not the
+    default: on 96 wall and landmark tasks of tuning worlds it won one task and lost one
+    (README, "What limits planning")."""
     closed_loop_parts: int = 2
     """Units the closed loop of each MPPI-based method is split into (whole rounds of 16
     tasks each, run by separate workers; the tasks and outcomes are those of one unit)."""
@@ -87,6 +95,11 @@ class Budget:
         if self.closed_loop_episodes < 0:
             raise ValueError(
                 f"closed_loop_episodes: expected >= 0, found {self.closed_loop_episodes}"
+            )
+        if self.closed_loop_plan_cost not in PLAN_COSTS:
+            raise ValueError(
+                f"closed_loop_plan_cost: expected one of {PLAN_COSTS}, "
+                f"found {self.closed_loop_plan_cost!r}"
             )
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")

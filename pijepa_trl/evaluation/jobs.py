@@ -417,6 +417,8 @@ def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
         )
     elif kind == "closed_loop":
         inputs.update(episodes=budget.closed_loop_episodes)
+        if WORLD_MODEL in needs:
+            inputs.update(plan_cost=budget.closed_loop_plan_cost)
     else:
         inputs.update(report_starts=budget.report_starts)
     blob = json.dumps(inputs, sort_keys=True, default=str).encode()
@@ -571,11 +573,18 @@ class EvaluationContext:
     def _one_method(self) -> dict:
         return {}
 
-    def method(self, name: str):
-        """One method, built from the models it needs only (loading them if needed)."""
-        if name not in self._one_method:
+    def method(self, name: str, *, plan_cost: str = "terminal"):
+        """One method, built from the models it needs only (loading them if needed).
+
+        ``plan_cost``: how its world model scores candidates (``JEPAWorldModelEnv``).
+        """
+        if (name, plan_cost) not in self._one_method:
             needs = SPECS[name].needs
-            wm_env = JEPAWorldModelEnv(predictor=self.predictor) if WORLD_MODEL in needs else None
+            wm_env = (
+                JEPAWorldModelEnv(predictor=self.predictor, plan_cost=plan_cost)
+                if WORLD_MODEL in needs
+                else None
+            )
             built, _ = build_methods(
                 wm_env=wm_env,
                 policy=self.policy if POLICY in needs else None,
@@ -584,8 +593,8 @@ class EvaluationContext:
                 mppi=self.mppi,
                 names=(name,),
             )
-            self._one_method[name] = built[name]
-        return self._one_method[name]
+            self._one_method[name, plan_cost] = built[name]
+        return self._one_method[name, plan_cost]
 
     @property
     def context_frames(self) -> int:
@@ -666,7 +675,7 @@ class EvaluationContext:
             seed=setup.seed,
         )
         planner = ClosedLoopPlanner(
-            planner=self.method(name),
+            planner=self.method(name, plan_cost=setup.budget.closed_loop_plan_cost),
             encoder=self.wm_encoder,
             normalizer=normalizer,
             context=self.context_frames,

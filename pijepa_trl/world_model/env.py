@@ -15,6 +15,9 @@ from pijepa_trl.world_model.predictor import FrameCausalPredictor
 
 #: What ``reset`` does when the observation has no ``action_context``.
 MISSING_ACTION_CONTEXT = ("error", "zeros")
+#: How :meth:`JEPAWorldModelEnv.candidate_costs` scores a candidate: the latent distance to
+#: the goal after its last step (the paper's eq. plan_cost), or the smallest over its steps.
+PLAN_COSTS = ("terminal", "min")
 
 
 class JEPAWorldModelEnv(ModelBasedEnvBase):
@@ -46,8 +49,8 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
     (then unknown past actions are zeros, i.e. mid-range normalised actions; a
     documented approximation, off by default).
 
-    :meth:`candidate_costs` is the planners' fast path: terminal costs of
-    (*B, N, H, A) candidates in one batched KV-cached rollout.
+    :meth:`candidate_costs` is the planners' fast path: the costs of (*B, N, H, A)
+    candidates in one batched KV-cached rollout; ``plan_cost`` says which.
 
     Steps run in the caller's grad mode (a differentiable rollout is possible);
     for planning, freeze the predictor (``requires_grad_(False)``) or plan under
@@ -68,6 +71,12 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
             needed; False always runs the per-step autograd rollout
             (:meth:`FrameCausalPredictor.iter_rollout`). Costs agree within 1e-5
             (relative) and plans within 1e-5 (tested).
+        plan_cost: "terminal" (default): the paper's eq. plan_cost, the latent distance
+            to the goal after the H-th action, where the open-loop protocol scores the
+            plan. "min": the smallest distance over the H predicted frames, for
+            control that succeeds when the robot *reaches* the goal at any step (the
+            closed loop): replanning every step with the terminal cost asks for the
+            goal H steps ahead, always, however close it already is.
 
     Example:
         >>> from pijepa_trl.world_model import PredictorConfig
@@ -90,6 +99,7 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         device: torch.device | str | None = None,
         candidate_chunk: int | None = 64,
         fast_rollout: bool = True,
+        plan_cost: str = "terminal",
     ) -> None:
         if not isinstance(predictor, FrameCausalPredictor):
             raise TypeError(
@@ -113,6 +123,9 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         if not isinstance(fast_rollout, bool):
             raise TypeError(f"fast_rollout: expected a bool, found {fast_rollout!r}")
         self.fast_rollout = fast_rollout
+        if plan_cost not in PLAN_COSTS:
+            raise ValueError(f"plan_cost: expected one of {PLAN_COSTS}, found {plan_cost!r}")
+        self.plan_cost = plan_cost
         cfg = predictor.config
         w, n, d, A = cfg.window, cfg.num_tokens, cfg.token_dim, cfg.action_dim
         state = Composite(
@@ -244,6 +257,15 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
 
     def final_latents(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Predicted latents (*B, N, n, d) after the H actions of each candidate (*B, N, H, A)."""
+        return self._predict(state, actions, all_steps=False)
+
+    def predicted_latents(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
+        """Predicted latents (*B, N, H, n, d) after each of the H actions of each candidate."""
+        return self._predict(state, actions, all_steps=True)
+
+    def _predict(
+        self, state: TensorDictBase, actions: torch.Tensor, *, all_steps: bool
+    ) -> torch.Tensor:
         cfg = self.predictor.config
         w, n, d, A = cfg.window, cfg.num_tokens, cfg.token_dim, cfg.action_dim
         batch = tuple(state.batch_size)
@@ -279,11 +301,21 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
             # each chunk copies only its own rows of the episodes' context and cache
             z, c = last.index_select(0, episode), cache.index_select(0, episode)
             if fast:  # the inference rollout: same result, ring-buffer KV cache
-                finals.append(self.predictor.final_prediction(z, actions[part], c))
-            else:  # autograd through the rollout
+                predict = (
+                    self.predictor.plan_predictions
+                    if all_steps
+                    else self.predictor.final_prediction
+                )
+                finals.append(predict(z, actions[part], c))
+            elif all_steps:  # autograd through the rollout
+                finals.append(
+                    torch.stack(list(self.predictor.iter_rollout(z, actions[part], c)), 1)
+                )
+            else:
                 (z,) = deque(self.predictor.iter_rollout(z, actions[part], c), maxlen=1)
                 finals.append(z)  # the last prediction (rows, n, d)
-        return torch.cat(finals).reshape(*batch, N, n, d)
+        steps = (H,) if all_steps else ()
+        return torch.cat(finals).reshape(*batch, N, *steps, n, d)
 
     def candidate_costs(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Eq. plan_cost (*B, N): ``(1/n) sum_i ||z_hat_{t+H,i} - z_g,i||^2`` for candidates (*B, N, H, A).
@@ -291,9 +323,14 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         ``state`` is a TensorDict written by :meth:`reset` (or a later step);
         ``actions`` are normalised local-frame actions. One batched KV-cached
         rollout; equal to minus the last reward of ``env.rollout`` with the same
-        actions. Runs in the caller's grad mode (planners call it under no_grad).
+        actions ("terminal"), or to minus the largest of its H rewards ("min").
+        Runs in the caller's grad mode (planners call it under no_grad).
         """
         n, d = self.predictor.config.num_tokens, self.predictor.config.token_dim
         goal = self._get(state, keys.GOAL_LATENT, (n, d), "(*B, n, d)")
-        final = self.final_latents(state, actions)  # (*B, N, n, d)
-        return (final - goal.unsqueeze(-3)).square().sum(-1).mean(-1)  # (*B, N)
+        if self.plan_cost == "terminal":
+            final = self.final_latents(state, actions)  # (*B, N, n, d)
+            return (final - goal.unsqueeze(-3)).square().sum(-1).mean(-1)  # (*B, N)
+        every = self.predicted_latents(state, actions)  # (*B, N, H, n, d)
+        per_step = (every - goal[..., None, None, :, :]).square().sum(-1).mean(-1)  # (*B, N, H)
+        return per_step.min(-1).values

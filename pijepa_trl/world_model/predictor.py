@@ -484,6 +484,12 @@ class FrameCausalPredictor(nn.Module):
         """
         return plan_rollout(self, latent, actions, cache)
 
+    def plan_predictions(
+        self, latent: torch.Tensor, actions: torch.Tensor, cache: torch.Tensor
+    ) -> torch.Tensor:
+        """Every prediction (B, H, n, d) of :meth:`iter_rollout`, computed as :meth:`final_prediction`."""
+        return plan_rollout(self, latent, actions, cache, all_steps=True)
+
     def rollout(
         self,
         latent_context: torch.Tensor,
@@ -538,10 +544,13 @@ def plan_rollout(
     latent: torch.Tensor,
     actions: torch.Tensor,
     cache: torch.Tensor,
+    *,
+    all_steps: bool = False,
 ) -> torch.Tensor:
     """Inference rollout with a ring-buffer KV cache; see :meth:`FrameCausalPredictor.final_prediction`.
 
-    latent (B, n, d), actions (B, H, A), cache (B, depth, 2, h, Lc, Dh) -> (B, n, d).
+    latent (B, n, d), actions (B, H, A), cache (B, depth, 2, h, Lc, Dh) -> (B, n, d),
+    or every step's prediction (B, H, n, d) with ``all_steps``.
     """
     cfg = model.config
     B, n, _ = latent.shape
@@ -565,7 +574,7 @@ def plan_rollout(
     qkv_w = [blk.qkv.weight * scale[:, None] for blk in model.blocks]  # (3D, D) each
     qkv_b = [blk.qkv.bias * scale for blk in model.blocks]  # (3D,) each
     slots = torch.arange(w, device=device)
-    z = latent
+    z, steps = latent, []
     for t in range(H):
         frame = Tc + t  # index of the frame processed at this step
         # relative offset of each slot's frame from the query frame; -inf for empty/expired slots
@@ -597,4 +606,6 @@ def plan_rollout(
         if cfg.predict_delta:
             out = zs + out
         z = out * model.latent_std + model.latent_mean
-    return z
+        if all_steps:
+            steps.append(z)
+    return torch.stack(steps, dim=1) if all_steps else z

@@ -109,6 +109,16 @@ def test_fingerprint_follows_what_a_unit_depends_on(tmp_path):
     config.budget.windows = 200
 
 
+def test_closed_loop_plan_cost_changes_only_the_closed_loops_with_a_world_model(tmp_path):
+    config = _config(tmp_path)
+    units = [("closed_loop", "Octo"), ("closed_loop", "PiJEPA", 0, 2), ("open_loop", "PiJEPA")]
+    base = {u: unit_fp(config, u) for u in units}
+    config.budget.closed_loop_plan_cost = "min"
+    assert {u for u in units if unit_fp(config, u) != base[u]} == {units[1]}
+    with pytest.raises(ValueError, match="closed_loop_plan_cost: expected one of"):
+        Budget(closed_loop_plan_cost="sum")
+
+
 def test_fingerprint_counts_only_the_models_a_unit_loads(tmp_path):
     """Octo and the report read the policy, MPPI the world model: retraining one keeps the rest."""
     config = _config(tmp_path)

@@ -97,6 +97,36 @@ def test_candidate_costs_equal_env_rollout_and_predictor_rollout(env, batch):
     )
 
 
+@pytest.mark.parametrize("batch", [(), (2, 3)])
+@pytest.mark.parametrize("fast", [True, False])
+def test_min_plan_cost_is_the_best_step_of_the_env_rollout(batch, fast):
+    """plan_cost="min": minus the largest reward of the rollout; "terminal": the last one."""
+    predictor = make_predictor(window=3, depth=2)
+    env = JEPAWorldModelEnv(predictor=predictor, plan_cost="min", fast_rollout=fast)
+    state = env.reset(_obs(batch))
+    N, H = 5, 4
+    actions = torch.rand(*batch, N, H, 4, generator=torch.Generator().manual_seed(3)) * 2 - 1
+    expanded = state.unsqueeze(-1).expand(*batch, N).clone()
+    step = iter(range(H))
+    out = env.rollout(
+        H,
+        lambda tensordict: tensordict.set(keys.ACTION, actions[..., next(step), :]),
+        auto_reset=False,
+        tensordict=expanded,
+    )
+    rewards = out["next", keys.REWARD][..., 0]  # (*B, N, H)
+    got = env.candidate_costs(state, actions)
+    torch.testing.assert_close(got, -rewards.max(-1).values, rtol=1e-5, atol=1e-5)
+    terminal = JEPAWorldModelEnv(predictor=predictor).candidate_costs(state, actions)
+    torch.testing.assert_close(terminal, -rewards[..., -1], rtol=1e-5, atol=1e-5)
+    assert bool((got <= terminal + 1e-6).all())
+
+
+def test_bad_plan_cost():
+    with pytest.raises(ValueError, match="plan_cost: expected one of"):
+        JEPAWorldModelEnv(predictor=make_predictor(window=3, depth=2), plan_cost="sum")
+
+
 @pytest.mark.parametrize("chunk", [1, 4, 7, None])
 def test_candidate_costs_do_not_depend_on_the_chunk_size(chunk):
     predictor = make_predictor(window=3, depth=2)

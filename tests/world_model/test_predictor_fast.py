@@ -33,6 +33,18 @@ def test_final_prediction_equals_the_last_step_of_iter_rollout(window, context, 
     torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("window", [1, 3])
+def test_plan_predictions_equal_every_step_of_iter_rollout(window):
+    model = make_predictor(window=window, depth=2).eval()
+    z, past, actions = _inputs(B=4, context=window, H=window + 2)
+    cache = model.prefill(z, past if window > 1 else None)
+    ref = torch.stack(list(model.iter_rollout(z[:, -1], actions, cache)), dim=1)
+    got = model.plan_predictions(z[:, -1], actions, cache)
+    assert got.shape == (4, window + 2, N, D)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got[:, -1], model.final_prediction(z[:, -1], actions, cache))
+
+
 def test_final_prediction_with_latent_statistics():
     model = make_predictor(window=3, depth=3).eval()
     model.set_latent_stats(torch.tensor([1.0, -2.0, 0.5, 3.0]), torch.tensor([2.0, 0.5, 1.0, 4.0]))
