@@ -79,6 +79,24 @@ def test_plan_cast_smoke_then_cached(tmp_path):
         "PiJEPA (oracle)",
         "Octo-WM (world model)",
     }
+    # The closed-loop ceiling: Octo and Octo-WM under every score and plan cost, on 16 tasks.
+    ceiling = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "closed_loop_ceiling.py"), "--out", str(out)]
+        + ["--tasks", "16", "--samples", "2", "--behaviours", "forward", "turn_left"]
+        + ["--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert ceiling.returncode == 0, ceiling.stderr[-3000:]
+    rows = json.loads((out / "closed_loop_ceiling.json").read_text())["table"]
+    assert [(r["score"], r["plan_cost"]) for r in rows] == [("", "")] + [
+        (score, cost)
+        for score in ("world model", "true latents", "true poses")
+        for cost in ("terminal", "min")
+    ]
+    assert all(0 <= r["success_rate"] <= 1 and r["samples"] == 2 for r in rows)
+    assert "| Octo-WM | true poses | min | 2 |" in ceiling.stdout
     # Tuning on worlds of another generator seed: its own seed is refused, a variant is scored.
     tune = [sys.executable, str(ROOT / "examples" / "tune_planner.py"), "--out", str(out)]
     tiny = ["--episodes", "8", "--windows", "4", "--no-progress"]

@@ -1,0 +1,244 @@
+"""What limits planning in the closed loop? (NavWorld runs only.)
+
+Reads a finished ``examples/plan_cast.py --out`` folder and drives NavWorld
+closed-loop tasks with Octo-WM (pick the best of the policy's N_pi samples,
+replan every step) under three scores of a candidate:
+
+* ``world model``: the trained world model's latents (what the main job does);
+* ``true latents``: the frame rendered at each candidate pose, encoded by the
+  frozen encoder (a perfect world model);
+* ``true poses``: how near the candidate comes to passing the env's success
+  test, ``max(distance / radius, heading error / tolerance)`` (a perfect cost).
+
+each with the paper's terminal cost (the H-th step only) and with ``"min"``
+(the best of the H steps, ``JEPAWorldModelEnv(plan_cost="min")``), for every
+``--samples`` N_pi. Octo (the policy alone) is the reference row. Tasks come
+from the validation worlds of ``--dataset-seed``: by default 7, worlds no
+model of the run trained on and no table of the run reports, so that choices
+made from this table are not made on the validation split.
+
+    python examples/closed_loop_ceiling.py --out runs/plan_cast --tasks 96 \\
+        --behaviours follow_wall_left follow_wall_right towards_landmark
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from pijepa_trl import keys
+from pijepa_trl.evaluation.closed_loop import run_closed_loop
+from pijepa_trl.evaluation.jobs import EvaluationContext
+from pijepa_trl.evaluation.pipeline import PlanCastConfig, setup_of
+from pijepa_trl.geometry import actions_to_poses, wrap_angle
+from pijepa_trl.io import atomic_write_json
+from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig
+from pijepa_trl.navworld.instructions import BEHAVIOURS
+from pijepa_trl.planners import OctoBaseline, OctoWMBaseline, PolicyPrior
+from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
+from pijepa_trl.progress import progress_bar
+from pijepa_trl.world_model import JEPAWorldModelEnv
+from pijepa_trl.world_model.env import PLAN_COSTS
+
+#: Tasks per closed-loop round (the main job's).
+ROUND = 16
+SOURCES = ("world model", "true latents", "true poses")
+
+
+class CandidatePoses:
+    """World poses (B, N, H, 3) of candidates (B, N, H, A) from each task's current pose."""
+
+    def __init__(self, normalizer) -> None:
+        self.normalizer = normalizer
+
+    def __call__(self, state, actions: torch.Tensor) -> torch.Tensor:
+        start = state[keys.POSE].to(actions)[:, None].expand(*actions.shape[:2], 3)  # (B, N, 3)
+        metric = self.normalizer.unnormalize(actions)
+        return actions_to_poses(metric, "local", start=start, circle_tol=None)[..., 1:, :]
+
+
+class TrueLatentScore(JEPAWorldModelEnv):
+    """Scores candidates with the encoded frames rendered at their poses (a perfect model)."""
+
+    def __init__(self, *, predictor, nav_env: NavWorldEnv, encoder, poses, plan_cost) -> None:
+        super().__init__(predictor=predictor, plan_cost=plan_cost)
+        self.nav_env, self.encoder, self.poses = nav_env, encoder, poses
+
+    def candidate_costs(self, state, actions: torch.Tensor) -> torch.Tensor:
+        poses = self.poses(state, actions)  # (B, N, H, 3)
+        if self.plan_cost == "terminal":
+            poses = poses[..., -1:, :]
+        B, N, H = poses.shape[:3]
+        costs = []
+        for row in range(B):
+            world = self.nav_env.tasks[row].world
+            pixels = self.nav_env.renderer.render(world, poses[row].reshape(-1, 3).double().numpy())
+            td = TensorDict({keys.PIXELS: torch.from_numpy(pixels)}, [N * H])
+            latents = self.encoder(td)[keys.LATENT].float()  # (N*H, n, d)
+            goal = state[keys.GOAL_LATENT][row].float()
+            per_step = (latents - goal).square().sum(-1).mean(-1).reshape(N, H)
+            costs.append(per_step.min(-1).values)
+        return torch.stack(costs)
+
+
+class TruePoseScore(JEPAWorldModelEnv):
+    """Scores candidates by the env's success test on their poses (a perfect cost)."""
+
+    def __init__(self, *, predictor, nav_env: NavWorldEnv, poses, plan_cost) -> None:
+        super().__init__(predictor=predictor, plan_cost=plan_cost)
+        self.poses = poses
+        self.radius = nav_env.config.success_radius
+        self.heading = nav_env.config.success_heading_deg * torch.pi / 180
+
+    def candidate_costs(self, state, actions: torch.Tensor) -> torch.Tensor:
+        poses = self.poses(state, actions)  # (B, N, H, 3)
+        goal = state[keys.GOAL_POSE].to(poses)[:, None, None]  # (B, 1, 1, 3)
+        distance = (poses[..., :2] - goal[..., :2]).norm(dim=-1) / self.radius
+        heading = wrap_angle(poses[..., 2] - goal[..., 2]).abs() / self.heading
+        per_step = torch.maximum(distance, heading)  # <= 1: the step would succeed
+        return per_step[..., -1] if self.plan_cost == "terminal" else per_step.min(-1).values
+
+
+def run(
+    out: Path,
+    *,
+    tasks: int,
+    samples: list[int],
+    behaviours: list[str] | None,
+    dataset_seed: int,
+    progress: bool = True,
+) -> dict:
+    config = PlanCastConfig.from_run(out)
+    config.progress = False
+    context = EvaluationContext(setup_of(config))
+    predictor, normalizer, policy = context.models
+    horizon, generator = context.mppi.horizon, context.generator
+    nav_env = NavWorldEnv(
+        normalizer=normalizer,
+        batch_size=ROUND,
+        config=NavWorldEnvConfig(
+            resolution=int(context.store.info(0)["image_shape"][0]),
+            split="val",
+            dataset_seed=dataset_seed,
+            behaviours=tuple(behaviours) if behaviours else None,
+        ),
+        seed=dataset_seed,
+    )
+    poses = CandidatePoses(normalizer)
+
+    def score(source: str, plan_cost: str) -> JEPAWorldModelEnv:
+        if source == "world model":
+            return JEPAWorldModelEnv(predictor=predictor, plan_cost=plan_cost)
+        if source == "true latents":
+            return TrueLatentScore(
+                predictor=predictor,
+                nav_env=nav_env,
+                encoder=context.wm_encoder,
+                poses=poses,
+                plan_cost=plan_cost,
+            )
+        return TruePoseScore(predictor=predictor, nav_env=nav_env, poses=poses, plan_cost=plan_cost)
+
+    rows = [(n, None, None) for n in samples]  # Octo, per N_pi
+    rows += [(n, s, c) for n in samples for s in SOURCES for c in PLAN_COSTS]
+    table = []
+    bar = progress_bar(total=len(rows), desc="closed-loop ceiling", disable=not progress)
+    for n_pi, source, plan_cost in rows:
+        policy.num_samples = n_pi
+        prior = PolicyPrior(policy, normalizer=normalizer)
+        if source is None:
+            planner = OctoBaseline(prior=prior, horizon=horizon, generator=generator)
+        else:
+            planner = OctoWMBaseline(
+                score(source, plan_cost), prior=prior, horizon=horizon, generator=generator
+            )
+        module = ClosedLoopPlanner(
+            planner=planner,
+            encoder=context.wm_encoder,
+            normalizer=normalizer,
+            context=context.context_frames,
+        )
+        result = run_closed_loop(
+            nav_env,
+            {"method": module},
+            rounds=-(-tasks // ROUND),
+            seed=dataset_seed,
+            generator=generator,
+            progress=False,
+        )["method"]
+        table.append(
+            {
+                "method": "Octo" if source is None else "Octo-WM",
+                "score": source or "",
+                "plan_cost": plan_cost or "",
+                "samples": n_pi,
+                "success_rate": float(result.success.float().mean()),
+                "by_behaviour": {b: r["success_rate"] for b, r in result.by_behaviour().items()},
+            }
+        )
+        bar.update()
+    bar.close()
+    return {
+        "tasks": -(-tasks // ROUND) * ROUND,
+        "dataset_seed": dataset_seed,
+        "behaviours": behaviours,
+        "table": table,
+    }
+
+
+def markdown(result: dict) -> str:
+    names = sorted({b for row in result["table"] for b in row["by_behaviour"]})
+    lines = [
+        "| method | score | plan cost | N_pi | success | " + " | ".join(names) + " |",
+        "|---|---|---|---|---|" + "---|" * len(names),
+    ]
+    for row in result["table"]:
+        cells = " | ".join(f"{row['by_behaviour'].get(b, float('nan')):.2f}" for b in names)
+        lines.append(
+            f"| {row['method']} | {row['score']} | {row['plan_cost']} | {row['samples']} | "
+            f"{row['success_rate']:.3f} | {cells} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--out", default="runs/plan_cast", help="a finished plan_cast.py output folder")
+    p.add_argument("--tasks", type=int, default=96, help="closed-loop tasks (rounds of 16)")
+    p.add_argument("--samples", type=int, nargs="+", default=[4, 16], help="N_pi values")
+    p.add_argument(
+        "--behaviours", nargs="*", default=None, choices=BEHAVIOURS, help="task behaviours"
+    )
+    p.add_argument("--dataset-seed", type=int, default=7, help="generator seed of the worlds")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--json", default=None, help="default: OUT/closed_loop_ceiling.json")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+    a = p.parse_args(argv)
+    out = Path(a.out)
+    if a.tasks < 1 or a.threads < 1 or min(a.samples) < 1:
+        p.error("--tasks, --threads and --samples: expected positive values")
+    if not (out / "summary.json").is_file():
+        p.error(f"{out} holds no finished run: run examples/plan_cast.py --out {out} first")
+    torch.set_num_threads(a.threads)
+    result = run(
+        out,
+        tasks=a.tasks,
+        samples=a.samples,
+        behaviours=a.behaviours,
+        dataset_seed=a.dataset_seed,
+        progress=a.progress,
+    )
+    print(f"{result['tasks']} tasks, worlds of generator seed {a.dataset_seed}")
+    print(markdown(result), end="")
+    atomic_write_json(a.json or out / "closed_loop_ceiling.json", result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""The closed-loop ceiling's perfect cost: the env's success test on each candidate's poses."""
+
+import importlib.util
+import math
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from pijepa_trl import keys
+from pijepa_trl.navworld import NavWorldEnv
+from pijepa_trl.navworld.env import MAX_STEP, kinematic_action_normalizer
+from tests.world_model.conftest import make_predictor
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _example():
+    spec = importlib.util.spec_from_file_location(
+        "closed_loop_ceiling", ROOT / "examples" / "closed_loop_ceiling.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_true_pose_score_is_the_success_test_at_the_last_or_the_best_step():
+    example = _example()
+    normalizer = kinematic_action_normalizer()
+    poses = example.CandidatePoses(normalizer)
+    env = NavWorldEnv(normalizer=normalizer, batch_size=1)
+    step = 0.9 * MAX_STEP
+    # from (1, 2) facing +y, the goal is 3 steps straight ahead
+    start = torch.tensor([[1.0, 2.0, math.pi / 2]])
+    goal = torch.tensor([[1.0, 2.0 + 3 * step, math.pi / 2]])
+    state = TensorDict({keys.POSE: start, keys.GOAL_POSE: goal}, [1])
+    forward = torch.tensor([step, 0.0, 0.0, 1.0]).expand(8, 4)  # drives through the goal
+    still = torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(8, 4)  # stays at the start
+    actions = normalizer.normalize(torch.stack((forward, still))[None]).values  # (1, 2, 8, 4)
+    world = poses(state, actions)
+    torch.testing.assert_close(world[0, 0, 2], goal[0], atol=1e-5, rtol=0)
+    costs = {}
+    for plan_cost in ("terminal", "min"):
+        score = example.TruePoseScore(
+            predictor=make_predictor(), nav_env=env, poses=poses, plan_cost=plan_cost
+        )
+        costs[plan_cost] = score.candidate_costs(state, actions)[0]
+    # the best step of "forward" passes the success test exactly; its last step is 5 steps past
+    assert costs["min"][0] < 1e-4 < 1 < costs["terminal"][0]
+    radius = env.config.success_radius
+    assert math.isclose(float(costs["terminal"][0]), 5 * step / radius, rel_tol=1e-4)
+    # standing still is 3 steps short at every step
+    assert math.isclose(float(costs["min"][1]), 3 * step / radius, rel_tol=1e-4)
+    assert math.isclose(float(costs["terminal"][1]), float(costs["min"][1]), rel_tol=1e-6)
