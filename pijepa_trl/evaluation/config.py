@@ -22,7 +22,7 @@ from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.policy.train import PolicyTrainingConfig
 from pijepa_trl.training import TrainerConfig
 from pijepa_trl.world_model.config import PredictorConfig
-from pijepa_trl.world_model.env import PLAN_COSTS
+from pijepa_trl.world_model.env import PLAN_COSTS, PlanCost
 from pijepa_trl.world_model.train import WorldModelTrainingConfig
 
 FORMATS = ("navworld", "cast", "gnm", "store")
@@ -58,13 +58,14 @@ class Budget:
     """Closed-loop NavWorld tasks per method."""
     closed_loop_methods: tuple[str, ...] = ("Octo", "PiJEPA")
     """Methods driven closed loop (each replans every step; MPPI-based ones cost the most)."""
-    closed_loop_plan_cost: str = "terminal"
+    closed_loop_plan_cost: PlanCost = "min"
     """How the world model scores candidates in the closed loop (``JEPAWorldModelEnv``'s
-    ``plan_cost``): "terminal", the paper's cost at the H-th frame (the open loop always
-    uses it), or "min", the smallest latent distance to the goal over the plan's H frames
-    (a task succeeds when the robot reaches the goal at any step). "min" is not the
-    default: on 96 wall and landmark tasks of tuning worlds it won one task and lost one
-    (README, "What limits planning")."""
+    ``plan_cost``): "min", the smallest latent distance to the goal over the plan's H
+    frames (a task succeeds when the robot reaches the goal at any step), or "terminal",
+    the paper's cost at the H-th frame, which the open loop always uses. On tuning worlds
+    (``examples/closed_loop_ceiling.py``, README "What limits planning") "min" succeeded
+    at least as often as "terminal" in every row, by 0.01 to 0.02 with the world model
+    and 0.03 to 0.13 with true latents or poses."""
     closed_loop_parts: int = 2
     """Units the closed loop of each MPPI-based method is split into (whole rounds of 16
     tasks each, run by separate workers; the tasks and outcomes are those of one unit)."""

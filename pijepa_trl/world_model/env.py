@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import typing
 from collections import deque
+from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -17,7 +19,8 @@ from pijepa_trl.world_model.predictor import FrameCausalPredictor
 MISSING_ACTION_CONTEXT = ("error", "zeros")
 #: How :meth:`JEPAWorldModelEnv.candidate_costs` scores a candidate: the latent distance to
 #: the goal after its last step (the paper's eq. plan_cost), or the smallest over its steps.
-PLAN_COSTS = ("terminal", "min")
+PlanCost = Literal["terminal", "min"]
+PLAN_COSTS: tuple[str, ...] = typing.get_args(PlanCost)
 
 
 class JEPAWorldModelEnv(ModelBasedEnvBase):
@@ -99,7 +102,7 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         device: torch.device | str | None = None,
         candidate_chunk: int | None = 64,
         fast_rollout: bool = True,
-        plan_cost: str = "terminal",
+        plan_cost: PlanCost = "terminal",
     ) -> None:
         if not isinstance(predictor, FrameCausalPredictor):
             raise TypeError(

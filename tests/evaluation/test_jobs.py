@@ -113,7 +113,7 @@ def test_closed_loop_plan_cost_changes_only_the_closed_loops_with_a_world_model(
     config = _config(tmp_path)
     units = [("closed_loop", "Octo"), ("closed_loop", "PiJEPA", 0, 2), ("open_loop", "PiJEPA")]
     base = {u: unit_fp(config, u) for u in units}
-    config.budget.closed_loop_plan_cost = "min"
+    config.budget.closed_loop_plan_cost = "terminal"  # the default is "min"
     assert {u for u in units if unit_fp(config, u) != base[u]} == {units[1]}
     with pytest.raises(ValueError, match="closed_loop_plan_cost: expected one of"):
         Budget(closed_loop_plan_cost="sum")
