@@ -260,15 +260,19 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
 
     def final_latents(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Predicted latents (*B, N, n, d) after the H actions of each candidate (*B, N, H, A)."""
-        return self._predict(state, actions, all_steps=False)
+        return self._rollout(state, actions)
 
-    def predicted_latents(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
-        """Predicted latents (*B, N, H, n, d) after each of the H actions of each candidate."""
-        return self._predict(state, actions, all_steps=True)
+    def step_costs(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
+        """(*B, N, H): eq. plan_cost after each of the H actions of each candidate (*B, N, H, A),
+        i.e. minus the rewards of ``env.rollout`` with the same actions."""
+        n, d = self.predictor.config.num_tokens, self.predictor.config.token_dim
+        goal = self._get(state, keys.GOAL_LATENT, (n, d), "(*B, n, d)")
+        return self._rollout(state, actions, goal=goal.reshape(-1, n, d))
 
-    def _predict(
-        self, state: TensorDictBase, actions: torch.Tensor, *, all_steps: bool
+    def _rollout(
+        self, state: TensorDictBase, actions: torch.Tensor, goal: torch.Tensor | None = None
     ) -> torch.Tensor:
+        """Final latents (*B, N, n, d), or with ``goal`` (B, n, d) the step costs (*B, N, H)."""
         cfg = self.predictor.config
         w, n, d, A = cfg.window, cfg.num_tokens, cfg.token_dim, cfg.action_dim
         batch = tuple(state.batch_size)
@@ -297,28 +301,26 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         fast = self.fast_rollout and not (
             torch.is_grad_enabled() and self._needs_grad(actions, lc, cache)
         )
-        finals = []
+        outs = []
         for i in range(0, actions.shape[0], rows):  # chunks of candidates: same result, less memory
             part = slice(i, i + rows)
             episode = torch.arange(i, min(i + rows, actions.shape[0]), device=actions.device) // N
             # each chunk copies only its own rows of the episodes' context and cache
             z, c = last.index_select(0, episode), cache.index_select(0, episode)
+            g = None if goal is None else goal.index_select(0, episode)
             if fast:  # the inference rollout: same result, ring-buffer KV cache
-                predict = (
-                    self.predictor.plan_predictions
-                    if all_steps
-                    else self.predictor.final_prediction
-                )
-                finals.append(predict(z, actions[part], c))
-            elif all_steps:  # autograd through the rollout
-                finals.append(
-                    torch.stack(list(self.predictor.iter_rollout(z, actions[part], c)), 1)
-                )
-            else:
+                if g is None:
+                    outs.append(self.predictor.final_prediction(z, actions[part], c))
+                else:
+                    outs.append(self.predictor.plan_step_costs(z, actions[part], c, g))
+            elif g is None:  # autograd through the rollout
                 (z,) = deque(self.predictor.iter_rollout(z, actions[part], c), maxlen=1)
-                finals.append(z)  # the last prediction (rows, n, d)
-        steps = (H,) if all_steps else ()
-        return torch.cat(finals).reshape(*batch, N, *steps, n, d)
+                outs.append(z)  # the last prediction (rows, n, d)
+            else:
+                steps = self.predictor.iter_rollout(z, actions[part], c)
+                outs.append(torch.stack([(p - g).square().sum(-1).mean(-1) for p in steps], 1))
+        tail = (H,) if goal is not None else (n, d)
+        return torch.cat(outs).reshape(*batch, N, *tail)
 
     def candidate_costs(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Eq. plan_cost (*B, N): ``(1/n) sum_i ||z_hat_{t+H,i} - z_g,i||^2`` for candidates (*B, N, H, A).
@@ -329,11 +331,9 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         actions ("terminal"), or to minus the largest of its H rewards ("min").
         Runs in the caller's grad mode (planners call it under no_grad).
         """
+        if self.plan_cost == "min":
+            return self.step_costs(state, actions).min(-1).values  # (*B, N)
         n, d = self.predictor.config.num_tokens, self.predictor.config.token_dim
         goal = self._get(state, keys.GOAL_LATENT, (n, d), "(*B, n, d)")
-        if self.plan_cost == "terminal":
-            final = self.final_latents(state, actions)  # (*B, N, n, d)
-            return (final - goal.unsqueeze(-3)).square().sum(-1).mean(-1)  # (*B, N)
-        every = self.predicted_latents(state, actions)  # (*B, N, H, n, d)
-        per_step = (every - goal[..., None, None, :, :]).square().sum(-1).mean(-1)  # (*B, N, H)
-        return per_step.min(-1).values
+        final = self.final_latents(state, actions)  # (*B, N, n, d)
+        return (final - goal.unsqueeze(-3)).square().sum(-1).mean(-1)  # (*B, N)

@@ -484,11 +484,15 @@ class FrameCausalPredictor(nn.Module):
         """
         return plan_rollout(self, latent, actions, cache)
 
-    def plan_predictions(
-        self, latent: torch.Tensor, actions: torch.Tensor, cache: torch.Tensor
+    def plan_step_costs(
+        self, latent: torch.Tensor, actions: torch.Tensor, cache: torch.Tensor, goal: torch.Tensor
     ) -> torch.Tensor:
-        """Every prediction (B, H, n, d) of :meth:`iter_rollout`, computed as :meth:`final_prediction`."""
-        return plan_rollout(self, latent, actions, cache, all_steps=True)
+        """(B, H): ``(1/n) sum_i ||z_hat_{t+h,i} - goal_i||^2`` after each action, for goal (B, n, d).
+
+        The rollout of :meth:`final_prediction`; each step's cost is taken as it
+        goes, so no step's latents are kept.
+        """
+        return plan_rollout(self, latent, actions, cache, goal=goal)
 
     def rollout(
         self,
@@ -545,12 +549,12 @@ def plan_rollout(
     actions: torch.Tensor,
     cache: torch.Tensor,
     *,
-    all_steps: bool = False,
+    goal: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Inference rollout with a ring-buffer KV cache; see :meth:`FrameCausalPredictor.final_prediction`.
 
     latent (B, n, d), actions (B, H, A), cache (B, depth, 2, h, Lc, Dh) -> (B, n, d),
-    or every step's prediction (B, H, n, d) with ``all_steps``.
+    or with ``goal`` (B, n, d) each step's latent distance to it (B, H).
     """
     cfg = model.config
     B, n, _ = latent.shape
@@ -574,7 +578,7 @@ def plan_rollout(
     qkv_w = [blk.qkv.weight * scale[:, None] for blk in model.blocks]  # (3D, D) each
     qkv_b = [blk.qkv.bias * scale for blk in model.blocks]  # (3D,) each
     slots = torch.arange(w, device=device)
-    z, steps = latent, []
+    z, step_costs = latent, []
     for t in range(H):
         frame = Tc + t  # index of the frame processed at this step
         # relative offset of each slot's frame from the query frame; -inf for empty/expired slots
@@ -606,6 +610,6 @@ def plan_rollout(
         if cfg.predict_delta:
             out = zs + out
         z = out * model.latent_std + model.latent_mean
-        if all_steps:
-            steps.append(z)
-    return torch.stack(steps, dim=1) if all_steps else z
+        if goal is not None:
+            step_costs.append((z - goal).square().sum(-1).mean(-1))  # (B,)
+    return z if goal is None else torch.stack(step_costs, dim=1)

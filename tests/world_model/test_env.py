@@ -115,6 +115,7 @@ def test_min_plan_cost_is_the_best_step_of_the_env_rollout(batch, fast):
         tensordict=expanded,
     )
     rewards = out["next", keys.REWARD][..., 0]  # (*B, N, H)
+    torch.testing.assert_close(env.step_costs(state, actions), -rewards, rtol=1e-5, atol=1e-5)
     got = env.candidate_costs(state, actions)
     torch.testing.assert_close(got, -rewards.max(-1).values, rtol=1e-5, atol=1e-5)
     terminal = JEPAWorldModelEnv(predictor=predictor).candidate_costs(state, actions)

@@ -34,15 +34,16 @@ def test_final_prediction_equals_the_last_step_of_iter_rollout(window, context, 
 
 
 @pytest.mark.parametrize("window", [1, 3])
-def test_plan_predictions_equal_every_step_of_iter_rollout(window):
+def test_plan_step_costs_are_every_step_of_iter_rollout_against_the_goal(window):
     model = make_predictor(window=window, depth=2).eval()
     z, past, actions = _inputs(B=4, context=window, H=window + 2)
+    goal = torch.randn(4, N, D, generator=torch.Generator().manual_seed(5))
     cache = model.prefill(z, past if window > 1 else None)
-    ref = torch.stack(list(model.iter_rollout(z[:, -1], actions, cache)), dim=1)
-    got = model.plan_predictions(z[:, -1], actions, cache)
-    assert got.shape == (4, window + 2, N, D)
-    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(got[:, -1], model.final_prediction(z[:, -1], actions, cache))
+    ref = torch.stack(list(model.iter_rollout(z[:, -1], actions, cache)), dim=1)  # (B, H, N, D)
+    got = model.plan_step_costs(z[:, -1], actions, cache, goal)
+    assert got.shape == (4, window + 2)
+    expected = (ref - goal[:, None]).square().sum(-1).mean(-1)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
 
 
 def test_final_prediction_with_latent_statistics():
