@@ -40,7 +40,8 @@ MAIN_JOB_MPPI = {"keep_prior_samples": True, "std_max": 1.0, "heading_on_circle"
 class Budget:
     """How much evaluation work the job does (training sizes are in the nested training configs).
 
-    The defaults fit the main job in under 10 minutes on 2 CPU cores (measured: 9 min 52 s).
+    The defaults fit the main job in about 10 minutes on 2 CPU cores (measured: 9 min 52 s,
+    and 10 min 14 s on a day the same training ran 9% slower).
     """
 
     episodes: int = 2048
