@@ -57,6 +57,7 @@ from pijepa_trl.evaluation.report import write_reports
 from pijepa_trl.evaluation.stages import (
     TRAINING_TASKS,
     log,
+    machine_cores,
     prepare_features,
     prepare_store,
     set_threads,
@@ -101,6 +102,8 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
     def encoder_with_features(name: str, weights):
         folder = layout.features(name)
         kwargs = dict(device=config.device, options=encoder_options, progress=config.progress)
+        if config.threads is not None:  # nothing else runs yet: every core encodes
+            kwargs["threads"] = max(config.threads, machine_cores())
         return prepare_features(store, name, weights, folder, **kwargs)[0]
 
     wm_encoder = encoder_with_features(config.encoder_name, config.weights)

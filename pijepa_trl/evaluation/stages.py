@@ -11,6 +11,8 @@ differ). The two trainings are :class:`~pijepa_trl.evaluation.graph.Task` object
 
 from __future__ import annotations
 
+import os
+from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
 
@@ -43,6 +45,22 @@ def log(config, message: str) -> None:
 def set_threads(threads: int | None) -> None:
     if threads is not None:
         torch.set_num_threads(threads)
+
+
+def machine_cores() -> int:
+    """CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+@contextmanager
+def torch_threads(threads: int | None):
+    """Run a block with ``threads`` torch threads (None: unchanged), then restore the count."""
+    before = torch.get_num_threads()
+    set_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 # --------------------------------------------------------------------------- data
@@ -80,10 +98,17 @@ def prepare_features(
     device: str = "cpu",
     options: dict | None = None,
     progress: bool = True,
+    threads: int | None = None,
 ):
-    """Encode every frame once with encoder ``name`` into ``folder``; (encoder, feature cache)."""
+    """Encode every frame once with encoder ``name`` into ``folder``; (encoder, feature cache).
+
+    ``threads``: torch threads while encoding (None: the current count). The main
+    job's encoding runs alone, so it takes every core; the embedded encoders'
+    latents are the same to the bit with 1 or 2 threads (tested).
+    """
     encoder = load_encoder(name, weights, device=device, **(options or {}))
-    cache = encode_store(store, encoder, folder, progress=progress)
+    with torch_threads(threads):
+        cache = encode_store(store, encoder, folder, progress=progress)
     return encoder, cache
 
 
