@@ -40,8 +40,8 @@ MAIN_JOB_MPPI = {"keep_prior_samples": True, "std_max": 1.0, "heading_on_circle"
 class Budget:
     """How much evaluation work the job does (training sizes are in the nested training configs).
 
-    The defaults fit the main job in under 10 minutes on 2 CPU cores (measured: 9 min 53 s;
-    the host's speed varies by about 5%, README "Results on the embedded default").
+    The defaults fit the main job in under 10 minutes on 2 CPU cores (measured: 9 min 53 s,
+    by less than the host's own variation: README "Results on the embedded default").
     """
 
     episodes: int = 2048
