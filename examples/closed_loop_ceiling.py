@@ -32,11 +32,11 @@ from tensordict import TensorDict
 
 from pijepa_trl import keys
 from pijepa_trl.evaluation.closed_loop import run_closed_loop
-from pijepa_trl.evaluation.jobs import EvaluationContext
+from pijepa_trl.evaluation.jobs import CLOSED_LOOP_ROUND, EvaluationContext
 from pijepa_trl.evaluation.pipeline import PlanCastConfig, setup_of
 from pijepa_trl.geometry import actions_to_poses, wrap_angle
 from pijepa_trl.io import atomic_write_json
-from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig
+from pijepa_trl.navworld import NavWorldEnv
 from pijepa_trl.navworld.instructions import BEHAVIOURS
 from pijepa_trl.planners import OctoBaseline, OctoWMBaseline, PolicyPrior
 from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
@@ -44,8 +44,6 @@ from pijepa_trl.progress import progress_bar
 from pijepa_trl.world_model import JEPAWorldModelEnv
 from pijepa_trl.world_model.env import PLAN_COSTS
 
-#: Tasks per closed-loop round (the main job's).
-ROUND = 16
 SOURCES = ("world model", "true latents", "true poses")
 
 
@@ -117,16 +115,8 @@ def run(
     context = EvaluationContext(setup_of(config))
     predictor, normalizer, policy = context.models
     horizon, generator = context.mppi.horizon, context.generator
-    nav_env = NavWorldEnv(
-        normalizer=normalizer,
-        batch_size=ROUND,
-        config=NavWorldEnvConfig(
-            resolution=int(context.store.info(0)["image_shape"][0]),
-            split="val",
-            dataset_seed=dataset_seed,
-            behaviours=tuple(behaviours) if behaviours else None,
-        ),
-        seed=dataset_seed,
+    nav_env = context.closed_loop_env(
+        CLOSED_LOOP_ROUND, dataset_seed=dataset_seed, behaviours=behaviours
     )
     poses = CandidatePoses(normalizer)
 
@@ -165,7 +155,7 @@ def run(
         result = run_closed_loop(
             nav_env,
             {"method": module},
-            rounds=-(-tasks // ROUND),
+            rounds=-(-tasks // CLOSED_LOOP_ROUND),
             seed=dataset_seed,
             generator=generator,
             progress=False,
@@ -183,7 +173,7 @@ def run(
         bar.update()
     bar.close()
     return {
-        "tasks": -(-tasks // ROUND) * ROUND,
+        "tasks": -(-tasks // CLOSED_LOOP_ROUND) * CLOSED_LOOP_ROUND,
         "dataset_seed": dataset_seed,
         "behaviours": behaviours,
         "table": table,

@@ -84,6 +84,7 @@ from pijepa_trl.policy.train import load_policy
 from pijepa_trl.progress import progress_bar
 from pijepa_trl.training.checkpoint import safe_torch_load
 from pijepa_trl.world_model import JEPAWorldModelEnv
+from pijepa_trl.world_model.env import PlanCost
 from pijepa_trl.world_model.train import load_world_model
 
 KINDS = ("open_loop", "closed_loop", "instruction_following")
@@ -158,9 +159,13 @@ def unit_task_name(unit: Unit) -> str:
     return f"{unit[0]} {unit[1]}{part}"
 
 
+#: Closed-loop tasks driven in parallel per round (the env's batch).
+CLOSED_LOOP_ROUND = 16
+
+
 def closed_loop_rounds(budget: Budget) -> tuple[int, int]:
     """(tasks per round, rounds) of a closed-loop unit: rounds of up to 16 parallel tasks."""
-    batch = min(budget.closed_loop_episodes, 16)
+    batch = min(budget.closed_loop_episodes, CLOSED_LOOP_ROUND)
     return batch, max(1, -(-budget.closed_loop_episodes // batch))
 
 
@@ -573,7 +578,7 @@ class EvaluationContext:
     def _one_method(self) -> dict:
         return {}
 
-    def method(self, name: str, *, plan_cost: str = "terminal"):
+    def method(self, name: str, *, plan_cost: PlanCost = "terminal"):
         """One method, built from the models it needs only (loading them if needed).
 
         ``plan_cost``: how its world model scores candidates (``JEPAWorldModelEnv``).
@@ -657,23 +662,32 @@ class EvaluationContext:
         )
         return MethodPlans(result.poses[name], result.diagnostics.get(name, {}))
 
+    def closed_loop_env(
+        self, batch: int, *, dataset_seed: int | None = None, behaviours=None
+    ) -> NavWorldEnv:
+        """NavWorld's closed-loop tasks at the store's resolution, in the world model's action
+        space: validation worlds of generator ``dataset_seed`` (default: the run's seed)."""
+        seed = self.setup.seed if dataset_seed is None else dataset_seed
+        return NavWorldEnv(
+            normalizer=self.normalizer,
+            batch_size=batch,
+            config=NavWorldEnvConfig(
+                resolution=int(self.store.info(0)["image_shape"][0]),
+                split="val",
+                dataset_seed=seed,
+                behaviours=tuple(behaviours) if behaviours else None,
+            ),
+            device=self.setup.device,
+            seed=seed,
+        )
+
     def _closed_loop(self, name: str, progress: bool, part: tuple[int, int] | None = None):
         """Every round of tasks, or those of ``part`` = (index, parts)."""
         setup = self.setup
         normalizer = self.normalizer
         batch, rounds = closed_loop_rounds(setup.budget)
         todo = range(rounds) if part is None else part_rounds(*part, rounds)
-        env = NavWorldEnv(
-            normalizer=normalizer,
-            batch_size=batch,
-            config=NavWorldEnvConfig(
-                resolution=int(self.store.info(0)["image_shape"][0]),
-                split="val",
-                dataset_seed=setup.seed,
-            ),
-            device=setup.device,
-            seed=setup.seed,
-        )
+        env = self.closed_loop_env(batch)
         planner = ClosedLoopPlanner(
             planner=self.method(name, plan_cost=setup.budget.closed_loop_plan_cost),
             encoder=self.wm_encoder,

@@ -26,6 +26,20 @@ def _obs(batch, w=3, n=3, d=4, seed=0, with_actions=True):
     return td
 
 
+def _rollout_rewards(env, state, actions):
+    """Rewards (*B, N, H) of ``env.rollout`` from ``state`` expanded to the N candidates (*B, N, H, A)."""
+    N, H = actions.shape[-3:-1]
+    expanded = state.unsqueeze(-1).expand(*state.batch_size, N).clone()
+    step = iter(range(H))
+    out = env.rollout(
+        H,
+        lambda tensordict: tensordict.set(keys.ACTION, actions[..., next(step), :]),
+        auto_reset=False,
+        tensordict=expanded,
+    )
+    return out["next", keys.REWARD][..., 0]
+
+
 @pytest.fixture
 def env():
     return JEPAWorldModelEnv(predictor=make_predictor(window=3, depth=2))
@@ -77,16 +91,8 @@ def test_candidate_costs_equal_env_rollout_and_predictor_rollout(env, batch):
     actions = torch.rand(*batch, N, H, 4) * 2 - 1
     costs = env.candidate_costs(state, actions)
     assert costs.shape == (*batch, N)
-    # env.rollout over the expanded state with the same actions
-    expanded = state.unsqueeze(-1).expand(*batch, N).clone()
-    step = iter(range(H))
-    out = env.rollout(
-        H,
-        lambda tensordict: tensordict.set(keys.ACTION, actions[..., next(step), :]),
-        auto_reset=False,
-        tensordict=expanded,
-    )
-    torch.testing.assert_close(costs, -out["next", keys.REWARD][..., -1, 0], rtol=1e-5, atol=1e-5)
+    rewards = _rollout_rewards(env, state, actions)  # env.rollout with the same actions
+    torch.testing.assert_close(costs, -rewards[..., -1], rtol=1e-5, atol=1e-5)
     # and the predictor's own rollout from the context
     lc = obs[keys.LATENT_CONTEXT].unsqueeze(-4).expand(*batch, N, 3, 3, 4)
     past = obs[keys.ACTION_CONTEXT][..., 1:, :].unsqueeze(-3).expand(*batch, N, 2, 4)
@@ -106,15 +112,7 @@ def test_min_plan_cost_is_the_best_step_of_the_env_rollout(batch, fast):
     state = env.reset(_obs(batch))
     N, H = 5, 4
     actions = torch.rand(*batch, N, H, 4, generator=torch.Generator().manual_seed(3)) * 2 - 1
-    expanded = state.unsqueeze(-1).expand(*batch, N).clone()
-    step = iter(range(H))
-    out = env.rollout(
-        H,
-        lambda tensordict: tensordict.set(keys.ACTION, actions[..., next(step), :]),
-        auto_reset=False,
-        tensordict=expanded,
-    )
-    rewards = out["next", keys.REWARD][..., 0]  # (*B, N, H)
+    rewards = _rollout_rewards(env, state, actions)  # (*B, N, H)
     torch.testing.assert_close(env.step_costs(state, actions), -rewards, rtol=1e-5, atol=1e-5)
     got = env.candidate_costs(state, actions)
     torch.testing.assert_close(got, -rewards.max(-1).values, rtol=1e-5, atol=1e-5)
