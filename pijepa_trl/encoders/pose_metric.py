@@ -59,6 +59,8 @@ class PoseMetricConfig:
     """Metres per radian of heading difference in the pose distance."""
     resolution: int = 64
     """Rendered frame side (px)."""
+    supersample: int = RendererConfig.supersample
+    """Rays per pixel side of the renderer (as NavWorld's generator renders by default)."""
     seed: int = 0
     """Seed of the worlds and of the pose draws."""
 
@@ -125,7 +127,9 @@ def random_pose_spearman(encoder, config: PoseMetricConfig | None = None) -> dic
     """
     config = config or PoseMetricConfig()
     rng = np.random.default_rng(config.seed)
-    renderer = Renderer(config=RendererConfig(resolution=config.resolution))
+    renderer = Renderer(
+        config=RendererConfig(resolution=config.resolution, supersample=config.supersample)
+    )
     pose_d, xy_d, yaw_d, lat_d = [], [], [], []
     for w in range(config.worlds):
         world = make_world(config.seed + w)

@@ -665,14 +665,18 @@ class EvaluationContext:
     def closed_loop_env(
         self, batch: int, *, dataset_seed: int | None = None, behaviours=None
     ) -> NavWorldEnv:
-        """NavWorld's closed-loop tasks at the store's resolution, in the world model's action
+        """NavWorld's closed-loop tasks with the store's camera, in the world model's action
         space: validation worlds of generator ``dataset_seed`` (default: the run's seed)."""
         seed = self.setup.seed if dataset_seed is None else dataset_seed
+        camera = self.store.info(0).get("metadata", {})
         return NavWorldEnv(
             normalizer=self.normalizer,
             batch_size=batch,
             config=NavWorldEnvConfig(
                 resolution=int(self.store.info(0)["image_shape"][0]),
+                fov_deg=float(camera.get("fov_deg", 90.0)),
+                # stores written before supersampling existed have one ray per pixel
+                supersample=int(camera.get("supersample", 1)),
                 split="val",
                 dataset_seed=seed,
                 behaviours=tuple(behaviours) if behaviours else None,

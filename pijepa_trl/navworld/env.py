@@ -65,6 +65,8 @@ class NavWorldEnvConfig:
     """Image side in pixels."""
     fov_deg: float = 90.0
     """Camera horizontal field of view."""
+    supersample: int = 1
+    """Rays per pixel side of the renderer (:class:`RendererConfig`.supersample)."""
     horizon: int = 8
     """The goal is the expert's pose this many steps after the start."""
     max_steps: int = 16
@@ -89,7 +91,7 @@ class NavWorldEnvConfig:
     (B, w, 4), the normalised local actions that led to them (zeros before the episode)."""
 
     def __post_init__(self) -> None:
-        RendererConfig(resolution=self.resolution, fov_deg=self.fov_deg)
+        self.renderer_config()  # validates the camera
         if not 1 <= self.horizon <= ExpertConfig().segment_steps:
             raise ValueError(
                 f"horizon: expected in [1, {ExpertConfig().segment_steps}], found {self.horizon}"
@@ -111,6 +113,12 @@ class NavWorldEnvConfig:
             )
         if self.max_step_length <= 0:
             raise ValueError(f"max_step_length: expected > 0, found {self.max_step_length}")
+
+    def renderer_config(self) -> RendererConfig:
+        """The camera the env renders with."""
+        return RendererConfig(
+            resolution=self.resolution, fov_deg=self.fov_deg, supersample=self.supersample
+        )
 
 
 @dataclass
@@ -225,9 +233,7 @@ class NavWorldEnv(EnvBase):
         super().__init__(device=device, batch_size=batch_size)
         self.config = config or NavWorldEnvConfig()
         self.normalizer = normalizer
-        self.renderer = Renderer(
-            config=RendererConfig(resolution=self.config.resolution, fov_deg=self.config.fov_deg)
-        )
+        self.renderer = Renderer(config=self.config.renderer_config())
         self._expert_cfg = ExpertConfig(fov_deg=self.config.fov_deg)
         self._worlds: dict[int, World] = {}
         b, res = batch_size[0], self.config.resolution

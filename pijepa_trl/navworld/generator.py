@@ -65,6 +65,8 @@ class GeneratorConfig:
     """Image side in pixels."""
     fov_deg: float = 90.0
     """Camera horizontal field of view."""
+    supersample: int = 1
+    """Rays per pixel side of the renderer (:class:`RendererConfig`.supersample)."""
     val_fraction: float = 0.1
     """Fraction of episodes in the validation split (from their own worlds)."""
     group_size: int = 3
@@ -105,7 +107,13 @@ class GeneratorConfig:
             raise ValueError(
                 f"instructions_per_episode: expected >= 1, found {self.instructions_per_episode}"
             )
-        RendererConfig(resolution=self.resolution, fov_deg=self.fov_deg)  # validates fov
+        self.renderer_config()  # validates fov and supersample
+
+    def renderer_config(self) -> RendererConfig:
+        """The camera the episodes are rendered with."""
+        return RendererConfig(
+            resolution=self.resolution, fov_deg=self.fov_deg, supersample=self.supersample
+        )
 
     def split_sizes(self) -> dict[str, int]:
         """Episodes per split."""
@@ -217,6 +225,7 @@ def plan_world(
                 "segment_steps": ecfg.segment_steps,
                 "resolution": config.resolution,
                 "fov_deg": config.fov_deg,
+                "supersample": config.supersample,
                 "generator": _FORMAT,
             }
             texts = paraphrases(
@@ -248,7 +257,7 @@ def _world_job(job: tuple) -> tuple[int, int]:
     ]
     if not todo:
         return 0, len(plans)
-    renderer = Renderer(config=RendererConfig(resolution=config.resolution, fov_deg=config.fov_deg))
+    renderer = Renderer(config=config.renderer_config())
     for plan in todo:
         pixels = renderer.render(world, plan.poses)  # (T, H, W, 3)
         episode = Episode(

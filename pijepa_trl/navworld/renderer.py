@@ -46,6 +46,11 @@ class RendererConfig:
     """Distance (m) at which shading reaches its darkest."""
     min_light: float = 0.3
     """Brightness left at ``fog_distance`` and beyond."""
+    supersample: int = 1
+    """Rays per pixel side: the frame is rendered at ``resolution * supersample`` and each
+    pixel is the mean of its ``supersample**2`` rays, as a real sensor integrates the light
+    over a pixel. With 1 ray per pixel every texture edge snaps from one pixel to the next,
+    so a move of a few millimetres flips pixels and the image is a rough function of pose."""
 
     def __post_init__(self) -> None:
         if self.resolution not in SUPPORTED_RESOLUTIONS:
@@ -62,6 +67,8 @@ class RendererConfig:
             raise ValueError(f"fog_distance: expected > 0, found {self.fog_distance}")
         if not 0.0 <= self.min_light <= 1.0:
             raise ValueError(f"min_light: expected in [0, 1], found {self.min_light}")
+        if not isinstance(self.supersample, int) or not 1 <= self.supersample <= 4:
+            raise ValueError(f"supersample: expected an int in [1, 4], found {self.supersample!r}")
 
 
 class Renderer:
@@ -73,8 +80,8 @@ class Renderer:
 
     def __init__(self, *, config: RendererConfig | None = None):
         self.config = config or RendererConfig()
-        res = self.config.resolution
-        self.height = self.width = res
+        self.height = self.width = self.config.resolution
+        res = self._rays = self.config.resolution * self.config.supersample  # rays per side
         half_fov = math.radians(self.config.fov_deg) / 2
         self.focal = (res / 2) / math.tan(half_fov)  # pixels
         # Screen column -> lateral offset of the camera ray at depth 1 (right positive).
@@ -111,8 +118,8 @@ class Renderer:
         flat = poses.reshape(-1, 3)  # (B, 3)
         if flat.shape[0] == 0:
             return np.zeros((*lead, self.height, self.width, 3), np.uint8)
-        # Chunks of ~256k pixels keep the temporaries in cache (faster for big batches).
-        chunk = max(1, _CHUNK_PIXELS // (self.height * self.width))
+        # Chunks of ~256k rays keep the temporaries in cache (faster for big batches).
+        chunk = max(1, _CHUNK_PIXELS // (self._rays * self._rays))
         img = np.concatenate(
             [self._render_flat(world, flat[i : i + chunk]) for i in range(0, len(flat), chunk)]
         )
@@ -120,7 +127,7 @@ class Renderer:
 
     def _render_flat(self, world: World, poses: np.ndarray) -> np.ndarray:
         cfg = self.config
-        b, h, w = poses.shape[0], self.height, self.width
+        b, h, w = poses.shape[0], self._rays, self._rays
         half = h // 2
         cam_h, wall_h = cfg.camera_height, world.wall_height
         cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
@@ -192,9 +199,12 @@ class Renderer:
         if world.outdoor:
             fog = np.where(np.isinf(depth), np.float32(1.0), 0.5 + 0.5 * fog)
         light *= fog
-        out = atlas[idx].astype(np.float32)  # (B, H, W, 3)
+        out = atlas[idx].astype(np.float32)  # (B, H, W, 3), one ray per entry
         out *= light[..., None]
         np.clip(out, 0, 255, out=out)
+        s = cfg.supersample
+        if s > 1:  # box filter: each pixel is the mean of its s x s rays
+            out = out.reshape(b, h // s, s, w // s, s, 3).mean(axis=(2, 4)) + np.float32(0.5)
         return out.astype(np.uint8)
 
     def _draw_sprites(self, world, tab, poses, fwd, right, depth_col, idx, depth, light) -> None:
@@ -255,9 +265,16 @@ class Renderer:
 
 def renderer_of(metadata: dict) -> Renderer:
     """The camera a NavWorld episode was recorded with, from its ``metadata`` (cached)."""
-    return _cached_renderer(int(metadata["resolution"]), float(metadata["fov_deg"]))
+    # stores written before supersampling existed were rendered with one ray per pixel
+    return _cached_renderer(
+        int(metadata["resolution"]),
+        float(metadata["fov_deg"]),
+        int(metadata.get("supersample", 1)),
+    )
 
 
 @lru_cache(maxsize=8)
-def _cached_renderer(resolution: int, fov_deg: float) -> Renderer:
-    return Renderer(config=RendererConfig(resolution=resolution, fov_deg=fov_deg))
+def _cached_renderer(resolution: int, fov_deg: float, supersample: int) -> Renderer:
+    return Renderer(
+        config=RendererConfig(resolution=resolution, fov_deg=fov_deg, supersample=supersample)
+    )

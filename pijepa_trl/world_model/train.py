@@ -48,8 +48,10 @@ class WorldModelEvalConfig:
 
 
 def _world_model_trainer() -> TrainerConfig:
+    # 1500 steps at lr 4e-3 fit the time 1000 steps took with the one-step term (below);
+    # measured on the seed-7 tuning store (README, "More data for the world model")
     return TrainerConfig(
-        steps=1000, batch_size=32, lr=2e-3, ckpt_every=500, exp_name=CHECKPOINT_KIND
+        steps=1500, batch_size=32, lr=4e-3, ckpt_every=500, exp_name=CHECKPOINT_KIND
     )
 
 
@@ -64,9 +66,13 @@ class WorldModelTrainingConfig:
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     """The predictor's shape and size."""
     loss: WorldModelLossConfig = field(
-        default_factory=lambda: WorldModelLossConfig(rollout_steps=8)
+        default_factory=lambda: WorldModelLossConfig(rollout_steps=8, one_step_weight=0.0)
     )
-    """Loss terms (``context`` is set to ``predictor.window``: the context planning uses)."""
+    """Loss terms (``context`` is set to ``predictor.window``: the context planning uses).
+    The default is the paper's eq. wm_loss alone, the 8-step rollout loss: the extra
+    teacher-forced one-step term over every frame of the window costs about 40% of each
+    step and did not lower the 8-step error (1000 steps, 2048 episodes, seed-7 tuning
+    store: 0.505 of copying with it, 0.507 without; README, "More data")."""
     eval: WorldModelEvalConfig = field(default_factory=WorldModelEvalConfig)
     """Validation during and after training."""
     trainer: TrainerConfig = field(default_factory=_world_model_trainer)

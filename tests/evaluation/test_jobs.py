@@ -253,3 +253,32 @@ def test_unit_cost_scales_with_the_budget():
     assert unit_cost(unit, large) == 4 * unit_cost(unit, small)
     assert unit_cost(unit, large) > unit_cost(("open_loop", "PiJEPA"), large)
     assert unit_cost(("instruction_following", "policy"), large) == 1.0
+
+
+def test_closed_loop_env_renders_with_the_stores_camera(tmp_path):
+    """The closed loop's frames must come from the camera the store was recorded with
+    (field of view, rays per pixel), or the encoder sees another kind of image."""
+    import numpy as np
+
+    from pijepa_trl.navworld import generate_dataset
+    from pijepa_trl.normalization import BoundsNormalizer
+
+    config = _config(tmp_path)
+    normalizer = BoundsNormalizer(-torch.ones(4), torch.ones(4))
+    config.interface = WorldModelInterface(3, normalizer.state_dict())
+    generate_dataset(
+        RunLayout.for_run(config.out).store,
+        episodes=3,
+        seed=0,
+        fov_deg=60.0,
+        supersample=2,
+        workers=1,
+        progress=False,
+    )
+    context = EvaluationContext(_setup(config))
+    env = context.closed_loop_env(2)
+    camera = env.renderer.config
+    assert (camera.resolution, camera.fov_deg, camera.supersample) == (64, 60.0, 2)
+    assert camera.fov_deg == env.config.fov_deg
+    frame = env.reset()["pixels"]
+    assert frame.shape[-3:] == (64, 64, 3) and np.isfinite(frame.float().numpy()).all()

@@ -74,3 +74,45 @@ def test_fov_changes_view_and_bad_config(world):
         RendererConfig(fov_deg=200)
     with pytest.raises(ValueError, match=r"\(\.\.\., 3\)"):
         Renderer().render(world, np.zeros((2, 2)))
+
+
+def test_supersample_is_the_box_filtered_finer_render(world):
+    p = np.stack([_free_pose(world, y) for y in (0.0, 1.3)])
+    coarse = Renderer(config=RendererConfig(resolution=32, supersample=2)).render(world, p)
+    fine = Renderer(config=RendererConfig(resolution=64)).render(world, p).astype(np.float64)
+    box = np.floor(fine.reshape(2, 32, 2, 32, 2, 3).mean(axis=(2, 4)) + 0.5)
+    assert coarse.shape == (2, 32, 32, 3) and coarse.dtype == np.uint8
+    # the finer render's pixels are rounded to uint8 before the mean, the supersampled rays are not
+    assert np.abs(coarse - box).max() <= 1
+
+
+def test_supersampling_makes_small_moves_change_the_image_smoothly(world):
+    """With one ray per pixel a 5 mm step flips whole texels; averaging rays over the pixel
+    makes the change proportional to the covered area, so it shrinks."""
+    rng = np.random.default_rng(0)
+    cells = world.free_cells()
+    base = []
+    for i in rng.choice(len(cells), 12, replace=False):
+        r, c = cells[i]
+        base.append([c + 0.5, r + 0.5, rng.uniform(-np.pi, np.pi)])
+    base = np.asarray(base)
+    moved = base.copy()
+    moved[:, :2] += 0.005 * np.stack((np.cos(base[:, 2]), np.sin(base[:, 2])), 1)
+
+    def change(supersample):
+        r = Renderer(config=RendererConfig(resolution=64, supersample=supersample))
+        a, b = r.render(world, base).astype(float), r.render(world, moved).astype(float)
+        return np.mean((a - b) ** 2)
+
+    assert change(2) < 0.6 * change(1)
+
+
+def test_supersample_validation_and_recorded_camera():
+    from pijepa_trl.navworld.renderer import renderer_of
+
+    for bad in (0, 5, 1.5):
+        with pytest.raises(ValueError, match="supersample"):
+            RendererConfig(supersample=bad)
+    meta = {"resolution": 32, "fov_deg": 90.0}
+    assert renderer_of(meta).config.supersample == 1  # stores written before the option
+    assert renderer_of({**meta, "supersample": 2}).config.supersample == 2

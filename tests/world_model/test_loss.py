@@ -103,3 +103,27 @@ def test_rollout_predictions_equal_predictor_rollout(context, window):
     preds = torch.stack(loss.rollout_predictions(z, a), dim=1)
     ref = model.rollout(z[:, :context], a[:, context - 1 :], past_actions=a[:, : context - 1])
     torch.testing.assert_close(preds, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_rollout_loss_alone_is_the_full_losss_rollout_term(predictor):
+    """The paper's eq. wm_loss alone (the main job's default) runs the teacher-forced pass
+    on the context frames only; its rollout term and gradients must not change."""
+    td = _window(T=7)
+    full = WorldModelLoss(
+        predictor=predictor, config=WorldModelLossConfig(context=2, rollout_steps=4)
+    )
+    paper = WorldModelLoss(
+        predictor=predictor,
+        config=WorldModelLossConfig(context=2, rollout_steps=4, one_step_weight=0.0),
+    )
+    out_full, out_paper = full(td), paper(td)
+    assert "loss_one_step" not in out_paper
+    torch.testing.assert_close(out_paper["loss_rollout"], out_full["loss_rollout"])
+    grads = []
+    for out in (out_full, out_paper):
+        predictor.zero_grad()
+        out["loss_rollout"].backward()
+        grads.append([p.grad.clone() for p in predictor.parameters() if p.grad is not None])
+    assert len(grads[0]) == len(grads[1]) > 0
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b)
