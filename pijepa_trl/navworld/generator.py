@@ -286,6 +286,8 @@ def _check_existing(out: Path, config: GeneratorConfig) -> None:
     meta = out / _META_FILE
     if meta.exists():
         found = json.loads(meta.read_text()).get("config")
+        if isinstance(found, dict):  # stores from before the option: one ray per pixel
+            found = {"supersample": 1, **found}
         if found != json.loads(json.dumps(config.to_dict())):
             raise ValueError(
                 f"{out}: holds a NavWorld dataset made with another configuration "

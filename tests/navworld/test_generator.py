@@ -101,6 +101,23 @@ def test_other_config_in_same_folder_is_refused(small):
         generate_dataset(small[0], episodes=15, seed=3, resolution=32, progress=False)
 
 
+def test_store_from_before_supersampling_resumes_as_one_ray_per_pixel(small, tmp_path):
+    """A store written before the option (no ``supersample`` in its config) was rendered with
+    one ray per pixel: it resumes with the default, and is refused with another value."""
+    import shutil
+
+    root = tmp_path / "old"
+    shutil.copytree(small[0], root)
+    meta = root / "navworld.json"
+    saved = json.loads(meta.read_text())
+    del saved["config"]["supersample"]
+    meta.write_text(json.dumps(saved))
+    again = generate_dataset(root, episodes=14, seed=3, resolution=32, progress=False, workers=1)
+    assert again["written"] == 0 and again["skipped"] == 14
+    with pytest.raises(ValueError, match="another configuration"):
+        generate_dataset(root, episodes=14, seed=3, resolution=32, supersample=2, progress=False)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
@@ -109,6 +126,7 @@ def test_other_config_in_same_folder_is_refused(small):
         ({"episodes": 5, "val_fraction": 1.5}, "val_fraction"),
         ({"episodes": 5, "seed": -2}, "seed"),
         ({"episodes": 5, "fov_deg": 5.0}, "fov_deg"),
+        ({"episodes": 5, "supersample": 0}, "supersample"),
     ],
 )
 def test_bad_arguments(tmp_path, kwargs, match):
