@@ -1,4 +1,4 @@
-"""World-model training loss: teacher-forced one-step loss + multi-step rollout loss (eq. wm_loss)."""
+"""World-model training loss: the multi-step rollout loss (eq. wm_loss), optionally + a teacher-forced one-step loss."""
 
 from __future__ import annotations
 
@@ -31,8 +31,10 @@ class WorldModelLossConfig:
     """K_roll: autoregressive steps of the rollout loss (eq. wm_loss)."""
     bptt: int | None = None
     """Truncation length of backpropagation through the unroll (None: through all of it)."""
-    one_step_weight: float = 1.0
-    """Weight of the teacher-forced one-step loss over every frame of the window (0 disables it)."""
+    one_step_weight: float = 0.0
+    """Weight of a teacher-forced one-step loss over every frame of the window. It is not in
+    the paper's eq. wm_loss, so 0 (off) by default; > 0 adds it (about 40% more compute
+    per window)."""
     rollout_weight: float = 1.0
     """Weight of the rollout loss (0 disables it)."""
 
@@ -56,16 +58,16 @@ class WorldModelLossConfig:
 
 
 class WorldModelLoss(LossModule):
-    """Teacher-forced one-step MSE + K_roll-step rollout MSE with truncated BPTT.
+    """K_roll-step rollout MSE with truncated BPTT (eq. wm_loss), + an optional one-step MSE.
 
     Reads a window of ``T >= context + rollout_steps`` frames, ``latent``
     (B, T, n, d), and the ``T - 1`` actions taken at its frames, ``action``
     (B, T-1, A) (normalised local frame). A shorter window raises a
     ``ValueError``: the loss never silently degrades to fewer rollout steps.
 
-    * ``loss_one_step``: every frame predicted from the ground-truth frames
-      before it (one parallel pass, frame-causal mask), averaged over the T-1
-      predictions.
+    * ``loss_one_step`` (only when ``one_step_weight > 0``): every frame predicted
+      from the ground-truth frames before it (one parallel pass, frame-causal
+      mask), averaged over the T-1 predictions.
     * ``loss_rollout``: eq. wm_loss: the predictor is unrolled for K_roll steps
       from the first ``context`` ground-truth frames, feeding back its own
       predictions (KV cached), and the per-step errors are SUMMED over k as in
@@ -79,7 +81,7 @@ class WorldModelLoss(LossModule):
     Example:
         >>> from pijepa_trl.world_model import PredictorConfig, FrameCausalPredictor
         >>> pred = FrameCausalPredictor(config=PredictorConfig(num_tokens=2, token_dim=4, width=8, depth=1, heads=2, window=2, action_hidden=8))
-        >>> loss = WorldModelLoss(predictor=pred, config=WorldModelLossConfig(context=2, rollout_steps=3))
+        >>> loss = WorldModelLoss(predictor=pred, config=WorldModelLossConfig(context=2, rollout_steps=3, one_step_weight=1.0))
         >>> td = TensorDict({"latent": torch.randn(5, 5, 2, 4), "action": torch.randn(5, 4, 4)}, [5])
         >>> out = loss(td)
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))

@@ -66,7 +66,7 @@ class WorldModelTrainingConfig:
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     """The predictor's shape and size."""
     loss: WorldModelLossConfig = field(
-        default_factory=lambda: WorldModelLossConfig(rollout_steps=8, one_step_weight=0.0)
+        default_factory=lambda: WorldModelLossConfig(rollout_steps=8)
     )
     """Loss terms (``context`` is set to ``predictor.window``: the context planning uses).
     The default is the paper's eq. wm_loss alone, the 8-step rollout loss: the extra

@@ -19,7 +19,8 @@ def _window(B=4, T=6, seed=0):
 
 def test_loss_terms_and_shapes(predictor):
     loss = WorldModelLoss(
-        predictor=predictor, config=WorldModelLossConfig(context=2, rollout_steps=4)
+        predictor=predictor,
+        config=WorldModelLossConfig(context=2, rollout_steps=4, one_step_weight=1.0),
     )
     out = loss(_window())
     assert out["loss_one_step"].ndim == 0 and out["loss_rollout"].ndim == 0
@@ -78,7 +79,8 @@ def test_loss_decreases_when_training(predictor):
         frames.append(0.9 * frames[-1] + 0.3 * acts[:, t, :1, None])
     td = TensorDict({"latent": torch.stack(frames, 1), "action": acts}, [B])
     loss = WorldModelLoss(
-        predictor=predictor, config=WorldModelLossConfig(context=2, rollout_steps=3, bptt=2)
+        predictor=predictor,
+        config=WorldModelLossConfig(context=2, rollout_steps=3, bptt=2, one_step_weight=1.0),
     )
     opt = torch.optim.Adam(predictor.parameters(), lr=3e-3)
     first = None
@@ -110,11 +112,11 @@ def test_rollout_loss_alone_is_the_full_losss_rollout_term(predictor):
     on the context frames only; its rollout term and gradients must not change."""
     td = _window(T=7)
     full = WorldModelLoss(
-        predictor=predictor, config=WorldModelLossConfig(context=2, rollout_steps=4)
+        predictor=predictor,
+        config=WorldModelLossConfig(context=2, rollout_steps=4, one_step_weight=1.0),
     )
     paper = WorldModelLoss(
-        predictor=predictor,
-        config=WorldModelLossConfig(context=2, rollout_steps=4, one_step_weight=0.0),
+        predictor=predictor, config=WorldModelLossConfig(context=2, rollout_steps=4)
     )
     out_full, out_paper = full(td), paper(td)
     assert "loss_one_step" not in out_paper
