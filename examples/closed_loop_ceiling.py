@@ -41,7 +41,7 @@ from pijepa_trl.navworld.instructions import BEHAVIOURS
 from pijepa_trl.planners import OctoBaseline, OctoWMBaseline, PolicyPrior
 from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
 from pijepa_trl.progress import progress_bar
-from pijepa_trl.world_model import JEPAWorldModelEnv
+from pijepa_trl.world_model import JEPAWorldModelEnv, goal_cost
 from pijepa_trl.world_model.env import PLAN_COSTS
 
 SOURCES = ("world model", "true latents", "true poses")
@@ -78,7 +78,7 @@ class TrueLatentScore(JEPAWorldModelEnv):
             td = TensorDict({keys.PIXELS: torch.from_numpy(pixels)}, [N * H])
             latents = self.encoder(td)[keys.LATENT].float()  # (N*H, n, d)
             goal = state[keys.GOAL_LATENT][row].float()
-            per_step = (latents - goal).square().sum(-1).mean(-1).reshape(N, H)
+            per_step = goal_cost(latents, goal).reshape(N, H)
             costs.append(per_step.min(-1).values)
         return torch.stack(costs)
 

@@ -39,7 +39,7 @@ from pijepa_trl.metrics import trajectory_errors
 from pijepa_trl.navworld import renderer_of, world_of
 from pijepa_trl.planners import OctoWMBaseline, PolicyPrior, PolicyPriorMPPIPlanner
 from pijepa_trl.progress import progress_bar
-from pijepa_trl.world_model import JEPAWorldModelEnv
+from pijepa_trl.world_model import JEPAWorldModelEnv, goal_cost
 
 
 class OracleLatentEnv(JEPAWorldModelEnv):
@@ -78,7 +78,7 @@ class OracleLatentEnv(JEPAWorldModelEnv):
         goal = state[keys.GOAL_LATENT]  # (W, n, d)
         finals = plan_to_poses(actions, self.normalizer)[..., -1, :]  # (W, N, 3)
         costs = [
-            (self.true_latents(row, finals[row]) - goal[row]).square().sum(-1).mean(-1)
+            goal_cost(self.true_latents(row, finals[row]), goal[row])
             for row in range(finals.shape[0])
         ]
         return torch.stack(costs)  # (W, N)

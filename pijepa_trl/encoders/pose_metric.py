@@ -41,6 +41,7 @@ from pijepa_trl.navworld import (
     renderer_of,
     world_of,
 )
+from pijepa_trl.world_model.predictor import goal_cost
 
 
 @dataclass
@@ -136,7 +137,7 @@ def random_pose_spearman(encoder, config: PoseMetricConfig | None = None) -> dic
         pairs = sample_pose_pairs(world, config.pairs_per_world, config, rng)  # (P, 2, 3)
         frames = renderer.render(world, pairs)  # (P, 2, H, W, 3)
         z = encoder.encode(torch.from_numpy(frames)).float()  # (P, 2, n, d)
-        lat_d.append(((z[:, 1] - z[:, 0]) ** 2).sum(-1).mean(-1).cpu().numpy())  # (P,)
+        lat_d.append(goal_cost(z[:, 1], z[:, 0]).cpu().numpy())  # (P,)
         dxy = np.linalg.norm(pairs[:, 1, :2] - pairs[:, 0, :2], axis=-1)
         dyaw = np.abs(wrap_angle(torch.from_numpy(pairs[:, 1, 2] - pairs[:, 0, 2])).numpy())
         xy_d.append(dxy)
@@ -219,7 +220,7 @@ def trajectory_pair_spearman(
         if len(a) == 0:
             continue
         z = encoder.encode(torch.from_numpy(np.concatenate(frames))).float()  # (T, n, d)
-        cols["latent"].append(((z[b] - z[a]) ** 2).sum(-1).mean(-1).cpu().numpy())
+        cols["latent"].append(goal_cost(z[b], z[a]).cpu().numpy())
         dxy, dyaw, dpose = _pair_distances(poses, a, b, heading_weight)
         cols["pose"].append(dpose)
         cols["xy"].append(dxy)
@@ -305,7 +306,7 @@ def selection_recovery(encoder, store, config: SelectionProbeConfig | None = Non
             (np.asarray(store.pixels(e))[t][None], renderer_of(meta).render(world_of(meta), poses))
         )  # (1 + N, H, W, 3): the goal frame, then the candidates'
         z = encoder.encode(torch.from_numpy(frames)).float()  # (1 + N, n, d)
-        cost = (z[1:] - z[:1]).square().sum(-1).mean(-1).cpu().numpy()  # (N,)
+        cost = goal_cost(z[1:], z[:1]).cpu().numpy()  # (N,)
         err = np.linalg.norm(noise[:, :2], axis=1)
         chosen.append(err[cost.argmin()])
         mean.append(err.mean())

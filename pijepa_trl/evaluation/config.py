@@ -40,8 +40,9 @@ MAIN_JOB_MPPI = {"keep_prior_samples": True, "std_max": 1.0, "heading_on_circle"
 class Budget:
     """How much evaluation work the job does (training sizes are in the nested training configs).
 
-    The defaults fit the main job in under 10 minutes on 2 CPU cores (measured: 9 min 53 s,
-    by less than the host's own variation: README "Results on the embedded default").
+    The defaults fit the main job in under 10 minutes on 2 CPU cores when the shared host
+    runs at its usual speed (measured: 9 min 00 s and 9 min 43 s; 10 min 38 s in a slow
+    hour; README "Results on the embedded default").
     """
 
     episodes: int = 2048
@@ -65,7 +66,7 @@ class Budget:
     frames (a task succeeds when the robot reaches the goal at any step), or "terminal",
     the paper's cost at the H-th frame, which the open loop always uses. On tuning worlds
     (``examples/closed_loop_ceiling.py``, README "What limits planning") "min" succeeded
-    at least as often as "terminal" in every row, by 0.01 to 0.02 with the world model
+    at least as often as "terminal" in every row, by 0.03 to 0.05 with the world model
     and 0.03 to 0.13 with true latents or poses."""
     closed_loop_parts: int = 2
     """Units the closed loop of each MPPI-based method is split into (whole rounds of 16

@@ -71,7 +71,7 @@ from pijepa_trl.evaluation.stages import (
 )
 from pijepa_trl.evaluation.windows import instructed_eval_windows
 from pijepa_trl.io import atomic_torch_save, file_digest
-from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig
+from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig, renderer_of
 from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
@@ -668,15 +668,14 @@ class EvaluationContext:
         """NavWorld's closed-loop tasks with the store's camera, in the world model's action
         space: validation worlds of generator ``dataset_seed`` (default: the run's seed)."""
         seed = self.setup.seed if dataset_seed is None else dataset_seed
-        camera = self.store.info(0).get("metadata", {})
+        camera = renderer_of(self.store.info(0)["metadata"]).config  # as the frames were made
         return NavWorldEnv(
             normalizer=self.normalizer,
             batch_size=batch,
             config=NavWorldEnvConfig(
-                resolution=int(self.store.info(0)["image_shape"][0]),
-                fov_deg=float(camera.get("fov_deg", 90.0)),
-                # stores written before supersampling existed have one ray per pixel
-                supersample=int(camera.get("supersample", 1)),
+                resolution=camera.resolution,
+                fov_deg=camera.fov_deg,
+                supersample=camera.supersample,
                 split="val",
                 dataset_seed=seed,
                 behaviours=tuple(behaviours) if behaviours else None,

@@ -5,11 +5,12 @@ from pijepa_trl.world_model.data import LatentWindows
 from pijepa_trl.world_model.env import JEPAWorldModelEnv
 from pijepa_trl.world_model.evaluate import rollout_errors, rollout_metrics
 from pijepa_trl.world_model.loss import WorldModelLoss, WorldModelLossConfig
-from pijepa_trl.world_model.predictor import FrameCausalPredictor
+from pijepa_trl.world_model.predictor import FrameCausalPredictor, goal_cost
 from pijepa_trl.world_model.train import WorldModelEvalConfig, load_world_model, train_world_model
 
 __all__ = [
     "FrameCausalPredictor",
+    "goal_cost",
     "JEPAWorldModelEnv",
     "LatentWindows",
     "PredictorConfig",

@@ -13,7 +13,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 
 from pijepa_trl import keys
 from pijepa_trl.checks import check_finite
-from pijepa_trl.world_model.predictor import FrameCausalPredictor
+from pijepa_trl.world_model.predictor import FrameCausalPredictor, goal_cost
 
 #: What ``reset`` does when the observation has no ``action_context``.
 MISSING_ACTION_CONTEXT = ("error", "zeros")
@@ -318,7 +318,7 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
                 outs.append(z)  # the last prediction (rows, n, d)
             else:
                 steps = self.predictor.iter_rollout(z, actions[part], c)
-                outs.append(torch.stack([(p - g).square().sum(-1).mean(-1) for p in steps], 1))
+                outs.append(torch.stack([goal_cost(p, g) for p in steps], 1))
         tail = (H,) if goal is not None else (n, d)
         return torch.cat(outs).reshape(*batch, N, *tail)
 
@@ -336,4 +336,4 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         n, d = self.predictor.config.num_tokens, self.predictor.config.token_dim
         goal = self._get(state, keys.GOAL_LATENT, (n, d), "(*B, n, d)")
         final = self.final_latents(state, actions)  # (*B, N, n, d)
-        return (final - goal.unsqueeze(-3)).square().sum(-1).mean(-1)  # (*B, N)
+        return goal_cost(final, goal.unsqueeze(-3))  # (*B, N)

@@ -53,6 +53,17 @@ from pijepa_trl.world_model.config import PredictorConfig
 _MODS_PER_BLOCK = 6
 
 
+def goal_cost(latent: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """Eq. plan_cost, ``(1/n) sum_i ||z_i - z_g,i||^2``: (..., n, d) tokens against a
+    broadcastable goal -> (...). The one definition every planner and probe scores with.
+
+    Example:
+        >>> goal_cost(torch.ones(2, 3, 4), torch.zeros(3, 4))
+        tensor([4., 4.])
+    """
+    return (latent - goal).square().sum(-1).mean(-1)
+
+
 def biased_attention(
     q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor
 ) -> torch.Tensor:
@@ -611,5 +622,5 @@ def plan_rollout(
             out = zs + out
         z = out * model.latent_std + model.latent_mean
         if goal is not None:
-            step_costs.append((z - goal).square().sum(-1).mean(-1))  # (B,)
+            step_costs.append(goal_cost(z, goal))  # (B,)
     return z if goal is None else torch.stack(step_costs, dim=1)
