@@ -29,6 +29,15 @@ J=4, N=32, K=4, H=8, it prints:
 * ``prior_over_mppi``: the policy prior (N_pi=4 diffusion samples, transform T,
   world-model normalisation) / the MPPI stage (target <= 1; the paper's ~6).
 
+With ``--compile``, the same planner scoring through the compiled rollout
+(``JEPAWorldModelEnv(compile_rollout=True)``) is timed beside the others and adds
+``peak_fraction_compiled``, ``vs_torchrl_compiled`` (same targets) and
+``compiled_speedup`` (eager MPPI stage / compiled); ``setup`` records the first
+compiled plan's time (compilation included: cold, or from inductor's disk cache).
+That the compiled plans equal the eager ones is tested
+(``tests/world_model/test_compiled_rollout.py``), not measured here: the models
+here are untrained.
+
 ``--latents 256x384 --predictor paper`` times one plan for DINOv2 ViT-S-sized
 latents with a predictor of the size of the world models the paper builds on
 (DINO-WM / JEPA-WMs: width 384, depth 6, 16 heads; the paper states no size);
@@ -42,7 +51,7 @@ time (meaningful with ``--threads 1``), for shared machines.
 
 Usage:
     python benchmarks/bench_planner.py [--json PATH] [--repeats 5] [--threads N] [--device cpu]
-        [--tiny] [--latents NxD] [--predictor {default,paper}]
+        [--tiny] [--latents NxD] [--predictor {default,paper}] [--compile]
 """
 
 from __future__ import annotations
@@ -77,6 +86,8 @@ TARGETS = {
     "vs_floor": ("<=", 1.25),
     "batch_speedup": (">=", 3.0),
     "prior_over_mppi": ("<=", 1.0),
+    "peak_fraction_compiled": (">=", 0.35),
+    "vs_torchrl_compiled": (">=", 3.0),
 }
 
 
@@ -316,6 +327,26 @@ def run(args: argparse.Namespace) -> dict:
     ga = torch.randn(S, S, device=device)
     gb = torch.randn(S, S, device=device)
 
+    fns = {}
+    compiled = {}
+    if args.compile:
+        compiled_env = JEPAWorldModelEnv(
+            predictor=env.predictor,
+            device=device,
+            candidate_chunk=env.candidate_chunk,
+            compile_rollout=True,
+        )
+        ours_compiled = PolicyPriorMPPIPlanner(
+            compiled_env,
+            prior=GaussianPrior(),
+            config=cfg,
+            generator=torch.Generator(device).manual_seed(0),
+        )
+        start = time.perf_counter()
+        ours_compiled(state1.clone(False))
+        compiled["first_compiled_plan_s"] = time.perf_counter() - start
+        fns["ours_compiled"] = lambda: ours_compiled(state1.clone(False))
+
     ctx = obs1[keys.LATENT_CONTEXT].expand(N, *obs1[keys.LATENT_CONTEXT].shape[1:]).contiguous()
     act = obs1[keys.ACTION_CONTEXT].expand(N, w, 4).contiguous()
     prior = PolicyPrior(policy, normalizer=wm_norm, num_samples=4)
@@ -333,6 +364,7 @@ def run(args: argparse.Namespace) -> dict:
             "prior": lambda: prior(
                 obs1, horizon=H, action_dim=4, dtype=torch.float32, generator=gen
             ),
+            **fns,
         },
         **timer,
     )
@@ -372,6 +404,13 @@ def run(args: argparse.Namespace) -> dict:
         "batch_speedup": t_16_calls / t_one_call,
         "prior_over_mppi": t_prior / t_ours,
     }
+    times_compiled = {}
+    if args.compile:
+        t_compiled = t["ours_compiled"]
+        ratios["peak_fraction_compiled"] = plan_flops / t_compiled / gemm_flops
+        ratios["vs_torchrl_compiled"] = t_torchrl / t_compiled
+        ratios["compiled_speedup"] = t_ours / t_compiled
+        times_compiled["ours_mppi_compiled"] = 1e3 * t_compiled
     return {
         "ratios": ratios,
         "flops": {
@@ -393,6 +432,7 @@ def run(args: argparse.Namespace) -> dict:
             "ours_16_calls": 1e3 * t_16_calls,
             "ours_one_call_16": 1e3 * t_one_call,
             "policy_prior": 1e3 * t_prior,
+            **times_compiled,
         },
         "setup": {
             "J": J,
@@ -419,6 +459,8 @@ def run(args: argparse.Namespace) -> dict:
             "episodes": episodes,
             "candidate_chunk": env.candidate_chunk,
             "kv_vs_uncached_max_abs_diff": float(diff),
+            "compile": args.compile,
+            **compiled,
         },
     }
 
@@ -501,6 +543,11 @@ def main(argv: list[str] | None = None) -> int:
         help="JEPAWorldModelEnv candidate_chunk: an int, 'none' (all at once) or 'auto' "
         "(none on CUDA, 64 on CPU)",
     )
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="also time the planner on the torch.compile'd rollout (compiles on first use)",
+    )
     args = parser.parse_args(argv)
     if args.candidate_chunk not in ("auto", "none") and not (
         args.candidate_chunk.isdigit() and int(args.candidate_chunk) > 0
@@ -533,6 +580,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {name:20s} {value:9.2f}")
     for name, value in result["times_ms"].items():
         print(f"  {name:20s} {value:9.2f} ms")
+    if args.compile:
+        setup = result["setup"]
+        print(
+            f"  first compiled plan {setup['first_compiled_plan_s']:.1f} s (compilation included)"
+        )
     if args.json:
         atomic_write_json(args.json, result)
     return 0

@@ -13,6 +13,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 
 from pijepa_trl import keys
 from pijepa_trl.checks import check_finite
+from pijepa_trl.world_model.compiled_rollout import CompiledPlanRollout
 from pijepa_trl.world_model.predictor import FrameCausalPredictor, goal_cost
 
 #: What ``reset`` does when the observation has no ``action_context``.
@@ -74,6 +75,11 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
             needed; False always runs the per-step autograd rollout
             (:meth:`FrameCausalPredictor.iter_rollout`). Costs agree within 1e-5
             (relative) and plans within 1e-5 (tested).
+        compile_rollout: run that inference rollout through a ``torch.compile``'d step
+            (:class:`~pijepa_trl.world_model.compiled_rollout.CompiledPlanRollout`): about
+            1.5x faster on a CPU, costs within 1e-5 relative of the eager rollout (tested),
+            but the first call compiles (about 20 s on 2 cores; 3-4 s once inductor's
+            on-disk cache holds the graph). Off by default.
         plan_cost: "terminal" (default): the paper's eq. plan_cost, the latent distance
             to the goal after the H-th action, where the open-loop protocol scores the
             plan. "min": the smallest distance over the H predicted frames, for
@@ -103,6 +109,7 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         candidate_chunk: int | None = 64,
         fast_rollout: bool = True,
         plan_cost: PlanCost = "terminal",
+        compile_rollout: bool = False,
     ) -> None:
         if not isinstance(predictor, FrameCausalPredictor):
             raise TypeError(
@@ -126,6 +133,10 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         if not isinstance(fast_rollout, bool):
             raise TypeError(f"fast_rollout: expected a bool, found {fast_rollout!r}")
         self.fast_rollout = fast_rollout
+        if not isinstance(compile_rollout, bool):
+            raise TypeError(f"compile_rollout: expected a bool, found {compile_rollout!r}")
+        self.compile_rollout = compile_rollout
+        self._compiled = None  # the CompiledPlanRollout, built on first use
         if plan_cost not in PLAN_COSTS:
             raise ValueError(f"plan_cost: expected one of {PLAN_COSTS}, found {plan_cost!r}")
         self.plan_cost = plan_cost
@@ -308,7 +319,9 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
             # each chunk copies only its own rows of the episodes' context and cache
             z, c = last.index_select(0, episode), cache.index_select(0, episode)
             g = None if goal is None else goal.index_select(0, episode)
-            if fast:  # the inference rollout: same result, ring-buffer KV cache
+            if fast and self.compile_rollout:
+                outs.append(self._compiled_rollout(z, actions[part], c, g))
+            elif fast:  # the inference rollout: same result, ring-buffer KV cache
                 if g is None:
                     outs.append(self.predictor.final_prediction(z, actions[part], c))
                 else:
@@ -321,6 +334,11 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
                 outs.append(torch.stack([goal_cost(p, g) for p in steps], 1))
         tail = (H,) if goal is not None else (n, d)
         return torch.cat(outs).reshape(*batch, N, *tail)
+
+    def _compiled_rollout(self, *args) -> torch.Tensor:
+        if self._compiled is None or self._compiled.model is not self.predictor:
+            self._compiled = CompiledPlanRollout(self.predictor)
+        return self._compiled(*args)
 
     def candidate_costs(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Eq. plan_cost (*B, N): ``(1/n) sum_i ||z_hat_{t+H,i} - z_g,i||^2`` for candidates (*B, N, H, A).

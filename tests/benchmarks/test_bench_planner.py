@@ -89,3 +89,16 @@ def test_paper_sized_predictor():
     assert bench_planner.parse_latents("256x384") == (256, 384)
     with pytest.raises(argparse.ArgumentTypeError, match="expected NxD"):
         bench_planner.parse_latents("256by384")
+
+
+def test_bench_planner_compile(tmp_path):
+    """``--compile`` times the planner on the compiled rollout beside the eager one."""
+    out = tmp_path / "bench.json"
+    proc = _run(out, "--tiny", "--compile")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(out.read_text())
+    ratios, times = result["ratios"], result["times_ms"]
+    assert {"peak_fraction_compiled", "vs_torchrl_compiled", "compiled_speedup"} <= set(ratios)
+    assert abs(ratios["compiled_speedup"] - times["ours_mppi"] / times["ours_mppi_compiled"]) < 1e-6
+    assert result["setup"]["compile"] and result["setup"]["first_compiled_plan_s"] > 0
+    assert "first compiled plan" in proc.stdout

@@ -1,0 +1,115 @@
+"""The compiled planning rollout gives the eager rollout's costs and plans.
+
+Tolerance: costs within 1e-5 relative, plans within 1e-5 absolute (normalised
+actions), as for the eager inference rollout against the autograd one: the
+compiler only reorders float arithmetic. One predictor per module keeps the
+number of compilations (one per batch size and cost kind) small.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from pijepa_trl.planners import MPPIConfig, PolicyPriorMPPIPlanner
+from pijepa_trl.world_model import JEPAWorldModelEnv
+from pijepa_trl.world_model.compiled_rollout import CompiledPlanRollout
+from pijepa_trl.world_model.predictor import plan_rollout
+from tests.planners.conftest import latent_observation
+from tests.world_model.conftest import make_predictor
+
+W, N_TOK, DIM = 3, 3, 4
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    return make_predictor(window=W, depth=2).requires_grad_(False).eval()
+
+
+@pytest.fixture(scope="module")
+def compiled(predictor):
+    return CompiledPlanRollout(predictor)
+
+
+def _inputs(predictor, batch, cached_frames, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    cfg = predictor.config
+    context = torch.randn(batch, cached_frames + 1, N_TOK, DIM, generator=g)
+    past = torch.rand(batch, cached_frames, 4, generator=g) * 2 - 1
+    with torch.no_grad():
+        cache = predictor.prefill(context, past if cached_frames else None)
+    actions = torch.rand(batch, 6, cfg.action_dim, generator=g) * 2 - 1
+    goal = torch.randn(batch, N_TOK, DIM, generator=g)
+    return context[:, -1], actions, cache, goal
+
+
+@pytest.mark.parametrize("cached_frames", [0, 1, 2])
+def test_compiled_rollout_matches_the_eager_one(predictor, compiled, cached_frames):
+    latent, actions, cache, goal = _inputs(predictor, 5, cached_frames)
+    with torch.no_grad():
+        ref_costs = plan_rollout(predictor, latent, actions, cache, goal=goal)
+        ref_final = plan_rollout(predictor, latent, actions, cache)
+    torch.testing.assert_close(
+        compiled(latent, actions, cache, goal), ref_costs, rtol=1e-5, atol=1e-6
+    )
+    torch.testing.assert_close(compiled(latent, actions, cache), ref_final, rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_rollout_follows_the_weights(predictor, compiled):
+    """The weights are graph inputs, not constants: a change reaches the next call."""
+    latent, actions, cache, goal = _inputs(predictor, 5, 2, seed=1)
+    before = compiled(latent, actions, cache, goal)
+    out_bias = predictor.out_proj.bias
+    saved = out_bias.clone()
+    with torch.no_grad():
+        out_bias.add_(0.5)
+        ref = plan_rollout(predictor, latent, actions, cache, goal=goal)
+        got = compiled(latent, actions, cache, goal)
+        out_bias.copy_(saved)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(got, before)
+
+
+def test_compiled_env_gives_the_eager_env_costs_and_plans(predictor):
+    eager = JEPAWorldModelEnv(predictor=predictor, candidate_chunk=7)
+    fast = JEPAWorldModelEnv(predictor=predictor, candidate_chunk=7, compile_rollout=True)
+    state = eager.reset(latent_observation((2,), window=W, tokens=N_TOK, dim=DIM))
+    actions = torch.rand(2, 5, 8, 4, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    with torch.no_grad():
+        torch.testing.assert_close(
+            fast.candidate_costs(state, actions),
+            eager.candidate_costs(state, actions),
+            rtol=1e-5,
+            atol=1e-6,
+        )
+    plans = []
+    for env in (eager, fast):
+        planner = PolicyPriorMPPIPlanner(
+            env, config=MPPIConfig(), generator=torch.Generator().manual_seed(0)
+        )
+        td = planner(latent_observation((2,), window=W, tokens=N_TOK, dim=DIM, seed=3))
+        plans.append((td["action"], td["planner", "plan"], td["planner", "costs"]))
+    for got, ref in zip(*plans):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_bad_arguments(predictor, compiled):
+    with pytest.raises(TypeError, match="compile_rollout"):
+        JEPAWorldModelEnv(predictor=predictor, compile_rollout="yes")
+    with pytest.raises(TypeError, match="FrameCausalPredictor"):
+        CompiledPlanRollout(torch.nn.Linear(2, 2))
+    latent, actions, cache, goal = _inputs(predictor, 2, 2)
+    too_long = torch.cat((cache, cache), dim=-2)  # 4 cached frames, w - 1 = 2
+    with pytest.raises(ValueError, match="at most w-1=2 frames"):
+        compiled(latent, actions, too_long, goal)
+
+
+@pytest.mark.parametrize("window", [1, 2])
+def test_short_windows(window):
+    """w=1 (no ring: a frame attends to itself) and w=2 (a ring of one frame)."""
+    predictor = make_predictor(window=window, depth=1).requires_grad_(False).eval()
+    latent, actions, cache, goal = _inputs(predictor, 3, window - 1, seed=4)
+    with torch.no_grad():
+        ref = plan_rollout(predictor, latent, actions, cache, goal=goal)
+    got = CompiledPlanRollout(predictor)(latent, actions, cache, goal)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
