@@ -77,6 +77,12 @@ class Budget:
     """Counterfactual starts of the instruction-following report (None: all)."""
     open_loop_batch: int = 64
     """Windows planned per call in open loop (part of the result: the random draws follow it)."""
+    compile_rollout: bool = False
+    """Score world-model candidates through the ``torch.compile``'d rollout
+    (``JEPAWorldModelEnv(compile_rollout=True)``): about 1.4x faster per rollout on one
+    thread, costs within 1e-5 relative of the eager rollout; each evaluation worker
+    compiles once (about 20 s cold, 3-4 s from inductor's disk cache). Off by default:
+    the README's numbers are the eager rollout's."""
 
     def __post_init__(self) -> None:
         for name in (

@@ -416,6 +416,8 @@ def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
     }
     if unit[1] in MPPI_METHODS:
         inputs["mppi"] = dict(sorted(budget.mppi.items()))
+    if WORLD_MODEL in needs and budget.compile_rollout:  # rounding differs from the eager path
+        inputs["compile_rollout"] = True
     if kind == "open_loop":
         inputs.update(
             windows=budget.windows, seeds=list(budget.seeds), batch=budget.open_loop_batch
@@ -566,7 +568,9 @@ class EvaluationContext:
     def methods(self) -> Methods:
         """Every method by name (both models loaded), and the timed policy wrapper."""
         by_name, timed_policy = build_methods(
-            wm_env=JEPAWorldModelEnv(predictor=self.predictor),
+            wm_env=JEPAWorldModelEnv(
+                predictor=self.predictor, compile_rollout=self.setup.budget.compile_rollout
+            ),
             policy=self.policy,
             wm_normalizer=self.normalizer,
             generator=self.generator,
@@ -586,7 +590,11 @@ class EvaluationContext:
         if (name, plan_cost) not in self._one_method:
             needs = SPECS[name].needs
             wm_env = (
-                JEPAWorldModelEnv(predictor=self.predictor, plan_cost=plan_cost)
+                JEPAWorldModelEnv(
+                    predictor=self.predictor,
+                    plan_cost=plan_cost,
+                    compile_rollout=self.setup.budget.compile_rollout,
+                )
                 if WORLD_MODEL in needs
                 else None
             )

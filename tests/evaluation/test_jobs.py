@@ -282,3 +282,22 @@ def test_closed_loop_env_renders_with_the_stores_camera(tmp_path):
     assert camera.fov_deg == env.config.fov_deg
     frame = env.reset()["pixels"]
     assert frame.shape[-3:] == (64, 64, 3) and np.isfinite(frame.float().numpy()).all()
+
+
+def test_compile_rollout_reaches_the_world_model_env_and_the_fingerprints(tmp_path):
+    """``--compile-rollout``: the world-model units score through the compiled rollout
+    (their rounding differs, so their cached results do not count); the others keep theirs."""
+    from pijepa_trl.normalization import BoundsNormalizer
+    from tests.world_model.conftest import make_predictor
+
+    config = _config(tmp_path)
+    units = [("open_loop", "Octo"), ("open_loop", "MPPI"), ("closed_loop", "PiJEPA", 0, 2)]
+    base = {u: unit_fp(config, u) for u in units}
+    config.budget.compile_rollout = True
+    assert {u for u in units if unit_fp(config, u) != base[u]} == set(units[1:])
+    normalizer = BoundsNormalizer(-torch.ones(4), torch.ones(4))
+    config.interface = WorldModelInterface(3, normalizer.state_dict())
+    context = EvaluationContext(_setup(config))
+    context.__dict__["predictor"] = make_predictor(window=3)  # no checkpoint to load
+    assert context.method("MPPI").env.compile_rollout
+    assert context.method("MPPI", plan_cost="min").env.compile_rollout
