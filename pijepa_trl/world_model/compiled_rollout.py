@@ -3,30 +3,40 @@
 On a CPU the eager rollout (:func:`~pijepa_trl.world_model.predictor.plan_rollout`)
 of the embedded world model spends more time between its matmuls than in them:
 each of its ~35 small ops per step pays Python and dispatcher overhead and a
-pass over memory. Compiled, the LayerNorms, AdaLN modulations, residual gates,
-softmax, GELU and the KV-cache shift of a step fuse into a handful of
-vectorised C++ loops around the same matmuls (measured: 25 -> 14.5 ms for an
-8-step rollout of 32 candidates on 2 cores; ``benchmarks/bench_planner.py``).
+pass over memory. Compiled, the LayerNorms, AdaLN modulations, biases, residual
+gates, softmax and GELU of a step fuse into a few vectorised C++ loops around
+the same matmuls.
 
-What is compiled is ONE step (every block of the predictor, the cache shift and
-the step's goal cost), with all shapes fixed but the batch: H steps reuse it,
-and a rollout of any horizon or batch reuses the same graph. The cache always
-holds w-1 frames (frames before the first are zeros masked by -inf in the
-relative-time bias), so the graph has no data-dependent shape.
+What is compiled is ONE step (every block of the predictor and the step's goal
+cost), with every shape fixed but the batch, which is dynamic: H steps, any
+horizon and any candidate chunk reuse one graph. The keys and values of the
+w-1 frames before the current one live in a ring (frame f in slot f % (w-1))
+that the graph only reads; attention over [ring, current frame] is one softmax
+computed in two parts, and the caller writes the step's new keys and values
+over the oldest slot, in place, outside the graph. (Measured alternatives:
+concatenating and shifting the cache inside the graph costs a full copy of it
+per step, 4 ms of a 16 ms rollout; an in-graph ``index_copy_`` into the ring is
+lowered to a copy of the whole ring, worse still.)
 
-Cost. The first call compiles (about 20 s on 2 cores for the default
-predictor); inductor's on-disk graph cache (``TORCHINDUCTOR_CACHE_DIR``, by
-default a folder under the system's temp dir) makes a later process's first call
-about 3-4 s. A C++ compiler must be on the PATH on CPU (what inductor needs).
+Measured (``benchmarks/bench_planner.py --compile``, 2 cores): the MPPI stage
+108 -> 65.5 ms, 1.65x; one thread, 64 candidates, an 8-step rollout 59 -> 42 ms.
 
-Numerics: the same arithmetic as the eager rollout, reordered by the compiler:
-costs agree within 1e-5 relative (tested).
+Cost. The first call compiles (12-20 s on 2 cores for the default predictor);
+inductor's on-disk graph cache (``TORCHINDUCTOR_CACHE_DIR``, by default a folder
+under the system's temp dir) makes a later process's first call about 3-4 s.
+On CPU inductor needs a C++ compiler on the PATH.
+
+Numerics: the eager rollout's arithmetic, reordered by the compiler: costs and
+plans agree within 1e-5 relative (tested).
 """
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 import torch.nn.functional as F
+from torch._dynamo.exc import BackendCompilerFailed
 
 from pijepa_trl.world_model.predictor import (
     _MODS_PER_BLOCK,
@@ -59,6 +69,8 @@ class CompiledPlanRollout:
             raise TypeError(f"model: expected a FrameCausalPredictor, found {type(model).__name__}")
         self.model = model
         self._step = torch.compile(self._eager_step, fullgraph=True, dynamic=False)
+        self.compiled = True
+        """False once compilation failed (e.g. no C++ compiler): the eager step runs instead."""
 
     # ------------------------------------------------------------ the compiled step
     def _eager_step(
@@ -67,14 +79,14 @@ class CompiledPlanRollout:
         ring: torch.Tensor,
         mods: torch.Tensor,
         ring_bias: torch.Tensor,
-        goal: torch.Tensor | None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        goal: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One step: z (B, n, d), ring (depth, 2, B, h, (w-1)*n, Dh) holding the keys and
         values of the w-1 frames before (read only), mods (B, 6*depth+2, 1, D) of this
         step's action, ring_bias (depth, h, 1, (w-1)*n) the relative-time bias of each
         ring slot (-inf where empty) -> next z, this frame's keys and values
         (depth, 2, B, h, n, Dh) for the caller to write over the oldest slot, the
-        step's cost (B,) or None.
+        step's cost (B,) (always computed: one graph serves both kinds of rollout).
 
         Attention over [ring, this frame] is one softmax computed in two parts, so
         the ring is never concatenated or shifted inside the graph.
@@ -110,8 +122,7 @@ class CompiledPlanRollout:
         if cfg.predict_delta:
             out = zs + out
         z = out * m.latent_std + m.latent_mean
-        cost = None if goal is None else goal_cost(z, goal)
-        return z, torch.stack(new_kv), cost
+        return z, torch.stack(new_kv), goal_cost(z, goal)
 
     # ------------------------------------------------------------ the rollout
     def _ring_biases(self, Tc: int, H: int, device, dtype) -> torch.Tensor:
@@ -160,23 +171,41 @@ class CompiledPlanRollout:
             ring[..., s : s + n, :] = cache[..., f * n : (f + 1) * n, :].permute(1, 2, 0, 3, 4, 5)
         biases = self._ring_biases(Tc, H, latent.device, latent.dtype)
         z = latent.contiguous()
+        scored = goal is not None
+        goal = goal.contiguous() if scored else torch.zeros_like(z)  # unscored: cost unused
         pad = 2 - B if B < 2 else 0  # a batch of 1 would be specialised: run it as 2 rows
         if pad:
             z, ring, mods = _pad_rows(z, 0, pad), _pad_rows(ring, 2, pad), _pad_rows(mods, 0, pad)
-            goal = None if goal is None else _pad_rows(goal, 0, pad)
+            goal = _pad_rows(goal, 0, pad)
         step_mods = [m_t.contiguous() for m_t in mods.unbind(1)]  # H x (B, 6*depth+2, 1, D)
         # one graph for every batch size: the rows are the only dynamic dimension
-        rows = [(z, 0), (ring, 2)] + [(m_t, 0) for m_t in step_mods]
-        for tensor, dim in rows + ([] if goal is None else [(goal, 0)]):
+        for tensor, dim in [(z, 0), (ring, 2), (goal, 0)] + [(m_t, 0) for m_t in step_mods]:
             torch._dynamo.mark_dynamic(tensor, dim)
         costs = []
         for t in range(H):
-            z, kv, cost = self._step(z, ring, step_mods[t], biases[t], goal)
+            z, kv, cost = self._run_step(z, ring, step_mods[t], biases[t], goal)
             if past:
                 s = ((Tc + t) % past) * n  # the oldest frame's slot
                 ring[..., s : s + n, :] = kv
             costs.append(cost)
-        return z[:B] if goal is None else torch.stack(costs, dim=1)[:B]
+        return torch.stack(costs, dim=1)[:B] if scored else z[:B]
+
+    def _run_step(self, *args):
+        """The compiled step; if compiling it fails, a warning and the same step eagerly."""
+        if self.compiled:
+            try:
+                return self._step(*args)
+            except BackendCompilerFailed as err:  # inductor's errors, e.g. no C++ compiler
+                reason = str(err).strip().splitlines()[0]
+                warnings.warn(
+                    f"compile_rollout: torch.compile failed ({reason}); planning continues "
+                    "with the eager step (same results within 1e-5)",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                self.compiled = False
+                self._step = self._eager_step
+        return self._step(*args)
 
 
 def _linear(x: torch.Tensor, layer: torch.nn.Linear) -> torch.Tensor:

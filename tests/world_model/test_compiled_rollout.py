@@ -113,3 +113,32 @@ def test_short_windows(window):
         ref = plan_rollout(predictor, latent, actions, cache, goal=goal)
     got = CompiledPlanRollout(predictor)(latent, actions, cache, goal)
     torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+
+
+def test_a_failed_compilation_falls_back_to_the_eager_step(monkeypatch):
+    """No working C++ compiler: one warning, then the eager step, with the same costs."""
+    import torch._inductor.config as inductor_config
+
+    monkeypatch.setattr(inductor_config.cpp, "cxx", ("/nonexistent/c++",))
+    predictor = make_predictor(window=W, depth=1, seed=5).requires_grad_(False).eval()
+    rollout = CompiledPlanRollout(predictor)
+    latent, actions, cache, goal = _inputs(predictor, 3, 2, seed=6)
+    with pytest.warns(RuntimeWarning, match="No working C\\+\\+ compiler"):
+        got = rollout(latent, actions, cache, goal)
+    assert not rollout.compiled
+    with torch.no_grad():
+        ref = plan_rollout(predictor, latent, actions, cache, goal=goal)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+
+
+def test_one_graph_serves_every_batch_size_and_both_kinds_of_rollout():
+    from torch._dynamo.utils import counters
+
+    predictor = make_predictor(window=W, depth=1, seed=7).requires_grad_(False).eval()
+    rollout = CompiledPlanRollout(predictor)
+    before = counters["stats"]["unique_graphs"]
+    for batch, cached in ((4, 2), (9, 2), (1, 1), (6, 0)):
+        latent, actions, cache, goal = _inputs(predictor, batch, cached, seed=batch)
+        assert rollout(latent, actions, cache, goal).shape == (batch, actions.shape[1])
+        assert rollout(latent, actions, cache).shape == latent.shape
+    assert counters["stats"]["unique_graphs"] - before == 1
