@@ -12,7 +12,9 @@ replan every step) under three scores of a candidate:
 
 each with the paper's terminal cost (the H-th step only) and with ``"min"``
 (the best of the H steps, ``JEPAWorldModelEnv(plan_cost="min")``), for every
-``--samples`` N_pi. Octo (the policy alone) is the reference row. Tasks come
+``--samples`` N_pi. Octo (the policy alone) is the reference row; ``--pijepa``
+adds PiJEPA itself per N_pi (the run's MPPI settings and closed-loop plan cost;
+``--compile-rollout`` scores through the compiled rollout). Tasks come
 from the validation worlds of ``--dataset-seed``: by default 7, worlds no
 model of the run trained on and no table of the run reports, so that choices
 made from this table are not made on the validation split.
@@ -38,7 +40,7 @@ from pijepa_trl.geometry import actions_to_poses, wrap_angle
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.navworld import NavWorldEnv
 from pijepa_trl.navworld.instructions import BEHAVIOURS
-from pijepa_trl.planners import OctoBaseline, OctoWMBaseline, PolicyPrior
+from pijepa_trl.planners import OctoBaseline, OctoWMBaseline, PolicyPrior, PolicyPriorMPPIPlanner
 from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
 from pijepa_trl.progress import progress_bar
 from pijepa_trl.world_model import JEPAWorldModelEnv, goal_cost
@@ -108,6 +110,8 @@ def run(
     samples: list[int],
     behaviours: list[str] | None,
     dataset_seed: int,
+    pijepa: bool = False,
+    compile_rollout: bool = False,
     progress: bool = True,
 ) -> dict:
     config = PlanCastConfig.from_run(out)
@@ -135,6 +139,8 @@ def run(
 
     rows = [(n, None, None) for n in samples]  # Octo, per N_pi
     rows += [(n, s, c) for n in samples for s in SOURCES for c in PLAN_COSTS]
+    closed_loop_cost = context.setup.budget.closed_loop_plan_cost
+    rows += [(n, "PiJEPA", closed_loop_cost) for n in samples] if pijepa else []
     table = []
     bar = progress_bar(total=len(rows), desc="closed-loop ceiling", disable=not progress)
     for n_pi, source, plan_cost in rows:
@@ -142,6 +148,13 @@ def run(
         prior = PolicyPrior(policy, normalizer=normalizer)
         if source is None:
             planner = OctoBaseline(prior=prior, horizon=horizon, generator=generator)
+        elif source == "PiJEPA":
+            wm_env = JEPAWorldModelEnv(
+                predictor=predictor, plan_cost=plan_cost, compile_rollout=compile_rollout
+            )
+            planner = PolicyPriorMPPIPlanner(
+                wm_env, prior=prior, config=context.mppi, generator=generator
+            )
         else:
             planner = OctoWMBaseline(
                 score(source, plan_cost), prior=prior, horizon=horizon, generator=generator
@@ -162,8 +175,8 @@ def run(
         )["method"]
         table.append(
             {
-                "method": "Octo" if source is None else "Octo-WM",
-                "score": source or "",
+                "method": {None: "Octo", "PiJEPA": "PiJEPA"}.get(source, "Octo-WM"),
+                "score": "world model" if source == "PiJEPA" else source or "",
                 "plan_cost": plan_cost or "",
                 "samples": n_pi,
                 "success_rate": float(result.success.float().mean()),
@@ -206,6 +219,10 @@ def main(argv: list[str] | None = None) -> int:
         "--behaviours", nargs="*", default=None, choices=BEHAVIOURS, help="task behaviours"
     )
     p.add_argument("--dataset-seed", type=int, default=7, help="generator seed of the worlds")
+    p.add_argument("--pijepa", action="store_true", help="add PiJEPA's own closed loop per N_pi")
+    p.add_argument(
+        "--compile-rollout", action="store_true", help="PiJEPA scores through the compiled rollout"
+    )
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--json", default=None, help="default: OUT/closed_loop_ceiling.json")
     p.add_argument("--no-progress", dest="progress", action="store_false")
@@ -222,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
         samples=a.samples,
         behaviours=a.behaviours,
         dataset_seed=a.dataset_seed,
+        pijepa=a.pijepa,
+        compile_rollout=a.compile_rollout,
         progress=a.progress,
     )
     print(f"{result['tasks']} tasks, worlds of generator seed {a.dataset_seed}")

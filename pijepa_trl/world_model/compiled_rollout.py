@@ -64,11 +64,12 @@ class CompiledPlanRollout:
         2
     """
 
-    def __init__(self, model: FrameCausalPredictor) -> None:
+    def __init__(self, model: FrameCausalPredictor, *, backend="inductor") -> None:
         if not isinstance(model, FrameCausalPredictor):
             raise TypeError(f"model: expected a FrameCausalPredictor, found {type(model).__name__}")
         self.model = model
-        self._step = torch.compile(self._eager_step, fullgraph=True, dynamic=False)
+        # backend: torch.compile's (e.g. "aot_eager" to debug without a C++ compiler)
+        self._step = torch.compile(self._eager_step, fullgraph=True, dynamic=False, backend=backend)
         self.compiled = True
         """False once compilation failed (e.g. no C++ compiler): the eager step runs instead."""
 

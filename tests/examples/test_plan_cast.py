@@ -83,7 +83,7 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     ceiling = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "closed_loop_ceiling.py"), "--out", str(out)]
         + ["--tasks", "16", "--samples", "2", "--behaviours", "forward", "turn_left"]
-        + ["--no-progress"],
+        + ["--pijepa", "--no-progress"],
         capture_output=True,
         text=True,
         timeout=600,
@@ -94,7 +94,8 @@ def test_plan_cast_smoke_then_cached(tmp_path):
         (score, cost)
         for score in ("world model", "true latents", "true poses")
         for cost in ("terminal", "min")
-    ]
+    ] + [("world model", "min")]
+    assert rows[-1]["method"] == "PiJEPA"
     assert all(0 <= r["success_rate"] <= 1 and r["samples"] == 2 for r in rows)
     assert "| Octo-WM | true poses | min | 2 |" in ceiling.stdout
     # Tuning on worlds of another generator seed: its own seed is refused, a variant is scored.

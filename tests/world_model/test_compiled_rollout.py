@@ -132,13 +132,13 @@ def test_a_failed_compilation_falls_back_to_the_eager_step(monkeypatch):
 
 
 def test_one_graph_serves_every_batch_size_and_both_kinds_of_rollout():
-    from torch._dynamo.utils import counters
+    from torch._dynamo.testing import CompileCounter
 
     predictor = make_predictor(window=W, depth=1, seed=7).requires_grad_(False).eval()
-    rollout = CompiledPlanRollout(predictor)
-    before = counters["stats"]["unique_graphs"]
+    counter = CompileCounter()  # a backend that counts the graphs it is given
+    rollout = CompiledPlanRollout(predictor, backend=counter)
     for batch, cached in ((4, 2), (9, 2), (1, 1), (6, 0)):
         latent, actions, cache, goal = _inputs(predictor, batch, cached, seed=batch)
         assert rollout(latent, actions, cache, goal).shape == (batch, actions.shape[1])
         assert rollout(latent, actions, cache).shape == latent.shape
-    assert counters["stats"]["unique_graphs"] - before == 1
+    assert counter.frame_count == 1
