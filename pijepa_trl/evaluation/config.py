@@ -81,7 +81,9 @@ class Budget:
     """Score world-model candidates through the ``torch.compile``'d rollout
     (``JEPAWorldModelEnv(compile_rollout=True)``): about 1.4x faster per rollout on one
     thread, costs within 1e-5 relative of the eager rollout; each evaluation worker
-    compiles once (about 20 s cold, 3-4 s from inductor's disk cache). Off by default:
+    compiles once (about 40 s cold with both workers compiling at once, 3-4 s from
+    inductor's disk cache). Measured on the seed-0 evaluation: 268.6 s eager, 215.9 s
+    (warm cache), 260.1 s (cold), the same results to the last digit. Off by default:
     the README's numbers are the eager rollout's."""
 
     def __post_init__(self) -> None:

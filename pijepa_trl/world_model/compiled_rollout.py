@@ -19,9 +19,10 @@ per step, 4 ms of a 16 ms rollout; an in-graph ``index_copy_`` into the ring is
 lowered to a copy of the whole ring, worse still.)
 
 Measured (``benchmarks/bench_planner.py --compile``, 2 cores): the MPPI stage
-108 -> 65.5 ms, 1.65x; one thread, 64 candidates, an 8-step rollout 59 -> 42 ms.
+108 -> 65.5 ms and 100 -> 67 ms in two runs (1.5-1.65x); one thread, 64
+candidates, an 8-step rollout 59 -> 42 ms.
 
-Cost. The first call compiles (12-20 s on 2 cores for the default predictor);
+Cost. The first call compiles (12-22 s on 2 cores for the default predictor);
 inductor's on-disk graph cache (``TORCHINDUCTOR_CACHE_DIR``, by default a folder
 under the system's temp dir) makes a later process's first call about 3-4 s.
 On CPU inductor needs a C++ compiler on the PATH.
@@ -68,7 +69,7 @@ class CompiledPlanRollout:
         if not isinstance(model, FrameCausalPredictor):
             raise TypeError(f"model: expected a FrameCausalPredictor, found {type(model).__name__}")
         self.model = model
-        # backend: torch.compile's (e.g. "aot_eager" to debug without a C++ compiler)
+        # backend: torch.compile's ("aot_eager" debugs without a C++ compiler; tests count graphs)
         self._step = torch.compile(self._eager_step, fullgraph=True, dynamic=False, backend=backend)
         self.compiled = True
         """False once compilation failed (e.g. no C++ compiler): the eager step runs instead."""

@@ -78,7 +78,7 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         compile_rollout: run that inference rollout through a ``torch.compile``'d step
             (:class:`~pijepa_trl.world_model.compiled_rollout.CompiledPlanRollout`): about
             1.5x faster on a CPU, costs within 1e-5 relative of the eager rollout (tested),
-            but the first call compiles (about 20 s on 2 cores; 3-4 s once inductor's
+            but the first call compiles (12-22 s on 2 cores; 3-4 s once inductor's
             on-disk cache holds the graph). Off by default.
         plan_cost: "terminal" (default): the paper's eq. plan_cost, the latent distance
             to the goal after the H-th action, where the open-loop protocol scores the
