@@ -281,23 +281,26 @@ def run(args: argparse.Namespace) -> dict:
     state16 = env.reset(obs16.select(keys.LATENT_CONTEXT, keys.ACTION_CONTEXT, keys.GOAL_LATENT))
     states = [state16[i : i + 1] for i in range(episodes)]
 
-    ours = PolicyPriorMPPIPlanner(
-        env, prior=GaussianPrior(), config=cfg, generator=torch.Generator(device).manual_seed(0)
-    )
+    def our_planner(**rollout) -> PolicyPriorMPPIPlanner:
+        """Our planner, seed 0, on the benchmark's env or on one scoring through ``rollout``
+        (``JEPAWorldModelEnv`` options: the autograd or the compiled rollout)."""
+        scorer = env
+        if rollout:
+            scorer = JEPAWorldModelEnv(
+                predictor=env.predictor,
+                device=device,
+                candidate_chunk=env.candidate_chunk,
+                **rollout,
+            )
+        generator = torch.Generator(device).manual_seed(0)
+        return PolicyPriorMPPIPlanner(
+            scorer, prior=GaussianPrior(), config=cfg, generator=generator
+        )
+
+    ours = our_planner()
     # the same planner scoring through the per-step autograd rollout (the path before the
     # inference rollout): what the fast path gains, same seed, same plans
-    slow_env = JEPAWorldModelEnv(
-        predictor=env.predictor,
-        device=device,
-        candidate_chunk=env.candidate_chunk,
-        fast_rollout=False,
-    )
-    ours_autograd = PolicyPriorMPPIPlanner(
-        slow_env,
-        prior=GaussianPrior(),
-        config=cfg,
-        generator=torch.Generator(device).manual_seed(0),
-    )
+    ours_autograd = our_planner(fast_rollout=False)
     theirs = MPPIPlanner(
         env,
         RolloutAdvantage(terminal=True),
@@ -330,18 +333,7 @@ def run(args: argparse.Namespace) -> dict:
     fns = {}
     compiled = {}
     if args.compile:
-        compiled_env = JEPAWorldModelEnv(
-            predictor=env.predictor,
-            device=device,
-            candidate_chunk=env.candidate_chunk,
-            compile_rollout=True,
-        )
-        ours_compiled = PolicyPriorMPPIPlanner(
-            compiled_env,
-            prior=GaussianPrior(),
-            config=cfg,
-            generator=torch.Generator(device).manual_seed(0),
-        )
+        ours_compiled = our_planner(compile_rollout=True)
         start = time.perf_counter()
         ours_compiled(state1.clone(False))
         compiled["first_compiled_plan_s"] = time.perf_counter() - start

@@ -83,8 +83,10 @@ class Budget:
     thread, costs within 1e-5 relative of the eager rollout; each evaluation worker
     compiles once (about 40 s cold with both workers compiling at once, 3-4 s from
     inductor's disk cache). Measured on the seed-0 evaluation: 268.6 s eager, 215.9 s
-    (warm cache), 260.1 s (cold), the same results to the last digit. Off by default:
-    the README's numbers are the eager rollout's."""
+    (warm cache), 260.1 s (cold); ``results.md`` the same to its printed digits, while
+    ``summary.json``'s unrounded closed-loop distances move in the 4th digit (PiJEPA's
+    final distance 0.2312 vs 0.2315: rounding grows over a closed loop's steps). Off by
+    default: the README's numbers are the eager rollout's."""
 
     def __post_init__(self) -> None:
         for name in (

@@ -136,7 +136,7 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         if not isinstance(compile_rollout, bool):
             raise TypeError(f"compile_rollout: expected a bool, found {compile_rollout!r}")
         self.compile_rollout = compile_rollout
-        self._compiled = None  # the CompiledPlanRollout, built on first use
+        self._compiled: CompiledPlanRollout | None = None
         if plan_cost not in PLAN_COSTS:
             raise ValueError(f"plan_cost: expected one of {PLAN_COSTS}, found {plan_cost!r}")
         self.plan_cost = plan_cost
@@ -336,7 +336,7 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         return torch.cat(outs).reshape(*batch, N, *tail)
 
     def _compiled_rollout(self, *args) -> torch.Tensor:
-        if self._compiled is None or self._compiled.model is not self.predictor:
+        if self._compiled is None:  # built on first use: compiling costs seconds
             self._compiled = CompiledPlanRollout(self.predictor)
         return self._compiled(*args)
 
