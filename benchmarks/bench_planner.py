@@ -34,6 +34,8 @@ With ``--compile``, the same planner scoring through the compiled rollout
 ``peak_fraction_compiled``, ``vs_torchrl_compiled`` (same targets) and
 ``compiled_speedup`` (eager MPPI stage / compiled); ``setup`` records the first
 compiled plan's time (compilation included: cold, or from inductor's disk cache).
+``--compile-steps K`` compiles graphs of K steps (``compile_rollout=K``; default 1,
+8 = the plan's whole horizon in one graph, minutes to compile cold).
 That the compiled plans equal the eager ones is tested
 (``tests/world_model/test_compiled_rollout.py``), not measured here: the models
 here are untrained.
@@ -51,7 +53,7 @@ time (meaningful with ``--threads 1``), for shared machines.
 
 Usage:
     python benchmarks/bench_planner.py [--json PATH] [--repeats 5] [--threads N] [--device cpu]
-        [--tiny] [--latents NxD] [--predictor {default,paper}] [--compile]
+        [--tiny] [--latents NxD] [--predictor {default,paper}] [--compile [--compile-steps K]]
 """
 
 from __future__ import annotations
@@ -333,7 +335,7 @@ def run(args: argparse.Namespace) -> dict:
     fns = {}
     compiled = {}
     if args.compile:
-        ours_compiled = our_planner(compile_rollout=True)
+        ours_compiled = our_planner(compile_rollout=args.compile_steps)
         start = time.perf_counter()
         ours_compiled(state1.clone(False))
         compiled["first_compiled_plan_s"] = time.perf_counter() - start
@@ -452,6 +454,7 @@ def run(args: argparse.Namespace) -> dict:
             "candidate_chunk": env.candidate_chunk,
             "kv_vs_uncached_max_abs_diff": float(diff),
             "compile": args.compile,
+            "compile_steps": args.compile_steps if args.compile else None,
             **compiled,
         },
     }
@@ -540,7 +543,16 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also time the planner on the torch.compile'd rollout (compiles on first use)",
     )
+    parser.add_argument(
+        "--compile-steps",
+        type=int,
+        default=1,
+        help="with --compile: steps per compiled graph (1: seconds to compile; 8: the "
+        "whole plan, faster, minutes to compile)",
+    )
     args = parser.parse_args(argv)
+    if args.compile_steps < 1:
+        parser.error(f"--compile-steps: expected >= 1, found {args.compile_steps}")
     if args.candidate_chunk not in ("auto", "none") and not (
         args.candidate_chunk.isdigit() and int(args.candidate_chunk) > 0
     ):

@@ -75,11 +75,13 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
             needed; False always runs the per-step autograd rollout
             (:meth:`FrameCausalPredictor.iter_rollout`). Costs agree within 1e-5
             (relative) and plans within 1e-5 (tested).
-        compile_rollout: run that inference rollout through a ``torch.compile``'d step
-            (:class:`~pijepa_trl.world_model.compiled_rollout.CompiledPlanRollout`): about
-            1.5x faster on a CPU, costs within 1e-5 relative of the eager rollout (tested),
-            but the first call compiles (12-22 s on 2 cores; 3-4 s once inductor's
-            on-disk cache holds the graph). Off by default.
+        compile_rollout: run that inference rollout through ``torch.compile``'d graphs
+            (:class:`~pijepa_trl.world_model.compiled_rollout.CompiledPlanRollout`), costs
+            within 1e-5 relative of the eager rollout (tested). True (or 1): one-step
+            graphs, about 1.5x faster on a CPU, the first call compiling for 12-22 s on 2
+            cores (3-4 s once inductor's on-disk cache holds the graph). An int k > 1:
+            k-step graphs (k = the plan's H: about 2x faster than eager, compiled in about
+            2 minutes, 8 s from the disk cache). False (default): eager.
         plan_cost: "terminal" (default): the paper's eq. plan_cost, the latent distance
             to the goal after the H-th action, where the open-loop protocol scores the
             plan. "min": the smallest distance over the H predicted frames, for
@@ -109,7 +111,7 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         candidate_chunk: int | None = 64,
         fast_rollout: bool = True,
         plan_cost: PlanCost = "terminal",
-        compile_rollout: bool = False,
+        compile_rollout: bool | int = False,
     ) -> None:
         if not isinstance(predictor, FrameCausalPredictor):
             raise TypeError(
@@ -133,8 +135,11 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         if not isinstance(fast_rollout, bool):
             raise TypeError(f"fast_rollout: expected a bool, found {fast_rollout!r}")
         self.fast_rollout = fast_rollout
-        if not isinstance(compile_rollout, bool):
-            raise TypeError(f"compile_rollout: expected a bool, found {compile_rollout!r}")
+        if not isinstance(compile_rollout, int) or compile_rollout < 0:
+            raise TypeError(
+                f"compile_rollout: expected a bool or a number of steps per graph >= 1, "
+                f"found {compile_rollout!r}"
+            )
         self.compile_rollout = compile_rollout
         self._compiled: CompiledPlanRollout | None = None
         if plan_cost not in PLAN_COSTS:
@@ -337,7 +342,8 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
 
     def _compiled_rollout(self, *args) -> torch.Tensor:
         if self._compiled is None:  # built on first use: compiling costs seconds
-            self._compiled = CompiledPlanRollout(self.predictor)
+            steps = 1 if self.compile_rollout is True else int(self.compile_rollout)
+            self._compiled = CompiledPlanRollout(self.predictor, steps_per_graph=steps)
         return self._compiled(*args)
 
     def candidate_costs(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:

@@ -92,13 +92,25 @@ def test_paper_sized_predictor():
 
 
 def test_bench_planner_compile(tmp_path):
-    """``--compile`` times the planner on the compiled rollout beside the eager one."""
+    """``--compile`` times the planner on the compiled rollout beside the eager one
+    (here through 2-step graphs)."""
     out = tmp_path / "bench.json"
-    proc = _run(out, "--tiny", "--compile")
+    proc = _run(out, "--tiny", "--compile", "--compile-steps", "2")
     assert proc.returncode == 0, proc.stderr[-2000:]
     result = json.loads(out.read_text())
     ratios, times = result["ratios"], result["times_ms"]
     assert {"peak_fraction_compiled", "vs_torchrl_compiled", "compiled_speedup"} <= set(ratios)
     assert abs(ratios["compiled_speedup"] - times["ours_mppi"] / times["ours_mppi_compiled"]) < 1e-6
     assert result["setup"]["compile"] and result["setup"]["first_compiled_plan_s"] > 0
+    assert result["setup"]["compile_steps"] == 2
     assert "first compiled plan" in proc.stdout
+
+
+def test_bad_compile_steps_is_a_one_line_error(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_planner.py"), "--compile-steps", "0"],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2
+    assert "error: --compile-steps: expected >= 1, found 0" in proc.stderr

@@ -96,8 +96,14 @@ def test_compiled_env_gives_the_eager_env_costs_and_plans(predictor):
 def test_bad_arguments(predictor, compiled):
     with pytest.raises(TypeError, match="compile_rollout"):
         JEPAWorldModelEnv(predictor=predictor, compile_rollout="yes")
+    with pytest.raises(TypeError, match="compile_rollout"):
+        JEPAWorldModelEnv(predictor=predictor, compile_rollout=-2)
     with pytest.raises(TypeError, match="FrameCausalPredictor"):
         CompiledPlanRollout(torch.nn.Linear(2, 2))
+    with pytest.raises(ValueError, match="steps_per_graph: expected >= 1, found 0"):
+        CompiledPlanRollout(predictor, steps_per_graph=0)
+    with pytest.raises(TypeError, match="steps_per_graph: expected an int"):
+        CompiledPlanRollout(predictor, steps_per_graph=2.0)
     latent, actions, cache, goal = _inputs(predictor, 2, 2)
     too_long = torch.cat((cache, cache), dim=-2)  # 4 cached frames, w - 1 = 2
     with pytest.raises(ValueError, match="at most w-1=2 frames"):
@@ -142,3 +148,79 @@ def test_one_graph_serves_every_batch_size_and_both_kinds_of_rollout():
         assert rollout(latent, actions, cache, goal).shape == (batch, actions.shape[1])
         assert rollout(latent, actions, cache).shape == latent.shape
     assert counter.frame_count == 1
+
+
+@pytest.fixture(scope="module")
+def shallow():
+    return make_predictor(window=W, depth=1, seed=8).requires_grad_(False).eval()
+
+
+@pytest.mark.parametrize("cached_frames", [0, 1, 2])
+def test_multi_step_graphs_match_the_eager_rollout(shallow, cached_frames):
+    """4-step graphs on 6-step rollouts: one 4-step call, then two one-step calls; the
+    frames made inside a graph and those passed between calls are both attended to."""
+    rollout = _multi_step(shallow)
+    latent, actions, cache, goal = _inputs(shallow, 5, cached_frames, seed=9)
+    with torch.no_grad():
+        ref_costs = plan_rollout(shallow, latent, actions, cache, goal=goal)
+        ref_final = plan_rollout(shallow, latent, actions, cache)
+    torch.testing.assert_close(
+        rollout(latent, actions, cache, goal), ref_costs, rtol=1e-5, atol=1e-6
+    )
+    torch.testing.assert_close(rollout(latent, actions, cache), ref_final, rtol=1e-5, atol=1e-6)
+    # a horizon shorter than a graph runs one-step graphs only
+    torch.testing.assert_close(
+        rollout(latent, actions[:, :3], cache, goal), ref_costs[:, :3], rtol=1e-5, atol=1e-6
+    )
+
+
+_MULTI: dict = {}
+
+
+def _multi_step(predictor) -> CompiledPlanRollout:
+    """One 4-step rollout per predictor for the module (each compilation costs seconds)."""
+    key = id(predictor)
+    if key not in _MULTI:
+        _MULTI[key] = CompiledPlanRollout(predictor, steps_per_graph=4)
+    return _MULTI[key]
+
+
+def test_multi_step_rollouts_use_two_graphs_for_every_batch_size():
+    """A k-step graph and the one-step graph of the remainder, whatever the batch,
+    the cached frames or the kind of rollout."""
+    from torch._dynamo.testing import CompileCounter
+
+    predictor = make_predictor(window=W, depth=1, seed=10).requires_grad_(False).eval()
+    counter = CompileCounter()
+    rollout = CompiledPlanRollout(predictor, steps_per_graph=4, backend=counter)
+    for batch, cached in ((4, 2), (9, 2), (1, 1), (6, 0)):
+        latent, actions, cache, goal = _inputs(predictor, batch, cached, seed=batch)
+        assert rollout(latent, actions, cache, goal).shape == (batch, actions.shape[1])
+        assert rollout(latent, actions, cache).shape == latent.shape
+    assert counter.frame_count == 2
+
+
+def test_an_env_with_whole_horizon_graphs_gives_the_eager_costs(shallow):
+    eager = JEPAWorldModelEnv(predictor=shallow)
+    fast = JEPAWorldModelEnv(predictor=shallow, compile_rollout=4)
+    state = eager.reset(latent_observation((2,), window=W, tokens=N_TOK, dim=DIM, seed=11))
+    actions = torch.rand(2, 5, 4, 4, generator=torch.Generator().manual_seed(12)) * 2 - 1
+    fast._compiled = _multi_step(shallow)  # the module's compiled graphs
+    with torch.no_grad():
+        torch.testing.assert_close(
+            fast.step_costs(state, actions), eager.step_costs(state, actions), rtol=1e-5, atol=1e-6
+        )
+    assert fast._compiled.steps_per_graph == 4
+
+
+def test_many_rollouts_in_one_process_stay_under_dynamos_recompile_limit():
+    """Dynamo allows 8 graphs per code object; each rollout compiles its own copy."""
+    from torch._dynamo.testing import CompileCounter
+
+    predictor = make_predictor(window=W, depth=1, seed=13).requires_grad_(False).eval()
+    latent, actions, cache, goal = _inputs(predictor, 3, 2, seed=14)
+    counter = CompileCounter()
+    for _ in range(10):
+        rollout = CompiledPlanRollout(predictor, steps_per_graph=4, backend=counter)
+        assert rollout(latent, actions, cache, goal).shape == (3, actions.shape[1])
+    assert counter.frame_count == 20
