@@ -14,7 +14,7 @@ and an H-step rollout runs H // k calls of it (and, when k does not divide H,
 the remaining steps through a one-step graph). Keys and values are kept per
 frame: the graph takes those of the w-1 frames before its first step (zeros and
 a -inf mask for frames that do not exist yet, so the first steps of an episode
-share the graph) and returns those of the frames it made, so no cache is
+share the graph) and returns those of the last w-1 frames it made, so no cache is
 concatenated, shifted or copied; attention over [past frames, current frame] is
 one softmax computed in parts. (Measured alternatives: concatenating and
 shifting the cache inside the graph costs a full copy of it per step, 4 ms of a
@@ -23,11 +23,11 @@ the whole ring, worse still.)
 
 Measured on 2 cores (Xeon, AVX-512), the embedded default, 32 candidates, 8 steps:
 
-| steps per graph | rollout | first call, cold | first call, warm disk cache |
-|---|---|---|---|
-| eager (``plan_rollout``) | ~25 ms | | |
-| 1 (the default) | ~15 ms | 12-22 s | 3-4 s |
-| 8 (the whole plan horizon) | ~11 ms | about 2 min | about 8 s |
+| steps per graph | rollout | MPPI stage (J=4) | first call, cold | from the disk cache |
+|---|---|---|---|---|
+| eager (``plan_rollout``) | 24-26 ms | 93-119 ms | | |
+| 1 (``compile_rollout=True``) | 15-17 ms | 65.5-67 ms | 12-22 s | 3-4 s |
+| 8 (the whole plan horizon) | 11-13 ms | 57-65 ms | 65-115 s | about 11 s |
 
 ``benchmarks/bench_planner.py --compile [--compile-steps 8]`` measures the
 MPPI stage. Inductor's on-disk graph cache (``TORCHINDUCTOR_CACHE_DIR``, by

@@ -80,8 +80,9 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
             within 1e-5 relative of the eager rollout (tested). True (or 1): one-step
             graphs, about 1.5x faster on a CPU, the first call compiling for 12-22 s on 2
             cores (3-4 s once inductor's on-disk cache holds the graph). An int k > 1:
-            k-step graphs (k = the plan's H: about 2x faster than eager, compiled in about
-            2 minutes, 8 s from the disk cache). False (default): eager.
+            k-step graphs (k = the plan's H: an MPPI stage 1.6-1.8x faster than eager,
+            compiled in 1-2 minutes, about 11 s from the disk cache). False (default):
+            eager.
         plan_cost: "terminal" (default): the paper's eq. plan_cost, the latent distance
             to the goal after the H-th action, where the open-loop protocol scores the
             plan. "min": the smallest distance over the H predicted frames, for
