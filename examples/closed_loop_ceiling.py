@@ -13,7 +13,7 @@ replan every step) under three scores of a candidate:
 each with the paper's terminal cost (the H-th step only) and with ``"min"``
 (the best of the H steps, ``JEPAWorldModelEnv(plan_cost="min")``), for every
 ``--samples`` N_pi. Octo (the policy alone) is the reference row; ``--pijepa``
-adds PiJEPA itself per N_pi (the run's MPPI settings and closed-loop plan cost;
+adds PiJEPA itself per N_pi (the run's closed-loop MPPI settings and plan cost;
 ``--compile-rollout`` scores through the compiled rollout). Tasks come
 from the validation worlds of ``--dataset-seed``: by default 7, worlds no
 model of the run trained on and no table of the run reports, so that choices
@@ -153,7 +153,7 @@ def run(
                 predictor=predictor, plan_cost=plan_cost, compile_rollout=compile_rollout
             )
             planner = PolicyPriorMPPIPlanner(
-                wm_env, prior=prior, config=context.mppi, generator=generator
+                wm_env, prior=prior, config=context.closed_loop_mppi, generator=generator
             )
         else:
             planner = OctoWMBaseline(

@@ -19,6 +19,7 @@ from pijepa_trl.data.cast import CastConfig
 from pijepa_trl.data.gnm import GNMConfig
 from pijepa_trl.encoders import available_encoders
 from pijepa_trl.evaluation.methods import METHODS
+from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.policy.train import PolicyTrainingConfig
 from pijepa_trl.training import TrainerConfig
 from pijepa_trl.world_model.config import PredictorConfig
@@ -34,6 +35,10 @@ ENCODERS = {"navworld": "navworld", "dinov2": "dinov2_vits14", "vjepa2": "vjepa2
 #: candidates (TD-MPC2), let the policy's spread set the search width (sigma clamped to
 #: [0.01, 1] instead of [0.01, 0.05]), and sample only headings the robot can do.
 MAIN_JOB_MPPI = {"keep_prior_samples": True, "std_max": 1.0, "heading_on_circle": True}
+#: The closed loop's further departure, chosen on the same tuning worlds (README, "What
+#: limits planning"): keep the previous control step's plan, one step on, among the
+#: candidates (MPC's warm start, beside the policy's samples).
+MAIN_JOB_CLOSED_LOOP_MPPI = {"keep_previous_plan": True}
 
 
 @dataclass
@@ -68,6 +73,9 @@ class Budget:
     (``examples/closed_loop_ceiling.py``, README "What limits planning") "min" succeeded
     at least as often as "terminal" in every row, by 0.03 to 0.05 with the world model
     and 0.03 to 0.13 with true latents or poses."""
+    closed_loop_mppi: dict = field(default_factory=lambda: dict(MAIN_JOB_CLOSED_LOOP_MPPI))
+    """Overrides of ``mppi`` for the closed loop's planners only, as JSON (``{}``: the
+    open loop's settings; the default is :data:`MAIN_JOB_CLOSED_LOOP_MPPI`)."""
     closed_loop_parts: int = 2
     """Units the closed loop of each MPPI-based method is split into (whole rounds of 16
     tasks each, run by separate workers; the tasks and outcomes are those of one unit)."""
@@ -114,6 +122,19 @@ class Budget:
                 f"closed_loop_plan_cost: expected one of {PLAN_COSTS}, "
                 f"found {self.closed_loop_plan_cost!r}"
             )
+        fields = {f.name for f in dataclasses.fields(MPPIConfig)}
+        for name in ("mppi", "closed_loop_mppi"):
+            value = getattr(self, name)
+            if not isinstance(value, dict):
+                raise ValueError(
+                    f"{name}: expected a JSON object of MPPIConfig fields, found {value!r}"
+                )
+            unknown = sorted(set(value) - fields)
+            if unknown:
+                raise ValueError(
+                    f"{name}: unknown MPPIConfig fields {unknown}; expected some of {sorted(fields)}"
+                )
+        MPPIConfig(**{**self.mppi, **self.closed_loop_mppi})  # checks the values
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")
         self.seeds = tuple(int(s) for s in self.seeds)

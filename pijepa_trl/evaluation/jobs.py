@@ -426,6 +426,8 @@ def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
         inputs.update(episodes=budget.closed_loop_episodes)
         if WORLD_MODEL in needs:
             inputs.update(plan_cost=budget.closed_loop_plan_cost)
+        if unit[1] in MPPI_METHODS and budget.closed_loop_mppi:
+            inputs["closed_loop_mppi"] = dict(sorted(budget.closed_loop_mppi.items()))
     else:
         inputs.update(report_starts=budget.report_starts)
     blob = json.dumps(inputs, sort_keys=True, default=str).encode()
@@ -565,6 +567,12 @@ class EvaluationContext:
         return MPPIConfig(**self.setup.budget.mppi)
 
     @cached_property
+    def closed_loop_mppi(self) -> MPPIConfig:
+        """The closed loop's MPPI settings: ``mppi`` with ``closed_loop_mppi``'s overrides."""
+        budget = self.setup.budget
+        return MPPIConfig(**{**budget.mppi, **budget.closed_loop_mppi})
+
+    @cached_property
     def methods(self) -> Methods:
         """Every method by name (both models loaded), and the timed policy wrapper."""
         by_name, timed_policy = build_methods(
@@ -582,12 +590,14 @@ class EvaluationContext:
     def _one_method(self) -> dict:
         return {}
 
-    def method(self, name: str, *, plan_cost: PlanCost = "terminal"):
+    def method(self, name: str, *, plan_cost: PlanCost = "terminal", closed_loop: bool = False):
         """One method, built from the models it needs only (loading them if needed).
 
-        ``plan_cost``: how its world model scores candidates (``JEPAWorldModelEnv``).
+        ``plan_cost``: how its world model scores candidates (``JEPAWorldModelEnv``);
+        ``closed_loop``: with :attr:`closed_loop_mppi` instead of :attr:`mppi`.
         """
-        if (name, plan_cost) not in self._one_method:
+        key = (name, plan_cost, closed_loop)
+        if key not in self._one_method:
             needs = SPECS[name].needs
             wm_env = (
                 JEPAWorldModelEnv(
@@ -603,11 +613,11 @@ class EvaluationContext:
                 policy=self.policy if POLICY in needs else None,
                 wm_normalizer=self.normalizer,
                 generator=self.generator,
-                mppi=self.mppi,
+                mppi=self.closed_loop_mppi if closed_loop else self.mppi,
                 names=(name,),
             )
-            self._one_method[name, plan_cost] = built[name]
-        return self._one_method[name, plan_cost]
+            self._one_method[key] = built[name]
+        return self._one_method[key]
 
     @property
     def context_frames(self) -> int:
@@ -700,7 +710,9 @@ class EvaluationContext:
         todo = range(rounds) if part is None else part_rounds(*part, rounds)
         env = self.closed_loop_env(batch)
         planner = ClosedLoopPlanner(
-            planner=self.method(name, plan_cost=setup.budget.closed_loop_plan_cost),
+            planner=self.method(
+                name, plan_cost=setup.budget.closed_loop_plan_cost, closed_loop=True
+            ),
             encoder=self.wm_encoder,
             normalizer=normalizer,
             context=self.context_frames,

@@ -57,6 +57,14 @@ class MPPIConfig:
     candidates of every iteration, scored once (TD-MPC2's ``num_pi_trajs``). The
     paper's Algorithm 1 (False) only fits a Gaussian to them, which can lose the
     best one when sigma is clamped small."""
+    keep_previous_plan: bool = False
+    """For closed-loop replanning: keep the previous control step's plan (``keys.PLAN``
+    in the input, as :class:`~pijepa_trl.planners.closed_loop.ClosedLoopPlanner` and
+    torchrl rollouts carry it), shifted by one step with its last action repeated,
+    among the candidates of every iteration, scored once; where there is none (the
+    first step, rows flagged ``keys.IS_INIT``, an open-loop call) the prior's mean
+    takes its place. MPC's usual warm start, here beside the prior rather than
+    instead of it."""
     heading_on_circle: bool = False
     """Put each sampled step's (sin, cos) back on the unit circle before scoring
     (:class:`~pijepa_trl.planners.projection.HeadingOnCircle`; needs the world

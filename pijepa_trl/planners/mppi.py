@@ -30,7 +30,8 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
     1. :meth:`init_distribution`: (mu^0, sigma^0) from the prior, sigma clamped
        to ``[std_min, std_max]``;
        with ``config.keep_prior_samples``, the prior's own samples (the policy's
-       N_pi chunks) are scored once and join the candidates of every iteration;
+       N_pi chunks) are scored once and join the candidates of every iteration,
+       and so does, with ``config.keep_previous_plan``, :meth:`previous_plan`;
     2. J times: :meth:`sample` N candidates ``clamp(mu + sigma * eps, -1, 1)``,
        :meth:`score` them (terminal latent distance to the goal),
        :meth:`elites` (top-K lowest costs and their weights
@@ -41,7 +42,7 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
 
     Diagnostics go under ``("planner", ...)`` in the input TensorDict:
     ``keys.PLAN`` (*B, H, *S), ``keys.PLAN_MEAN``, ``keys.PLAN_STD``,
-    ``keys.PLAN_COSTS`` (*B, J, N) (N + M with kept prior samples, first), ``keys.PLAN_COST`` (*B,),
+    ``keys.PLAN_COSTS`` (*B, J, N) (M + N with M kept candidates, first), ``keys.PLAN_COST`` (*B,),
     ``keys.PRIOR_MEAN`` and ``keys.PRIOR_STD`` (*B, H, *S).
 
     ``td`` may be an observation rather than an env state: when it lacks some of
@@ -131,6 +132,29 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
             samples = samples.clamp(cfg.action_low, cfg.action_high)
         return PriorOutput(mean=mean, std=std, samples=samples)
 
+    def previous_plan(self, td: TensorDictBase, fallback: torch.Tensor) -> torch.Tensor:
+        """(*B, 1, H, A): the previous control step's plan (``td``'s ``keys.PLAN``) shifted
+        by one step, its last action repeated. Where there is none (no plan in ``td``: the
+        first step; rows flagged ``keys.IS_INIT``: an episode starts) it is ``fallback``
+        (*B, H, A), the prior's mean, so every step keeps the same number of candidates."""
+        previous = td.get(keys.PLAN, None)
+        if previous is None:
+            return fallback.unsqueeze(-3)
+        batch, cfg = td.batch_size, self.config
+        expected = (*batch, cfg.horizon, *self.action_shape)
+        if tuple(previous.shape) != expected:
+            raise ValueError(
+                f"keep_previous_plan: expected the previous plan {keys.PLAN} of shape "
+                f"{expected} (*B, H, *S), found {tuple(previous.shape)}"
+            )
+        previous = previous.reshape(*fallback.shape).to(fallback)
+        shifted = torch.cat((previous[..., 1:, :], previous[..., -1:, :]), dim=-2)
+        start = td.get(keys.IS_INIT, None)
+        if start is not None:
+            start = start.reshape(*batch, -1).any(-1)[..., None, None]  # (*B, 1, 1)
+            shifted = torch.where(start, fallback, shifted)
+        return shifted.clamp(cfg.action_low, cfg.action_high).unsqueeze(-3)
+
     def sample(self, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
         """N candidates (*B, N, H, A) = clamp(mu + sigma * eps, low, high), eps ~ N(0, I)."""
         cfg = self.config
@@ -215,9 +239,14 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
         state = model_state(self.env, td)
         prior = self.init_distribution(td)
         mean, std = prior.mean, prior.std
+        # kept candidates (*B, M, H, A): scored once, candidates in every iteration
         kept = kept_costs = None
         if self.config.keep_prior_samples and prior.samples is not None:
-            kept = prior.samples  # (*B, M, H, A), scored once, candidates in every iteration
+            kept = prior.samples
+        if self.config.keep_previous_plan:
+            previous = self.previous_plan(td, prior.mean)
+            kept = previous if kept is None else torch.cat((kept, previous), dim=-3)
+        if kept is not None:
             kept_costs = self.score(state, kept)  # (*B, M)
         all_costs = []
         for _ in range(self.config.iterations):

@@ -301,3 +301,41 @@ def test_compile_rollout_reaches_the_world_model_env_and_the_fingerprints(tmp_pa
     context.__dict__["predictor"] = make_predictor(window=3)  # no checkpoint to load
     assert context.method("MPPI").env.compile_rollout
     assert context.method("MPPI", plan_cost="min").env.compile_rollout
+
+
+def test_closed_loop_mppi_overrides_reach_the_closed_loop_planners_only(tmp_path):
+    """``closed_loop_mppi`` (the main job: keep the previous plan): the closed loop's
+    MPPI-based units get it, in their planner and their fingerprint; the open loop and
+    Octo do not."""
+    from pijepa_trl.normalization import BoundsNormalizer
+    from tests.world_model.conftest import make_predictor
+
+    config = _config(tmp_path)
+    units = [
+        ("open_loop", "PiJEPA"),
+        ("closed_loop", "Octo", 0, 2),
+        ("closed_loop", "PiJEPA", 0, 2),
+    ]
+    base = {u: unit_fp(config, u) for u in units}
+    config.budget.closed_loop_mppi = {"keep_previous_plan": False, "iterations": 3}
+    assert {u for u in units if unit_fp(config, u) != base[u]} == {units[2]}
+    normalizer = BoundsNormalizer(-torch.ones(4), torch.ones(4))
+    config.interface = WorldModelInterface(3, normalizer.state_dict())
+    context = EvaluationContext(_setup(config))
+    context.__dict__["predictor"] = make_predictor(window=3)  # no checkpoint to load
+    closed = context.method("MPPI", plan_cost="min", closed_loop=True).config
+    assert (closed.iterations, closed.keep_previous_plan) == (3, False)
+    assert closed.num_samples == context.mppi.num_samples  # the rest comes from ``mppi``
+    assert context.method("MPPI").config.iterations == context.mppi.iterations
+
+
+def test_the_main_job_keeps_the_previous_plan_in_closed_loop_only():
+    budget = Budget()
+    assert budget.closed_loop_mppi == {"keep_previous_plan": True}
+    assert "keep_previous_plan" not in budget.mppi
+    with pytest.raises(
+        ValueError, match=r"closed_loop_mppi: unknown MPPIConfig fields \['keep_prevous_plan'\]"
+    ):
+        Budget(closed_loop_mppi={"keep_prevous_plan": True})
+    with pytest.raises(ValueError, match="closed_loop_mppi: expected a JSON object"):
+        Budget(closed_loop_mppi=[1])

@@ -234,6 +234,59 @@ def test_keep_prior_samples_never_loses_the_best_prior_sample(fast_env, keep):
         assert (out[keys.PLAN_COST] > good_cost).any()
 
 
+def _with_previous_plan(td, plan, start=None):
+    td = td.clone()
+    td.set(keys.PLAN, plan)
+    if start is not None:
+        td.set(keys.IS_INIT, start[:, None])
+    return td
+
+
+def test_keep_previous_plan_scores_the_shifted_plan_once(fast_env):
+    """Closed-loop warm start beside the prior: the previous plan, one step on."""
+    td = make_state(fast_env, (4,), goal_scale=0.02)
+    previous = torch.rand(4, 8, 2, generator=gen(5)) * 2 - 1
+    shifted = torch.cat((previous[:, 1:], previous[:, -1:]), dim=1)
+    cfg = MPPIConfig(keep_previous_plan=True, selection="best", iterations=2)
+    planner = PolicyPriorMPPIPlanner(fast_env, config=cfg, generator=gen())
+    out = planner(_with_previous_plan(td, previous))
+    shifted_cost = fast_env.candidate_costs(td, shifted[:, None])[:, 0]
+    assert out[keys.PLAN_COSTS].shape == (4, 2, cfg.num_samples + 1)
+    assert torch.allclose(out[keys.PLAN_COSTS][:, :, 0], shifted_cost[:, None].expand(4, 2))
+    assert (out[keys.PLAN_COST] <= shifted_cost + 1e-6).all()
+
+
+def test_keep_previous_plan_restarts_episodes_from_the_prior_mean(fast_env):
+    td = make_state(fast_env, (2,), goal_scale=0.02)
+    previous = torch.full((2, 8, 2), 0.7)
+    cfg = MPPIConfig(keep_previous_plan=True, iterations=1)
+    planner = PolicyPriorMPPIPlanner(fast_env, config=cfg, generator=gen())
+    out = planner(_with_previous_plan(td, previous, start=torch.tensor([True, False])))
+    zero_cost = fast_env.candidate_costs(td, torch.zeros(2, 1, 8, 2))[:, 0]  # the prior mean
+    shifted_cost = fast_env.candidate_costs(td, previous[:, None])[:, 0]  # constant: shift = itself
+    kept = out[keys.PLAN_COSTS][:, 0, 0]
+    assert torch.allclose(kept, torch.stack((zero_cost[0], shifted_cost[1])))
+
+
+def test_keep_previous_plan_without_a_plan_keeps_the_prior_mean(fast_env):
+    """The first step (no plan in the input): the prior mean is the kept candidate."""
+    td = make_state(fast_env, (3,), goal_scale=0.02)
+    cfg = MPPIConfig(keep_previous_plan=True, iterations=2)
+    out = PolicyPriorMPPIPlanner(fast_env, config=cfg, generator=gen(2))(td.clone())
+    zero_cost = fast_env.candidate_costs(td, torch.zeros(3, 1, 8, 2))[:, 0]
+    assert out[keys.PLAN_COSTS].shape == (3, 2, cfg.num_samples + 1)
+    assert torch.allclose(out[keys.PLAN_COSTS][:, :, 0], zero_cost[:, None].expand(3, 2))
+
+
+def test_keep_previous_plan_rejects_a_plan_of_another_shape(fast_env):
+    td = _with_previous_plan(make_state(fast_env, (2,)), torch.zeros(2, 5, 2))
+    planner = PolicyPriorMPPIPlanner(fast_env, config=MPPIConfig(keep_previous_plan=True))
+    with pytest.raises(
+        ValueError, match=r"expected the previous plan .* \(2, 8, 2\).*found \(2, 5, 2\)"
+    ):
+        planner(td)
+
+
 def test_heading_on_circle_keeps_candidates_on_the_unit_circle():
     from pijepa_trl.normalization import BoundsNormalizer
     from pijepa_trl.planners.testing import FastLinearLatentEnv
