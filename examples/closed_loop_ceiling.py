@@ -26,6 +26,8 @@ made from this table are not made on the validation split.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import sys
 from pathlib import Path
 
@@ -112,10 +114,13 @@ def run(
     dataset_seed: int,
     pijepa: bool = False,
     compile_rollout: bool = False,
+    closed_loop_mppi: dict | None = None,
     progress: bool = True,
 ) -> dict:
     config = PlanCastConfig.from_run(out)
     config.progress = False
+    if closed_loop_mppi is not None:  # instead of the run's own
+        config.budget = dataclasses.replace(config.budget, closed_loop_mppi=closed_loop_mppi)
     context = EvaluationContext(setup_of(config))
     predictor, normalizer, policy = context.models
     horizon, generator = context.mppi.horizon, context.generator
@@ -189,6 +194,7 @@ def run(
         "tasks": -(-tasks // CLOSED_LOOP_ROUND) * CLOSED_LOOP_ROUND,
         "dataset_seed": dataset_seed,
         "behaviours": behaviours,
+        "closed_loop_mppi": vars(context.closed_loop_mppi),
         "table": table,
     }
 
@@ -223,6 +229,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--compile-rollout", action="store_true", help="PiJEPA scores through the compiled rollout"
     )
+    p.add_argument(
+        "--closed-loop-mppi",
+        type=json.loads,
+        default=None,
+        help="PiJEPA rows: overrides of the run's MPPI settings, as JSON, instead of the "
+        "run's closed-loop ones (e.g. '{}': the open loop's)",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--json", default=None, help="default: OUT/closed_loop_ceiling.json")
     p.add_argument("--no-progress", dest="progress", action="store_false")
@@ -230,6 +243,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out)
     if a.tasks < 1 or a.threads < 1 or min(a.samples) < 1:
         p.error("--tasks, --threads and --samples: expected positive values")
+    if a.closed_loop_mppi is not None and not isinstance(a.closed_loop_mppi, dict):
+        p.error(f"--closed-loop-mppi: expected a JSON object, found {a.closed_loop_mppi!r}")
     if not (out / "summary.json").is_file():
         p.error(f"{out} holds no finished run: run examples/plan_cast.py --out {out} first")
     torch.set_num_threads(a.threads)
@@ -241,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         dataset_seed=a.dataset_seed,
         pijepa=a.pijepa,
         compile_rollout=a.compile_rollout,
+        closed_loop_mppi=a.closed_loop_mppi,
         progress=a.progress,
     )
     print(f"{result['tasks']} tasks, worlds of generator seed {a.dataset_seed}")

@@ -83,13 +83,15 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     ceiling = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "closed_loop_ceiling.py"), "--out", str(out)]
         + ["--tasks", "16", "--samples", "2", "--behaviours", "forward", "turn_left"]
-        + ["--pijepa", "--no-progress"],
+        + ["--pijepa", "--closed-loop-mppi", '{"keep_previous_plan": false}', "--no-progress"],
         capture_output=True,
         text=True,
         timeout=600,
     )
     assert ceiling.returncode == 0, ceiling.stderr[-3000:]
-    rows = json.loads((out / "closed_loop_ceiling.json").read_text())["table"]
+    ceiling_json = json.loads((out / "closed_loop_ceiling.json").read_text())
+    assert ceiling_json["closed_loop_mppi"]["keep_previous_plan"] is False
+    rows = ceiling_json["table"]
     assert [(r["score"], r["plan_cost"]) for r in rows] == [("", "")] + [
         (score, cost)
         for score in ("world model", "true latents", "true poses")
