@@ -28,6 +28,7 @@ from pijepa_trl.evaluation.tables import (
     latency_table,
     markdown_table,
     paired_table,
+    planner_settings,
     world_model_table,
     write_csv,
 )
@@ -162,6 +163,16 @@ def write_reports(
             "per step, against copying the last context frame (ratio < 1: better than "
             "copying).\n",
             world_model_table(extra["world_model_quality"]),
+        ]
+    budget = getattr(config, "budget", None)
+    if budget is not None:
+        md += [
+            "\n## Planner settings\n\n"
+            + planner_settings(budget.mppi, budget.closed_loop_mppi, budget.closed_loop_plan_cost)
+            + "\n\nThe departures were chosen on tuning worlds of another NavWorld generator "
+            "seed, never on these validation windows (README, \"The main job's departures "
+            "from the paper\"); `--mppi '{}' --closed-loop-mppi '{}' --closed-loop-plan-cost "
+            "terminal` runs the paper's planner."
         ]
     md += ["\n## Stage times (s)\n", "\n".join(f"- {k}: {v:.1f}" for k, v in stage_times.items())]
     if extra.get("schedule"):

@@ -9,6 +9,7 @@ from collections.abc import Mapping, Sequence
 
 from pijepa_trl.io import atomic_write_text
 from pijepa_trl.metrics import ERROR_KEYS
+from pijepa_trl.planners import MPPIConfig
 
 #: Column groups of the paper's table: (title, unit, [(column, key), ...]).
 TABLE_GROUPS = (
@@ -142,3 +143,41 @@ def world_model_table(quality: Mapping) -> str:
     lines = ["| step | world model | copy last frame | ratio |", "|---|---|---|---|"]
     lines += [f"| {h} | {m:.4f} | {c:.4f} | {r:.2f} |" for h, m, c, r in rows]
     return "\n".join(lines) + "\n"
+
+
+def planner_settings(mppi: Mapping, closed_loop_mppi: Mapping, closed_loop_plan_cost: str) -> str:
+    """Markdown: the MPPI settings of a run and where they depart from the paper's.
+
+    ``mppi`` and ``closed_loop_mppi`` are the budget's overrides (``MPPIConfig`` fields);
+    each departure is named with the paper's value.
+
+    Example:
+        >>> print(planner_settings({"std_max": 1.0}, {}, "terminal"))  # doctest: +NORMALIZE_WHITESPACE
+        The paper's MPPI (J=4, N=32, K=4, lambda=0.8, sigma in [0.01, 0.05], H=8), with these departures:
+        <BLANKLINE>
+        - open and closed loop: `std_max` 1.0 (paper: 0.05)
+    """
+    paper = MPPIConfig()
+
+    def departures(overrides: Mapping) -> str:
+        changed = [k for k, v in sorted(overrides.items()) if getattr(paper, k) != v]
+        return ", ".join(f"`{k}` {overrides[k]} (paper: {getattr(paper, k)})" for k in changed)
+
+    lines = []
+    if departures(mppi):
+        lines.append(f"- open and closed loop: {departures(mppi)}")
+    closed = departures({k: v for k, v in closed_loop_mppi.items() if mppi.get(k, None) != v})
+    cost = (
+        ""
+        if closed_loop_plan_cost == "terminal"
+        else (
+            f"candidates scored by the {closed_loop_plan_cost!r} plan cost (paper: the terminal one)"
+        )
+    )
+    closed_parts = [p for p in (closed, cost) if p]
+    if closed_parts:
+        lines.append(f"- closed loop only: {'; '.join(closed_parts)}")
+    head = "The paper's MPPI (J=4, N=32, K=4, lambda=0.8, sigma in [0.01, 0.05], H=8)" + (
+        ", with these departures:\n\n" if lines else ", unchanged."
+    )
+    return head + "\n".join(lines)

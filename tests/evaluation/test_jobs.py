@@ -339,3 +339,12 @@ def test_the_main_job_keeps_the_previous_plan_in_closed_loop_only():
         Budget(closed_loop_mppi={"keep_prevous_plan": True})
     with pytest.raises(ValueError, match="closed_loop_mppi: expected a JSON object"):
         Budget(closed_loop_mppi=[1])
+
+
+def test_planner_settings_name_every_departure_from_the_paper():
+    from pijepa_trl.evaluation.tables import planner_settings
+
+    text = planner_settings({"std_max": 1.0, "num_samples": 32}, {"std_max": 0.5}, "min")
+    assert "- open and closed loop: `std_max` 1.0 (paper: 0.05)" in text  # 32 is the paper's
+    assert "- closed loop only: `std_max` 0.5 (paper: 0.05); candidates scored by the 'min'" in text
+    assert planner_settings({}, {}, "terminal").endswith("unchanged.")

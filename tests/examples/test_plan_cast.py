@@ -43,7 +43,14 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     quality = first_summary["world_model_quality"]  # the checkpoint's validation rollout
     assert quality["steps"] == list(range(1, 9)) and len(quality["copy_mse"]) == 8
     assert quality["final_ratio_to_copy"] == quality["rollout_mse"][-1] / quality["copy_mse"][-1]
-    assert "## The world model on validation windows" in (out / "results.md").read_text()
+    results_md = (out / "results.md").read_text()
+    assert "## The world model on validation windows" in results_md
+    # the smoke run's MPPI overrides and the main job's closed-loop departures, named
+    assert (
+        "- open and closed loop: `iterations` 2 (paper: 4), `num_samples` 8 (paper: 32)"
+        in results_md
+    )
+    assert "- closed loop only: `keep_previous_plan` True (paper: False)" in results_md
     # Second run: data, features and checkpoints come from the cache.
     stamp = (out / "world_model" / "checkpoint.pt").stat().st_mtime_ns
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
