@@ -35,9 +35,10 @@ ENCODERS = {"navworld": "navworld", "dinov2": "dinov2_vits14", "vjepa2": "vjepa2
 #: candidates (TD-MPC2), let the policy's spread set the search width (sigma clamped to
 #: [0.01, 1] instead of [0.01, 0.05]), and sample only headings the robot can do.
 MAIN_JOB_MPPI = {"keep_prior_samples": True, "std_max": 1.0, "heading_on_circle": True}
-#: The closed loop's further departure, chosen on the same tuning worlds (README, "What
-#: limits planning"): keep the previous control step's plan, one step on, among the
-#: candidates (MPC's warm start, beside the policy's samples).
+#: The closed loop's further departure, chosen on the same tuning worlds (README, "The
+#: main job's departures from the paper"; PiJEPA 0.729 -> 0.771 on 96 failing tasks):
+#: keep the previous control step's plan, one step on, among the candidates (MPC's warm
+#: start, beside the policy's samples).
 MAIN_JOB_CLOSED_LOOP_MPPI = {"keep_previous_plan": True}
 
 
