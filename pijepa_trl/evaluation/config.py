@@ -47,7 +47,7 @@ class Budget:
     """How much evaluation work the job does (training sizes are in the nested training configs).
 
     The defaults fit the main job in under 10 minutes on 2 CPU cores when the shared host
-    runs at its usual speed (measured: 9 min 00 s and 9 min 43 s; 10 min 38 s in a slow
+    runs at its usual speed (measured: 9 min 00 s, 9 min 25 s and 9 min 43 s; 10 min 38 s in a slow
     hour; README "Results on the embedded default").
     """
 
