@@ -155,11 +155,17 @@ def shallow():
     return make_predictor(window=W, depth=1, seed=8).requires_grad_(False).eval()
 
 
+@pytest.fixture(scope="module")
+def multi_step(shallow):
+    """4-step graphs, compiled once for the module."""
+    return CompiledPlanRollout(shallow, steps_per_graph=4)
+
+
 @pytest.mark.parametrize("cached_frames", [0, 1, 2])
-def test_multi_step_graphs_match_the_eager_rollout(shallow, cached_frames):
+def test_multi_step_graphs_match_the_eager_rollout(shallow, multi_step, cached_frames):
     """4-step graphs on 6-step rollouts: one 4-step call, then two one-step calls; the
     frames made inside a graph and those passed between calls are both attended to."""
-    rollout = _multi_step(shallow)
+    rollout = multi_step
     latent, actions, cache, goal = _inputs(shallow, 5, cached_frames, seed=9)
     with torch.no_grad():
         ref_costs = plan_rollout(shallow, latent, actions, cache, goal=goal)
@@ -172,17 +178,6 @@ def test_multi_step_graphs_match_the_eager_rollout(shallow, cached_frames):
     torch.testing.assert_close(
         rollout(latent, actions[:, :3], cache, goal), ref_costs[:, :3], rtol=1e-5, atol=1e-6
     )
-
-
-_MULTI: dict = {}
-
-
-def _multi_step(predictor) -> CompiledPlanRollout:
-    """One 4-step rollout per predictor for the module (each compilation costs seconds)."""
-    key = id(predictor)
-    if key not in _MULTI:
-        _MULTI[key] = CompiledPlanRollout(predictor, steps_per_graph=4)
-    return _MULTI[key]
 
 
 def test_multi_step_rollouts_use_two_graphs_for_every_batch_size():
@@ -200,17 +195,18 @@ def test_multi_step_rollouts_use_two_graphs_for_every_batch_size():
     assert counter.frame_count == 2
 
 
-def test_an_env_with_whole_horizon_graphs_gives_the_eager_costs(shallow):
+def test_an_env_with_multi_step_graphs_gives_the_eager_costs(shallow):
+    """``compile_rollout=4``: the env builds 4-step graphs (inductor's cache holds the
+    graphs of the test above: the same predictor shapes)."""
     eager = JEPAWorldModelEnv(predictor=shallow)
     fast = JEPAWorldModelEnv(predictor=shallow, compile_rollout=4)
     state = eager.reset(latent_observation((2,), window=W, tokens=N_TOK, dim=DIM, seed=11))
     actions = torch.rand(2, 5, 4, 4, generator=torch.Generator().manual_seed(12)) * 2 - 1
-    fast._compiled = _multi_step(shallow)  # the module's compiled graphs
     with torch.no_grad():
         torch.testing.assert_close(
             fast.step_costs(state, actions), eager.step_costs(state, actions), rtol=1e-5, atol=1e-6
         )
-    assert fast._compiled.steps_per_graph == 4
+    assert fast._compiled.steps_per_graph == 4 and fast._compiled.compiled
 
 
 def test_many_rollouts_in_one_process_stay_under_dynamos_recompile_limit():
