@@ -53,6 +53,7 @@ def test_compiled_rollout_matches_the_eager_one(predictor, compiled, cached_fram
         compiled(latent, actions, cache, goal), ref_costs, rtol=1e-5, atol=1e-6
     )
     torch.testing.assert_close(compiled(latent, actions, cache), ref_final, rtol=1e-5, atol=1e-6)
+    assert compiled.compiled  # the graphs ran, not the eager fallback
 
 
 def test_compiled_rollout_follows_the_weights(predictor, compiled):
@@ -121,20 +122,43 @@ def test_short_windows(window):
     torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
 
 
-def test_a_failed_compilation_falls_back_to_the_eager_step(monkeypatch):
-    """No working C++ compiler: one warning, then the eager step, with the same costs."""
-    import torch._inductor.config as inductor_config
+_NO_COMPILER = """
+import torch, torch._inductor.config as inductor_config, pytest
+from tests.world_model.conftest import make_predictor
+from tests.world_model.test_compiled_rollout import W, _inputs
+from pijepa_trl.world_model.compiled_rollout import CompiledPlanRollout
+from pijepa_trl.world_model.predictor import plan_rollout
 
-    monkeypatch.setattr(inductor_config.cpp, "cxx", ("/nonexistent/c++",))
-    predictor = make_predictor(window=W, depth=1, seed=5).requires_grad_(False).eval()
-    rollout = CompiledPlanRollout(predictor)
-    latent, actions, cache, goal = _inputs(predictor, 3, 2, seed=6)
-    with pytest.warns(RuntimeWarning, match="No working C\\+\\+ compiler"):
-        got = rollout(latent, actions, cache, goal)
-    assert not rollout.compiled
-    with torch.no_grad():
-        ref = plan_rollout(predictor, latent, actions, cache, goal=goal)
-    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+inductor_config.cpp.cxx = ("/nonexistent/c++",)
+predictor = make_predictor(window=W, depth=1, seed=5).requires_grad_(False).eval()
+rollout = CompiledPlanRollout(predictor)
+latent, actions, cache, goal = _inputs(predictor, 3, 2, seed=6)
+with pytest.warns(RuntimeWarning, match="No working C\\+\\+ compiler"):
+    got = rollout(latent, actions, cache, goal)
+assert not rollout.compiled
+with torch.no_grad():
+    ref = plan_rollout(predictor, latent, actions, cache, goal=goal)
+torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+print("fell back")
+"""
+
+
+def test_a_failed_compilation_falls_back_to_the_eager_step():
+    """No working C++ compiler: one warning, then the eager step, with the same costs.
+
+    In a process of its own: inductor keeps what it learnt about the compiler (its
+    vector ISA checks), so a missing compiler here made later tests' graphs fail.
+    """
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run(
+        [sys.executable, "-c", _NO_COMPILER], capture_output=True, text=True, cwd=root, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "fell back" in proc.stdout
 
 
 def test_one_graph_serves_every_batch_size_and_both_kinds_of_rollout():
@@ -178,6 +202,7 @@ def test_multi_step_graphs_match_the_eager_rollout(shallow, multi_step, cached_f
     torch.testing.assert_close(
         rollout(latent, actions[:, :3], cache, goal), ref_costs[:, :3], rtol=1e-5, atol=1e-6
     )
+    assert rollout.compiled  # the graphs ran, not the eager fallback
 
 
 def test_multi_step_rollouts_use_two_graphs_for_every_batch_size():
