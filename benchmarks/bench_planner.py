@@ -553,6 +553,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.compile_steps < 1:
         parser.error(f"--compile-steps: expected >= 1, found {args.compile_steps}")
+    if args.compile_steps != 1 and not args.compile:
+        parser.error("--compile-steps: only with --compile (it sets the compiled graphs)")
     if args.candidate_chunk not in ("auto", "none") and not (
         args.candidate_chunk.isdigit() and int(args.candidate_chunk) > 0
     ):

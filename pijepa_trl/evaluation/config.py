@@ -97,6 +97,11 @@ class Budget:
     final distance 0.2312 vs 0.2315: rounding grows over a closed loop's steps). Off by
     default: the README's numbers are the eager rollout's."""
 
+    def mppi_config(self, *, closed_loop: bool = False) -> MPPIConfig:
+        """The planners' settings: ``mppi`` over the paper's, and for the closed loop
+        ``closed_loop_mppi`` over those."""
+        return MPPIConfig(**{**self.mppi, **(self.closed_loop_mppi if closed_loop else {})})
+
     def __post_init__(self) -> None:
         for name in (
             "episodes",
@@ -135,7 +140,7 @@ class Budget:
                 raise ValueError(
                     f"{name}: unknown MPPIConfig fields {unknown}; expected some of {sorted(fields)}"
                 )
-        MPPIConfig(**{**self.mppi, **self.closed_loop_mppi})  # checks the values
+        self.mppi_config(closed_loop=True)  # checks the values
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")
         self.seeds = tuple(int(s) for s in self.seeds)

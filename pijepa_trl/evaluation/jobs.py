@@ -564,13 +564,12 @@ class EvaluationContext:
 
     @cached_property
     def mppi(self) -> MPPIConfig:
-        return MPPIConfig(**self.setup.budget.mppi)
+        return self.setup.budget.mppi_config()
 
     @cached_property
     def closed_loop_mppi(self) -> MPPIConfig:
         """The closed loop's MPPI settings: ``mppi`` with ``closed_loop_mppi``'s overrides."""
-        budget = self.setup.budget
-        return MPPIConfig(**{**budget.mppi, **budget.closed_loop_mppi})
+        return self.setup.budget.mppi_config(closed_loop=True)
 
     @cached_property
     def methods(self) -> Methods:

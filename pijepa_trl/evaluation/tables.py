@@ -164,8 +164,9 @@ def planner_settings(mppi: Mapping, closed_loop_mppi: Mapping, closed_loop_plan_
         return ", ".join(f"`{k}` {overrides[k]} (paper: {getattr(paper, k)})" for k in changed)
 
     lines = []
-    if departures(mppi):
-        lines.append(f"- open and closed loop: {departures(mppi)}")
+    everywhere = departures(mppi)
+    if everywhere:
+        lines.append(f"- open and closed loop: {everywhere}")
     closed = departures({k: v for k, v in closed_loop_mppi.items() if mppi.get(k, None) != v})
     cost = (
         ""
@@ -177,7 +178,10 @@ def planner_settings(mppi: Mapping, closed_loop_mppi: Mapping, closed_loop_plan_
     closed_parts = [p for p in (closed, cost) if p]
     if closed_parts:
         lines.append(f"- closed loop only: {'; '.join(closed_parts)}")
-    head = "The paper's MPPI (J=4, N=32, K=4, lambda=0.8, sigma in [0.01, 0.05], H=8)" + (
-        ", with these departures:\n\n" if lines else ", unchanged."
+    head = (
+        f"The paper's MPPI (J={paper.iterations}, N={paper.num_samples}, K={paper.num_elites}, "
+        f"lambda={paper.temperature}, sigma in [{paper.std_min}, {paper.std_max}], "
+        f"H={paper.horizon})"
     )
+    head += ", with these departures:\n\n" if lines else ", unchanged."
     return head + "\n".join(lines)

@@ -27,7 +27,7 @@ Measured on 2 cores (Xeon, AVX-512), the embedded default, 32 candidates, 8 step
 |---|---|---|---|---|
 | eager (``plan_rollout``) | 24-26 ms | 93-119 ms | | |
 | 1 (``compile_rollout=True``) | 15-17 ms | 65.5-67 ms | 12-22 s | 3-4 s |
-| 8 (the whole plan horizon) | 11-13 ms | 57-65 ms | 65-115 s | about 11 s |
+| 8 (the whole plan horizon) | 11-13 ms | 57-65 ms | 65-110 s | about 11 s |
 
 ``benchmarks/bench_planner.py --compile [--compile-steps 8]`` measures the
 MPPI stage. Inductor's on-disk graph cache (``TORCHINDUCTOR_CACHE_DIR``, by

@@ -343,7 +343,7 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
 
     def _compiled_rollout(self, *args) -> torch.Tensor:
         if self._compiled is None:  # built on first use: compiling costs seconds
-            steps = 1 if self.compile_rollout is True else int(self.compile_rollout)
+            steps = int(self.compile_rollout)  # True: one-step graphs
             self._compiled = CompiledPlanRollout(self.predictor, steps_per_graph=steps)
         return self._compiled(*args)
 

@@ -106,11 +106,18 @@ def test_bench_planner_compile(tmp_path):
     assert "first compiled plan" in proc.stdout
 
 
-def test_bad_compile_steps_is_a_one_line_error(tmp_path):
+@pytest.mark.parametrize(
+    "steps, message",
+    [
+        ("0", "error: --compile-steps: expected >= 1, found 0"),
+        ("8", "error: --compile-steps: only with --compile"),  # without --compile
+    ],
+)
+def test_bad_compile_steps_is_a_one_line_error(steps, message):
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_planner.py"), "--compile-steps", "0"],
+        [sys.executable, str(ROOT / "benchmarks" / "bench_planner.py"), "--compile-steps", steps],
         capture_output=True,
         text=True,
     )
     assert proc.returncode == 2
-    assert "error: --compile-steps: expected >= 1, found 0" in proc.stderr
+    assert message in proc.stderr

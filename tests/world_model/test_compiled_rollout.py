@@ -43,17 +43,22 @@ def _inputs(predictor, batch, cached_frames, seed=0):
     return context[:, -1], actions, cache, goal
 
 
-@pytest.mark.parametrize("cached_frames", [0, 1, 2])
-def test_compiled_rollout_matches_the_eager_one(predictor, compiled, cached_frames):
-    latent, actions, cache, goal = _inputs(predictor, 5, cached_frames)
+def _check_against_eager(rollout, predictor, latent, actions, cache, goal) -> torch.Tensor:
+    """Both kinds of rollout equal the eager ones; returns the eager step costs."""
     with torch.no_grad():
         ref_costs = plan_rollout(predictor, latent, actions, cache, goal=goal)
         ref_final = plan_rollout(predictor, latent, actions, cache)
     torch.testing.assert_close(
-        compiled(latent, actions, cache, goal), ref_costs, rtol=1e-5, atol=1e-6
+        rollout(latent, actions, cache, goal), ref_costs, rtol=1e-5, atol=1e-6
     )
-    torch.testing.assert_close(compiled(latent, actions, cache), ref_final, rtol=1e-5, atol=1e-6)
-    assert compiled.compiled  # the graphs ran, not the eager fallback
+    torch.testing.assert_close(rollout(latent, actions, cache), ref_final, rtol=1e-5, atol=1e-6)
+    assert rollout.compiled  # the graphs ran, not the eager fallback
+    return ref_costs
+
+
+@pytest.mark.parametrize("cached_frames", [0, 1, 2])
+def test_compiled_rollout_matches_the_eager_one(predictor, compiled, cached_frames):
+    _check_against_eager(compiled, predictor, *_inputs(predictor, 5, cached_frames))
 
 
 def test_compiled_rollout_follows_the_weights(predictor, compiled):
@@ -189,20 +194,13 @@ def multi_step(shallow):
 def test_multi_step_graphs_match_the_eager_rollout(shallow, multi_step, cached_frames):
     """4-step graphs on 6-step rollouts: one 4-step call, then two one-step calls; the
     frames made inside a graph and those passed between calls are both attended to."""
-    rollout = multi_step
     latent, actions, cache, goal = _inputs(shallow, 5, cached_frames, seed=9)
-    with torch.no_grad():
-        ref_costs = plan_rollout(shallow, latent, actions, cache, goal=goal)
-        ref_final = plan_rollout(shallow, latent, actions, cache)
-    torch.testing.assert_close(
-        rollout(latent, actions, cache, goal), ref_costs, rtol=1e-5, atol=1e-6
-    )
-    torch.testing.assert_close(rollout(latent, actions, cache), ref_final, rtol=1e-5, atol=1e-6)
+    ref_costs = _check_against_eager(multi_step, shallow, latent, actions, cache, goal)
     # a horizon shorter than a graph runs one-step graphs only
     torch.testing.assert_close(
-        rollout(latent, actions[:, :3], cache, goal), ref_costs[:, :3], rtol=1e-5, atol=1e-6
+        multi_step(latent, actions[:, :3], cache, goal), ref_costs[:, :3], rtol=1e-5, atol=1e-6
     )
-    assert rollout.compiled  # the graphs ran, not the eager fallback
+    assert multi_step.compiled
 
 
 def test_multi_step_rollouts_use_two_graphs_for_every_batch_size():
