@@ -33,6 +33,7 @@ from pijepa_trl.evaluation.tables import (
     write_csv,
 )
 from pijepa_trl.io import atomic_write_json, atomic_write_text
+from pijepa_trl.policy.report import InstructionFollowingRow, write_instruction_following_csv
 
 FIGURE_WINDOWS = 8
 #: The method every other one is compared with, window by window.
@@ -44,11 +45,24 @@ def _instruction_rows(rows) -> list[dict]:
 
 
 def instruction_following_table(rows: list[dict]) -> str:
-    """Markdown table of the policy's instruction following per behaviour."""
-    lines = ["| Behaviour | n | Accuracy |", "|---|---|---|"]
+    """Markdown table of the policy's instruction following per behaviour, beside driving
+    straight ahead from the same starts and the policy's accuracy where that is not enough."""
+    lines = [
+        "| Behaviour | n | Accuracy | Straight ahead | n, straight fails | Accuracy there |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['behaviour']} | {r['n']} | {r['accuracy']:.2f} |")
+        turn_n = r.get("turn_n")
+        lines.append(
+            f"| {r['behaviour']} | {r['n']} | {r['accuracy']:.2f} "
+            f"| {_cell(r.get('straight_accuracy'))} | {'-' if turn_n is None else turn_n} "
+            f"| {_cell(r.get('turn_accuracy'))} |"
+        )
     return "\n".join(lines) + "\n"
+
+
+def _cell(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
 
 
 def schedule_line(schedule: dict) -> str:
@@ -116,9 +130,8 @@ def write_reports(
         extra = {**extra, "instruction_following": inst}  # JSON-ready rows, caller's dict untouched
         md += ["\n## Policy instruction following (counterfactual starts)\n"]
         md += [instruction_following_table(inst)]
-        write_csv(
-            out / "instruction_following.csv",
-            [{"behaviour": r["behaviour"], "n": r["n"], "accuracy": r["accuracy"]} for r in inst],
+        write_instruction_following_csv(
+            out / "instruction_following.csv", [InstructionFollowingRow(**r) for r in inst]
         )
     paired = None
     if PAIRED_REFERENCE in open_loop.errors and len(open_loop.errors) > 1:

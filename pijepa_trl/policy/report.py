@@ -6,7 +6,13 @@ behaviours from one start), samples N_pi chunks for each episode's
 instruction, integrates them from the start pose and asks the NavWorld
 checker whether they do what the instruction says. A row per behaviour gives
 ``n`` (cases: a start and one paraphrase of its instruction) and ``accuracy``
-(fraction of sampled chunks that follow). ``examples/plan_cast.py`` writes the rows as ``instruction_following.csv``
+(fraction of sampled chunks that follow). Beside it, the same checker scores
+driving straight ahead from each start: ``straight_accuracy`` is how often
+that alone follows, and ``turn_accuracy`` the policy's accuracy on the
+``turn_n`` cases where it does not, i.e. where following takes more than
+going on (a wall that ends within the chunk, say). An accuracy no better than
+``straight_accuracy`` with a low ``turn_accuracy`` is a policy that does not
+read the scene. ``examples/plan_cast.py`` writes the rows as ``instruction_following.csv``
 with :func:`write_instruction_following_csv`.
 
 ``open_loop_ate`` compares the ATE XY Final (and every other error of
@@ -40,7 +46,7 @@ from pijepa_trl.policy.data import instruction_start, observation_latents
 from pijepa_trl.policy.train import mean_forward_step
 
 #: Columns of ``instruction_following.csv``.
-CSV_COLUMNS = ("behaviour", "n", "accuracy")
+CSV_COLUMNS = ("behaviour", "n", "accuracy", "straight_accuracy", "turn_n", "turn_accuracy")
 #: The behaviours that need neither a landmark nor a wall (the >= 85% target).
 ATOMIC_BEHAVIOURS = ("forward", "turn_left", "turn_right", "adjust_left", "adjust_right", "stop")
 
@@ -57,6 +63,12 @@ class InstructionFollowingRow:
     accuracy: float
     mean_chunk_accuracy: float
     """Fraction of starts whose MEAN chunk follows the instruction."""
+    straight_accuracy: float | None = None
+    """Fraction of cases where driving straight ahead (the train split's mean speed) follows."""
+    turn_n: int | None = None
+    """Cases where driving straight ahead does not follow."""
+    turn_accuracy: float | None = None
+    """``accuracy`` over those ``turn_n`` cases (None when there are none)."""
 
 
 def counterfactual_starts(store: EpisodeStore, split: str = "val") -> list[int]:
@@ -134,6 +146,7 @@ def instruction_following_report(
     checker: Callable | None = None,
     include_all: bool = True,
     all_instructions: bool = True,
+    forward_step: float | None = None,
 ) -> list[InstructionFollowingRow]:
     """Per behaviour, how often the policy's sampled chunks follow the given instruction.
 
@@ -152,6 +165,8 @@ def instruction_following_report(
         include_all: append a row ``"all"`` pooling every case.
         all_instructions: evaluate every stored paraphrase of each episode's
             instruction (one case each); False uses the first only.
+        forward_step: metres per step of the straight-ahead baseline (default: the
+            checkpoint's ``mean_forward_step``, else the store's train-split mean).
 
     Returns:
         Rows sorted by behaviour (then ``"all"``).
@@ -164,6 +179,8 @@ def instruction_following_report(
             return follows_instruction(info, start_pose, poses, world=worlds(meta))
 
     generator = generator if generator is not None else torch.Generator().manual_seed(0)
+    horizon = policy.policy.config.horizon
+    straight = _straight_chunk(policy, store, horizon, forward_step)  # (H, 4)
     chosen = list(counterfactual_starts(store, split) if episodes is None else episodes)
     if not chosen:
         raise ValueError(
@@ -184,6 +201,7 @@ def instruction_following_report(
         cases.extend((ep, t, text) for text in texts)
     per_sample: dict[str, list[float]] = defaultdict(list)
     per_mean: dict[str, list[float]] = defaultdict(list)
+    per_straight: dict[str, list[bool]] = defaultdict(list)
     for lo in range(0, len(cases), batch_size):
         batch = cases[lo : lo + batch_size]
         windows = torch.tensor([[ep, t] for ep, t, _ in batch], dtype=torch.long)
@@ -204,41 +222,74 @@ def instruction_following_report(
             ok = [bool(checker(info, start.numpy(), p[1:].numpy())) for p in samples]
             per_sample[behaviour].append(float(np.mean(ok)))
             per_mean[behaviour].append(float(checker(info, start.numpy(), mean_poses[1:].numpy())))
-    rows = [
-        InstructionFollowingRow(b, len(v), float(np.mean(v)), float(np.mean(per_mean[b])))
-        for b, v in sorted(per_sample.items())
-    ]
+            ahead = actions_to_poses(straight, "start", start=start, circle_tol=None)  # (H+1, 3)
+            per_straight[behaviour].append(bool(checker(info, start.numpy(), ahead[1:].numpy())))
+    groups = sorted(per_sample)
+    rows = [_row(b, per_sample[b], per_mean[b], per_straight[b]) for b in groups]
     if include_all:
-        every = [x for v in per_sample.values() for x in v]
-        every_mean = [x for v in per_mean.values() for x in v]
         rows.append(
-            InstructionFollowingRow(
-                "all", len(every), float(np.mean(every)), float(np.mean(every_mean))
+            _row(
+                "all",
+                *([x for b in groups for x in d[b]] for d in (per_sample, per_mean, per_straight)),
             )
         )
     return rows
 
 
+def _row(behaviour: str, sample_acc, mean_ok, straight_ok) -> InstructionFollowingRow:
+    """One behaviour's row from its cases' sample accuracies, mean-chunk and straight-ahead checks."""
+    turn = [acc for acc, ok in zip(sample_acc, straight_ok) if not ok]
+    return InstructionFollowingRow(
+        behaviour,
+        len(sample_acc),
+        float(np.mean(sample_acc)),
+        float(np.mean(mean_ok)),
+        straight_accuracy=float(np.mean(straight_ok)),
+        turn_n=len(turn),
+        turn_accuracy=float(np.mean(turn)) if turn else None,
+    )
+
+
+def _straight_chunk(policy, store: EpisodeStore, horizon: int, forward_step) -> torch.Tensor:
+    """(H, 4) float64 start-frame chunk driving straight ahead at ``forward_step`` m/step
+    (default: the checkpoint's ``mean_forward_step``, else the train split's mean)."""
+    if forward_step is None:
+        forward_step = (getattr(policy, "extras", None) or {}).get("mean_forward_step")
+    if forward_step is None:
+        forward_step = mean_forward_step(store, "train")
+    chunk = torch.zeros(horizon, 4, dtype=torch.float64)
+    chunk[:, 0], chunk[:, 3] = float(forward_step), 1.0  # (dx, dy, sin, cos) per step
+    return chunk
+
+
 def instruction_following_csv(rows: Sequence[InstructionFollowingRow]) -> str:
-    """The rows as CSV text with columns ``behaviour, n, accuracy``.
+    """The rows as CSV text with the columns of ``CSV_COLUMNS`` (an empty cell where a rate is None).
 
     Example:
-        >>> print(instruction_following_csv([InstructionFollowingRow("stop", 3, 2 / 3, 1.0)]), end="")
-        behaviour,n,accuracy
-        stop,3,0.6667
+        >>> row = InstructionFollowingRow("stop", 3, 2 / 3, 1.0, straight_accuracy=0.0, turn_n=3, turn_accuracy=2 / 3)
+        >>> print(instruction_following_csv([row]), end="")
+        behaviour,n,accuracy,straight_accuracy,turn_n,turn_accuracy
+        stop,3,0.6667,0.0000,3,0.6667
     """
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(CSV_COLUMNS)
     for r in rows:
-        writer.writerow([r.behaviour, r.n, f"{r.accuracy:.4f}"])
+        writer.writerow(
+            [r.behaviour, r.n, _rate(r.accuracy), _rate(r.straight_accuracy)]
+            + ["" if r.turn_n is None else r.turn_n, _rate(r.turn_accuracy)]
+        )
     return buf.getvalue()
+
+
+def _rate(x: float | None) -> str:
+    return "" if x is None else f"{x:.4f}"
 
 
 def write_instruction_following_csv(
     path: str | os.PathLike, rows: Sequence[InstructionFollowingRow]
 ) -> None:
-    """Write ``instruction_following.csv`` (columns ``behaviour, n, accuracy``) atomically."""
+    """Write ``instruction_following.csv`` (the columns of ``CSV_COLUMNS``) atomically."""
     atomic_write_text(path, instruction_following_csv(rows))
 
 
@@ -270,10 +321,7 @@ def open_loop_ate(
         ``{error_key: {"mean", "low", "high", "n"}}`` (see :func:`pijepa_trl.metrics.aggregate`).
     """
     horizon = policy.policy.config.horizon
-    if forward_step is None:
-        forward_step = (getattr(policy, "extras", None) or {}).get("mean_forward_step")
-    if forward_step is None:
-        forward_step = mean_forward_step(store, "train")
+    straight = _straight_chunk(policy, store, horizon, forward_step)  # (H, 4)
     generator = generator if generator is not None else torch.Generator().manual_seed(seed)
     first = (lambda i: instruction_start(store.info(i))) if skip_prefix else None
     windows = eval_windows(
@@ -296,8 +344,6 @@ def open_loop_ate(
         poses = window_poses(store, w, horizon + 1)  # (b, H+1, 3) world
         gt.append(relative_poses(poses[:, 1:], poses[:, 0]))  # (b, H, 3) start frame
     pred_poses, gt_poses = torch.cat(pred), torch.cat(gt)
-    straight = torch.zeros(horizon, 4, dtype=torch.float64)
-    straight[:, 0], straight[:, 3] = float(forward_step), 1.0
     straight_poses = actions_to_poses(straight, "start")[1:].expand_as(gt_poses)
     g = torch.Generator().manual_seed(seed)
     return {

@@ -37,7 +37,8 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     assert [r["method"] for r in rows] == ["Octo", "MPPI", "Octo-WM", "PiJEPA"]
     assert set(ERROR_KEYS) <= set(rows[0]) and "latency_total_ms" in rows[0]
     with (out / "instruction_following.csv").open() as f:
-        assert next(csv.reader(f)) == ["behaviour", "n", "accuracy"]
+        header = next(csv.reader(f))
+    assert header == ["behaviour", "n", "accuracy", "straight_accuracy", "turn_n", "turn_accuracy"]
     assert "ATE XY" in first.stdout
     first_summary = json.loads((out / "summary.json").read_text())
     quality = first_summary["world_model_quality"]  # the checkpoint's validation rollout
@@ -45,6 +46,10 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     assert quality["final_ratio_to_copy"] == quality["rollout_mse"][-1] / quality["copy_mse"][-1]
     results_md = (out / "results.md").read_text()
     assert "## The world model on validation windows" in results_md
+    assert (
+        "| Behaviour | n | Accuracy | Straight ahead | n, straight fails | Accuracy there |"
+        in results_md
+    )
     # the smoke run's MPPI overrides and the main job's closed-loop departures, named
     assert (
         "- open and closed loop: `iterations` 2 (paper: 4), `num_samples` 8 (paper: 32)"

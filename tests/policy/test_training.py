@@ -1,5 +1,6 @@
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
@@ -148,9 +149,25 @@ def test_instruction_following_report_and_csv(trained, data, tmp_path):
     # a checker that never agrees gives 0
     zero = instruction_following_report(module, store, cache, checker=lambda *a: False)
     assert all(r.accuracy == 0 for r in zero)
-    write_instruction_following_csv(tmp_path / "if.csv", rows)
+    # driving straight ahead never turns: the turn cases are all of them, and their accuracy
+    # is the behaviour's
+    for b in ("turn_left", "turn_right"):
+        assert by[b].straight_accuracy == 0 and by[b].turn_n == by[b].n
+        assert by[b].turn_accuracy == pytest.approx(by[b].accuracy)
+    # a checker that accepts only chunks without a heading change: straight ahead always
+    # follows, so no case is left where it does not
+    straight_only = instruction_following_report(
+        module,
+        store,
+        cache,
+        checker=lambda info, start, poses: bool(np.allclose(poses[:, 2], start[2])),
+    )
+    assert all(r.straight_accuracy == 1 and r.turn_n == 0 for r in straight_only)
+    assert all(r.turn_accuracy is None for r in straight_only)
+    write_instruction_following_csv(tmp_path / "if.csv", rows + straight_only[:1])
     lines = (tmp_path / "if.csv").read_text().splitlines()
-    assert lines[0] == "behaviour,n,accuracy" and len(lines) == len(rows) + 1
+    assert lines[0] == "behaviour,n,accuracy,straight_accuracy,turn_n,turn_accuracy"
+    assert len(lines) == len(rows) + 2 and lines[-1].endswith(",0,")  # no turn case: empty cell
     ate = open_loop_ate(module, store, cache, split="val", count=12, seed=0)
     assert ate["policy"]["ate_xy_final"]["n"] == 12
     assert ate["policy"]["ate_xy_final"]["mean"] < ate["straight"]["ate_xy_final"]["mean"]
