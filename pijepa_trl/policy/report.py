@@ -15,6 +15,11 @@ going on (a wall that ends within the chunk, say). An accuracy no better than
 read the scene. ``examples/plan_cast.py`` writes the rows as ``instruction_following.csv``
 with :func:`write_instruction_following_csv`.
 
+``input_reliance`` asks how much the policy's diffusion loss on held-out
+windows rises when each window's latents, or its instruction, are swapped with
+another window's (the same noise throughout): a policy whose loss does not
+move when the frames are swapped does not look at them.
+
 ``open_loop_ate`` compares the ATE XY Final (and every other error of
 :func:`pijepa_trl.metrics.trajectory_errors`) of the mean chunk with a
 constant "go straight" baseline at the train split's mean forward speed, on
@@ -42,7 +47,8 @@ from pijepa_trl.io import atomic_write_text
 from pijepa_trl.metrics import aggregate, trajectory_errors
 from pijepa_trl.navworld.checker import follows_instruction
 from pijepa_trl.navworld.world import world_of
-from pijepa_trl.policy.data import instruction_start, observation_latents
+from pijepa_trl.policy.data import PolicyBatchSampler, instruction_start, observation_latents
+from pijepa_trl.policy.loss import DiffusionPolicyLoss
 from pijepa_trl.policy.train import mean_forward_step
 
 #: Columns of ``instruction_following.csv``.
@@ -260,6 +266,90 @@ def _straight_chunk(policy, store: EpisodeStore, horizon: int, forward_step) -> 
     chunk = torch.zeros(horizon, 4, dtype=torch.float64)
     chunk[:, 0], chunk[:, 3] = float(forward_step), 1.0  # (dx, dy, sin, cos) per step
     return chunk
+
+
+def input_reliance(
+    policy,
+    store: EpisodeStore,
+    cache,
+    *,
+    split: str = "val",
+    batches: int = 4,
+    batch_size: int = 256,
+    repeats: int = 8,
+    seed: int = 0,
+) -> dict[str, float]:
+    """The policy's diffusion loss on ``split`` windows, and with its inputs swapped between windows.
+
+    Draws ``batches`` batches of the split's windows as training draws them (original and
+    counterfactual segments, a paraphrase per window), and scores each three times with
+    the same noise: as drawn, with the latents permuted across the batch, and with the
+    instructions permuted across the batch. A loss that rises little when the latents are
+    swapped belongs to a policy that acts on the words alone.
+
+    Args:
+        policy: an :class:`~pijepa_trl.policy.module.OctoPolicyModule` with a text encoder
+            (goal-only policies have no instruction to swap: its figure equals the loss).
+        store, cache: the episode store and its feature cache.
+        split: where the windows come from.
+        batches, batch_size: how many windows, in batches.
+        repeats: noise draws per window.
+        seed: windows, permutations and noise.
+
+    Returns:
+        ``{"loss", "loss_latents_swapped", "loss_instructions_swapped", "windows"}``.
+    """
+    net = policy.policy
+    cfg = net.config
+    extras = getattr(policy, "extras", None) or {}
+    goal_only = bool((extras.get("config") or {}).get("goal_only", False))
+    if policy.text_encoder is None and not goal_only:
+        raise ValueError("input_reliance: the policy has no text encoder to encode instructions")
+    sampler = PolicyBatchSampler(
+        store=store,
+        cache=cache,
+        normalizer=policy.normalizer,
+        text_encoder=policy.text_encoder,
+        horizon=cfg.horizon,
+        history=cfg.history,
+        split=split,
+        batch_size=batch_size,
+        preload=False,
+        goal_only=goal_only,
+    )
+    latent_key = keys.LATENT if cfg.history == 1 else keys.LATENT_CONTEXT
+    draws = torch.Generator().manual_seed(seed)
+    device = net.obs_proj.weight.device
+    totals = {"loss": 0.0, "loss_latents_swapped": 0.0, "loss_instructions_swapped": 0.0}
+    was_training = net.training
+    net.eval()
+    try:
+        for _ in range(batches):
+            batch = sampler(draws).to(device)
+            perm = torch.randperm(batch.batch_size[0], generator=draws).to(device)
+            noise_seed = int(torch.randint(1 << 30, (), generator=draws))
+            swapped_latents = batch.clone()
+            swapped_latents.set(latent_key, batch.get(latent_key)[perm])
+            if keys.HISTORY_MASK in batch.keys(include_nested=True):
+                swapped_latents.set(keys.HISTORY_MASK, batch.get(keys.HISTORY_MASK)[perm])
+            swapped_text = batch.clone()
+            for key in (keys.INSTRUCTION_TOKENS, keys.INSTRUCTION_MASK):
+                swapped_text.set(key, batch.get(key)[perm])
+            for name, td in (
+                ("loss", batch),
+                ("loss_latents_swapped", swapped_latents),
+                ("loss_instructions_swapped", swapped_text),
+            ):
+                loss = DiffusionPolicyLoss(
+                    policy=net,
+                    repeats=repeats,
+                    generator=torch.Generator(device=device).manual_seed(noise_seed),
+                )
+                with torch.no_grad():
+                    totals[name] += float(loss(td)["loss_diffusion"]) / batches
+    finally:
+        net.train(was_training)
+    return {**totals, "windows": batches * batch_size}
 
 
 def instruction_following_csv(rows: Sequence[InstructionFollowingRow]) -> str:

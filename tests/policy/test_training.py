@@ -180,3 +180,32 @@ def test_report_without_counterfactual_pairs_is_a_clear_error(trained, data):
     store, cache = data
     with pytest.raises(ValueError, match="counterfactual"):
         instruction_following_report(module, store, cache, split="test")
+
+
+def test_input_reliance_names_the_inputs_the_policy_acts_on(trained, data):
+    import copy
+
+    from pijepa_trl.policy.report import input_reliance
+
+    module, _, _ = trained
+    store, cache = data
+    kw = dict(split="val", batches=2, batch_size=32, repeats=2, seed=3)
+    out = input_reliance(module, store, cache, **kw)
+    assert set(out) == {"loss", "loss_latents_swapped", "loss_instructions_swapped", "windows"}
+    assert out["windows"] == 64 and input_reliance(module, store, cache, **kw) == out
+    # the synthetic chunks follow the words (the frames are noise): swapping them costs most
+    assert out["loss_instructions_swapped"] > 2 * out["loss"], out
+    assert out["loss_latents_swapped"] != pytest.approx(out["loss"], rel=1e-6)  # swapped: it moves
+    # a policy blind to the frames (or to the words) by construction loses nothing when
+    # they are swapped: the same noise scores every variant
+    for layer, key in (
+        ("obs_proj", "loss_latents_swapped"),
+        ("text_proj", "loss_instructions_swapped"),
+    ):
+        blind = copy.deepcopy(module)
+        with torch.no_grad():
+            getattr(blind.policy, layer).weight.zero_()
+            getattr(blind.policy, layer).bias.zero_()
+        res = input_reliance(blind, store, cache, **kw)
+        assert res[key] == pytest.approx(res["loss"], rel=1e-6), (layer, res)
+    assert module.policy.obs_proj.weight.abs().sum() > 0  # the fixture is untouched
