@@ -78,6 +78,7 @@ from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
 from pijepa_trl.policy.report import (
     InstructionFollowingRow,
     counterfactual_starts,
+    input_reliance,
     instruction_following_report,
 )
 from pijepa_trl.policy.train import load_policy
@@ -87,13 +88,16 @@ from pijepa_trl.world_model import JEPAWorldModelEnv
 from pijepa_trl.world_model.env import PlanCost
 from pijepa_trl.world_model.train import load_world_model
 
-KINDS = ("open_loop", "closed_loop", "instruction_following")
+KINDS = ("open_loop", "closed_loop", "instruction_following", "policy_inputs")
+#: Kinds that load the policy alone.
+POLICY_KINDS = ("instruction_following", "policy_inputs")
 #: Rough seconds of each unit on CPU (the graph runs the longest critical path first), from
 #: the method registry.
 UNIT_COST = {
     **{("open_loop", m.name): m.open_loop_cost for m in METHOD_SPECS},
     **{("closed_loop", m.name): m.closed_loop_cost for m in METHOD_SPECS},
     ("instruction_following", "policy"): 1.0,
+    ("policy_inputs", "policy"): 0.2,
 }
 #: The work UNIT_COST was measured at: open-loop windows x seeds, closed-loop tasks.
 _COST_AT = {"open_loop": 200 * 3, "closed_loop": 32}
@@ -134,6 +138,12 @@ UNIT_MODULES = {
         "pijepa_trl.encoders.registry",
     ),
     "instruction_following": ("pijepa_trl.policy.report", "pijepa_trl.policy.module"),
+    "policy_inputs": (
+        "pijepa_trl.policy.report",
+        "pijepa_trl.policy.module",
+        "pijepa_trl.policy.loss",
+        "pijepa_trl.policy.data",
+    ),
 }
 #: Counted with their own code only: the unit runner, and the checkpoint loaders.
 UNIT_LEAVES = (
@@ -150,7 +160,7 @@ Unit = tuple
 def unit_needs(unit: Unit) -> tuple[str, ...]:
     """The trained models a unit loads (``"world_model"``, ``"policy"``): it waits for them."""
     kind, name = unit[:2]
-    return (POLICY,) if kind == "instruction_following" else SPECS[name].needs
+    return (POLICY,) if kind in POLICY_KINDS else SPECS[name].needs
 
 
 def unit_task_name(unit: Unit) -> str:
@@ -242,8 +252,8 @@ class EvaluationSetup:
 
 
 def evaluation_units(setup: EvaluationSetup, *, navworld: bool) -> list[Unit]:
-    """The units of a run (closed loop and the report on NavWorld only)."""
-    units: list[Unit] = [("open_loop", name) for name in METHODS]
+    """The units of a run (closed loop and the instruction-following report on NavWorld only)."""
+    units: list[Unit] = [("open_loop", name) for name in METHODS] + [("policy_inputs", "policy")]
     if navworld:
         units.append(("instruction_following", "policy"))
         if setup.budget.closed_loop_episodes > 0 and not setup.cross_encoder:
@@ -394,7 +404,7 @@ def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
     needs = unit_needs(unit)
     if WORLD_MODEL in needs:
         world_model = file_digest(layout.world_model_checkpoint)
-    elif kind != "instruction_following":
+    elif kind not in POLICY_KINDS:
         world_model = {"interface": interface_digest(interface_of(setup))}
     else:
         world_model = None
@@ -428,7 +438,7 @@ def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
             inputs.update(plan_cost=budget.closed_loop_plan_cost)
         if unit[1] in MPPI_METHODS and budget.closed_loop_mppi:
             inputs["closed_loop_mppi"] = dict(sorted(budget.closed_loop_mppi.items()))
-    else:
+    elif kind == "instruction_following":
         inputs.update(report_starts=budget.report_starts)
     blob = json.dumps(inputs, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()
@@ -442,6 +452,8 @@ def _to_plain(result):
         return {"type": "closed_loop", "data": dataclasses.asdict(result)}
     if isinstance(result, MethodPlans):
         return {"type": "open_loop", "data": {"poses": result.poses, **result.diagnostics}}
+    if isinstance(result, dict):
+        return {"type": "mapping", "data": dict(result)}
     rows = [dataclasses.asdict(r) if dataclasses.is_dataclass(r) else dict(r) for r in result]
     return {"type": "rows", "data": rows}
 
@@ -455,6 +467,8 @@ def _from_plain(stored: dict):
     if kind == "open_loop":
         data = dict(data)
         return MethodPlans(data.pop("poses"), data)
+    if kind == "mapping":
+        return dict(data)
     return [InstructionFollowingRow(**row) for row in data]
 
 
@@ -664,6 +678,10 @@ class EvaluationContext:
             return self._closed_loop(name, progress, part=unit[2:] or None)
         if kind == "instruction_following":
             return self._instruction_following()
+        if kind == "policy_inputs":
+            return input_reliance(
+                self.policy, self.store, self.features.policy, split="val", seed=self.setup.seed
+            )
         raise ValueError(f"unit: expected a kind in {KINDS}, found {kind!r}")
 
     def _open_loop(self, name: str, progress: bool) -> MethodPlans:

@@ -321,6 +321,8 @@ def _evaluate(
     }
     if ("instruction_following", "policy") in results:
         extra["instruction_following"] = results["instruction_following", "policy"]
+    if ("policy_inputs", "policy") in results:
+        extra["policy_inputs"] = results["policy_inputs", "policy"]
     closed = {n: results["closed_loop", n] for n in METHODS if ("closed_loop", n) in results}
     if closed:
         extra["closed_loop"] = {

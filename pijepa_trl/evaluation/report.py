@@ -65,6 +65,19 @@ def _cell(x: float | None) -> str:
     return "-" if x is None else f"{x:.2f}"
 
 
+def policy_inputs_table(r: dict) -> str:
+    """Markdown table of :func:`~pijepa_trl.policy.report.input_reliance`'s losses."""
+    base = r["loss"]
+    lines = ["| Inputs | Diffusion loss | vs as drawn |", "|---|---|---|"]
+    for name, key in (
+        ("as drawn", "loss"),
+        ("frames swapped", "loss_latents_swapped"),
+        ("instructions swapped", "loss_instructions_swapped"),
+    ):
+        lines.append(f"| {name} | {r[key]:.4f} | {r[key] / base:.3f}x |")
+    return "\n".join(lines) + f"\n\n{r['windows']} windows.\n"
+
+
 def schedule_line(schedule: dict) -> str:
     """One line on how busy the workers of the job's graph were."""
     busy = ", ".join(f"{b:.0f} s" for b in schedule["busy_s"])
@@ -168,6 +181,14 @@ def write_reports(
             "last column is the share of window x seed where the plan ends closer to the true "
             "goal than the prior mean alone.\n",
             search_table(search),
+        ]
+    if extra.get("policy_inputs"):
+        md += [
+            "\n## What the policy acts on (validation windows)\n\n"
+            "The policy's diffusion loss with the same noise, as drawn and with each input "
+            "swapped between windows: a loss that does not rise when the frames are swapped "
+            "belongs to a policy that acts on the words alone.\n",
+            policy_inputs_table(extra["policy_inputs"]),
         ]
     if extra.get("world_model_quality"):
         md += [

@@ -151,7 +151,13 @@ def test_main_job_graph_equals_the_sequential_run_and_respects_dependencies(tmp_
             budget=dataclasses.replace(budget, closed_loop_parts=1),
         )
     )
-    for key in ("open_loop", "closed_loop", "closed_loop_paired", "instruction_following"):
+    for key in (
+        "open_loop",
+        "closed_loop",
+        "closed_loop_paired",
+        "instruction_following",
+        "policy_inputs",
+    ):
         assert json.dumps(graph[key], default=str) == json.dumps(sequential[key], default=str), key
     assert graph["closed_loop"]["PiJEPA"]["episodes"] == 32
     # the schedule: both trainings first, every unit after the trainings of what it loads
@@ -160,7 +166,8 @@ def test_main_job_graph_equals_the_sequential_run_and_respects_dependencies(tmp_
     spans = {s["task"]: s for s in schedule["tasks"]}
     parts = {n for n in spans if n.endswith(("1/2", "2/2"))}
     assert parts == {f"closed_loop {m} {p}/2" for m in ("MPPI", "PiJEPA") for p in (1, 2)}
-    assert set(TRAINING_TASKS.values()) <= set(spans) and len(spans) == 2 + 9 + 2
+    # the last 1: the policy-inputs report
+    assert set(TRAINING_TASKS.values()) <= set(spans) and len(spans) == 2 + 9 + 2 + 1
     for name, span in spans.items():
         if name in TRAINING_TASKS.values():
             continue

@@ -54,9 +54,9 @@ def test_units_cover_the_four_methods_and_the_navworld_reports(tmp_path):
     config = _config(tmp_path)
     assert evaluation_units(_setup(config), navworld=False) == [
         ("open_loop", m) for m in ("Octo", "MPPI", "Octo-WM", "PiJEPA")
-    ]
+    ] + [("policy_inputs", "policy")]
     units = evaluation_units(_setup(config), navworld=True)
-    assert ("instruction_following", "policy") in units
+    assert ("instruction_following", "policy") in units and ("policy_inputs", "policy") in units
     # 128 tasks = 8 rounds of 16; PiJEPA's (MPPI-based, the longest) in 2 parts of 4 rounds
     assert {u for u in units if u[0] == "closed_loop"} == {
         ("closed_loop", "Octo"),
@@ -126,6 +126,7 @@ def test_fingerprint_counts_only_the_models_a_unit_loads(tmp_path):
         ("open_loop", "Octo"),
         ("closed_loop", "Octo"),
         ("instruction_following", "policy"),
+        ("policy_inputs", "policy"),
         ("open_loop", "MPPI"),
         ("open_loop", "Octo-WM"),
         ("open_loop", "PiJEPA"),

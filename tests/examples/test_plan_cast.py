@@ -41,11 +41,14 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     assert header == ["behaviour", "n", "accuracy", "straight_accuracy", "turn_n", "turn_accuracy"]
     assert "ATE XY" in first.stdout
     first_summary = json.loads((out / "summary.json").read_text())
+    inputs = first_summary["policy_inputs"]  # the policy's loss with its inputs swapped
+    assert inputs["windows"] > 0 and inputs["loss_instructions_swapped"] > inputs["loss"] > 0
     quality = first_summary["world_model_quality"]  # the checkpoint's validation rollout
     assert quality["steps"] == list(range(1, 9)) and len(quality["copy_mse"]) == 8
     assert quality["final_ratio_to_copy"] == quality["rollout_mse"][-1] / quality["copy_mse"][-1]
     results_md = (out / "results.md").read_text()
     assert "## The world model on validation windows" in results_md
+    assert "## What the policy acts on (validation windows)" in results_md
     assert (
         "| Behaviour | n | Accuracy | Straight ahead | n, straight fails | Accuracy there |"
         in results_md
