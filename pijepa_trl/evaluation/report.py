@@ -186,8 +186,9 @@ def write_reports(
         md += [
             "\n## What the policy acts on (validation windows)\n\n"
             "The policy's diffusion loss with the same noise, as drawn and with each input "
-            "swapped between windows: a loss that does not rise when the frames are swapped "
-            "belongs to a policy that acts on the words alone.\n",
+            "swapped between windows. A loss that barely rises when the frames are swapped "
+            "belongs to a policy that acts on the words alone, or to data whose chunks the "
+            "words already decide.\n",
             policy_inputs_table(extra["policy_inputs"]),
         ]
     if extra.get("world_model_quality"):

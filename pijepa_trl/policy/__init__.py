@@ -24,6 +24,7 @@ from pijepa_trl.policy.module import (
 from pijepa_trl.policy.report import (
     InstructionFollowingRow,
     counterfactual_starts,
+    input_reliance,
     instruction_following_csv,
     instruction_following_report,
     open_loop_ate,
@@ -59,6 +60,7 @@ __all__ = [
     "cosine_beta_schedule",
     "counterfactual_starts",
     "dataset_of",
+    "input_reliance",
     "instruction_following_csv",
     "instruction_following_report",
     "instruction_start",

@@ -285,7 +285,8 @@ def input_reliance(
     counterfactual segments, a paraphrase per window), and scores each three times with
     the same noise: as drawn, with the latents permuted across the batch, and with the
     instructions permuted across the batch. A loss that rises little when the latents are
-    swapped belongs to a policy that acts on the words alone.
+    swapped belongs to a policy that acts on the words alone (or to data whose chunks the
+    words already decide: the synthetic test store's, say).
 
     Args:
         policy: an :class:`~pijepa_trl.policy.module.OctoPolicyModule` with a text encoder
