@@ -19,7 +19,8 @@ class DiffusionPolicyLoss(LossModule):
     (B, w, n, d) for a policy with history), ``keys.INSTRUCTION_TOKENS``,
     ``keys.INSTRUCTION_MASK``, optionally ``keys.HISTORY_MASK``, and the
     normalised target chunk ``keys.POLICY_TARGET`` (B, H, 4); returns a
-    TensorDict with ``loss_diffusion``.
+    TensorDict with ``loss_diffusion``, and ``loss_readout_regression`` for a policy
+    built with ``readout_regression > 0`` (the trainer sums every ``loss_*`` term).
 
     Args:
         policy: the network to train.
@@ -80,7 +81,8 @@ class DiffusionPolicyLoss(LossModule):
 
     @property
     def out_keys(self) -> list:
-        return ["loss_diffusion"]
+        extra = ["loss_readout_regression"] if self.policy.config.readout_regression > 0 else []
+        return ["loss_diffusion", *extra]
 
     @out_keys.setter
     def out_keys(self, value) -> None:
@@ -92,7 +94,7 @@ class DiffusionPolicyLoss(LossModule):
         for key in (latent_key, k.instruction_tokens, k.target):
             if tensordict.get(key, None) is None:
                 raise KeyError(f"DiffusionPolicyLoss: expected {key!r} in the batch")
-        loss = self.policy.loss(
+        terms = self.policy.losses(
             tensordict.get(latent_key),
             tensordict.get(k.instruction_tokens),
             tensordict.get(k.instruction_mask, None),
@@ -101,4 +103,4 @@ class DiffusionPolicyLoss(LossModule):
             repeats=self.repeats,
             generator=self.generator,
         )
-        return TensorDict({"loss_diffusion": loss}, batch_size=[])
+        return TensorDict({f"loss_{name}": v for name, v in terms.items()}, batch_size=[])

@@ -47,6 +47,11 @@ class OctoPolicyConfig:
     """Transformer sizes."""
     head: DiffusionHeadConfig = field(default_factory=DiffusionHeadConfig)
     """Diffusion head sizes and schedule."""
+    readout_regression: float = 0.0
+    """Weight of an auxiliary training loss: the normalised target chunk regressed from the
+    readout embedding by a small MLP (MSE), beside the diffusion loss; 0 builds no regressor.
+    The epsilon loss barely depends on the observation (README, "What limits planning"):
+    this direct target teaches the embedding what of the frames decides the chunk."""
 
     def __post_init__(self) -> None:
         if isinstance(self.transformer, dict):
@@ -68,6 +73,10 @@ class OctoPolicyConfig:
                 raise ValueError(
                     f"OctoPolicyConfig.{name}: expected a positive int, found {value!r}"
                 )
+        if not self.readout_regression >= 0:
+            raise ValueError(
+                f"OctoPolicyConfig.readout_regression: expected >= 0, found {self.readout_regression!r}"
+            )
         if self.obs_pool is not None and not 1 <= self.obs_pool <= self.latent_tokens:
             raise ValueError(
                 f"OctoPolicyConfig.obs_pool: expected None or 1..latent_tokens ({self.latent_tokens}), "
@@ -157,6 +166,11 @@ class OctoPolicy(nn.Module):
         self.head = DiffusionActionHead(
             config=config.head, cond_dim=d, horizon=config.horizon, action_dim=config.action_dim
         )
+        if config.readout_regression > 0:  # training only: sampling never reads it
+            h = config.head.hidden_dim
+            self.readout_regressor = nn.Sequential(
+                nn.Linear(d, h), nn.GELU(), nn.Linear(h, config.horizon * config.action_dim)
+            )
 
     # -- input checks --------------------------------------------------------------------------
     def _split_latent(self, latent: torch.Tensor) -> tuple[torch.Size, torch.Tensor]:
@@ -307,6 +321,30 @@ class OctoPolicy(nn.Module):
 
         ``repeats`` noise draws per observation share one transformer pass.
         """
+        return self.losses(
+            latent,
+            instruction_tokens,
+            instruction_mask,
+            actions,
+            history_mask=history_mask,
+            repeats=repeats,
+            generator=generator,
+        )["diffusion"]
+
+    def losses(
+        self,
+        latent: torch.Tensor,
+        instruction_tokens: torch.Tensor,
+        instruction_mask: torch.Tensor | None,
+        actions: torch.Tensor,
+        *,
+        history_mask: torch.Tensor | None = None,
+        repeats: int = 1,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """``{"diffusion": ...}`` as :meth:`loss`, and ``"readout_regression"`` (already
+        weighted by ``config.readout_regression``) when the policy has a regressor; one
+        transformer pass for both."""
         cfg = self.config
         expected = (cfg.horizon, cfg.action_dim)
         if actions.ndim < 2 or tuple(actions.shape[-2:]) != expected:
@@ -321,7 +359,11 @@ class OctoPolicy(nn.Module):
             raise ValueError(
                 f"actions: batch of {target.shape[0]} chunks for {cond.shape[0]} observations"
             )
+        out = {}
+        if cfg.readout_regression > 0:
+            guess = self.readout_regressor(cond).view_as(target)  # (M, H, A)
+            out["readout_regression"] = cfg.readout_regression * (guess - target).pow(2).mean()
         if repeats > 1:
             cond = cond.repeat_interleave(repeats, dim=0)
             target = target.repeat_interleave(repeats, dim=0)
-        return self.head.loss(cond, target, generator=generator)
+        return {"diffusion": self.head.loss(cond, target, generator=generator), **out}

@@ -74,6 +74,9 @@ class PolicyTrainingConfig:
     """Load every train latent into memory once."""
     model_overrides: dict = field(default_factory=dict)
     """Fields of :class:`OctoPolicyConfig` replacing the preset's (e.g. ``{"transformer": {...}}``)."""
+    readout_regression: float = 0.0
+    """Weight of the auxiliary regression of the chunk from the readout embedding
+    (:attr:`OctoPolicyConfig.readout_regression`; 0: the paper's diffusion loss alone)."""
     goal_only: bool = False
     """Train without language (every instruction empty); needed, explicitly, for stores
     without instructions (``PolicyBatchSampler(goal_only=...)``)."""
@@ -104,6 +107,7 @@ class PolicyTrainingConfig:
             horizon=self.horizon,
             history=self.history,
             obs_pool=self.obs_pool,
+            readout_regression=self.readout_regression,
             head=DiffusionHeadConfig(
                 hidden_dim=256, num_blocks=3, diffusion_steps=self.diffusion_steps
             ),

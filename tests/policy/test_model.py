@@ -124,3 +124,51 @@ def test_trimming_padded_language_tokens_is_exact():
     assert torch.isfinite(
         policy.embed(latent, tokens, torch.zeros(3, L_TEXT, dtype=torch.bool))
     ).all()
+
+
+def _loss_batch(n: int = 6, seed: int = 0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            keys.LATENT: torch.randn(n, N_TOKENS, D_LATENT, generator=g),
+            keys.INSTRUCTION_TOKENS: torch.randn(n, L_TEXT, D_TEXT, generator=g),
+            keys.INSTRUCTION_MASK: torch.ones(n, L_TEXT, dtype=torch.bool),
+            keys.POLICY_TARGET: torch.rand(n, H, 4, generator=g) * 2 - 1,
+        },
+        [n],
+    )
+
+
+def test_readout_regression_adds_a_weighted_term_beside_the_unchanged_diffusion_loss():
+    batch = _loss_batch()
+    plain = tiny_policy()
+    assert not hasattr(plain, "readout_regressor")
+    out = DiffusionPolicyLoss(policy=plain, repeats=2, generator=torch.Generator().manual_seed(1))
+    assert set(out(batch).keys()) == {"loss_diffusion"} == set(out.out_keys)
+    for weight in (1.0, 2.5):
+        policy = tiny_policy(readout_regression=weight)
+        loss = DiffusionPolicyLoss(policy=policy, repeats=2)
+        assert loss.out_keys == ["loss_diffusion", "loss_readout_regression"]
+        terms = loss.__class__(
+            policy=policy, repeats=2, generator=torch.Generator().manual_seed(1)
+        )(batch)
+        # the regression term: weight x MSE of the regressor's chunk from the readout embedding
+        with torch.no_grad():
+            cond = policy.embed(
+                batch[keys.LATENT], batch[keys.INSTRUCTION_TOKENS], batch[keys.INSTRUCTION_MASK]
+            )
+            guess = policy.readout_regressor(cond).view(-1, H, 4)
+            mse = (guess - batch[keys.POLICY_TARGET]).pow(2).mean()
+        assert terms["loss_readout_regression"].item() == pytest.approx(weight * mse.item())
+        # ... and the diffusion term is the one `loss` gives alone (same noise)
+        alone = policy.loss(
+            batch[keys.LATENT],
+            batch[keys.INSTRUCTION_TOKENS],
+            batch[keys.INSTRUCTION_MASK],
+            batch[keys.POLICY_TARGET],
+            repeats=2,
+            generator=torch.Generator().manual_seed(1),
+        )
+        assert terms["loss_diffusion"].item() == pytest.approx(alone.item())
+    with pytest.raises(ValueError, match="readout_regression"):
+        tiny_config(readout_regression=-1.0)

@@ -209,3 +209,26 @@ def test_input_reliance_names_the_inputs_the_policy_acts_on(trained, data):
         res = input_reliance(blind, store, cache, **kw)
         assert res[key] == pytest.approx(res["loss"], rel=1e-6), (layer, res)
     assert module.policy.obs_proj.weight.abs().sum() > 0  # the fixture is untouched
+
+
+def test_training_with_readout_regression_logs_its_term_and_reloads(data, tmp_path):
+    store, cache = data
+    cfg = PolicyTrainingConfig(
+        horizon=4,
+        diffusion_steps=8,
+        model_overrides=tiny_overrides(),
+        readout_regression=1.0,
+        trainer=TrainerConfig(
+            steps=30, batch_size=16, out_dir=str(tmp_path), progress=False, logger="csv"
+        ),
+    )
+    text = load_text_encoder("navworld", length=6, dim=16)
+    module, result = train_policy(store=store, features=cache, config=cfg, text_encoder=text)
+    assert result["train"]["loss_readout_regression"] > 0
+    assert result["train"]["loss"] == pytest.approx(
+        result["train"]["loss_diffusion"] + result["train"]["loss_readout_regression"]
+    )
+    again = load_policy(result["checkpoint"], device="cpu")
+    assert again.policy.config.readout_regression == 1.0
+    state = module.policy.state_dict()
+    assert all(torch.equal(v, state[k]) for k, v in again.policy.state_dict().items())
