@@ -349,25 +349,50 @@ def result_fields(config, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+_ABSENT = "<absent>"
+
+
 def _lookup(data: Mapping, path: str):
     found: Any = data
     for part in path.split("."):
         if not isinstance(found, Mapping) or part not in found:
-            return "<absent>"
+            return _ABSENT
         found = found[part]
     return found
+
+
+def _declared_defaults(config, prefix: str = "") -> dict[str, Any]:
+    """``{dotted field: JSON default}`` of the result fields that declare a default."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(config):
+        if f.metadata.get("runtime"):
+            continue
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            out.update(_declared_defaults(value, f"{prefix}{f.name}."))
+        elif f.default is not dataclasses.MISSING:
+            out[f"{prefix}{f.name}"] = json.loads(json.dumps(f.default, default=str))
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f"{prefix}{f.name}"] = json.loads(json.dumps(f.default_factory(), default=str))
+    return out
 
 
 def config_diff(saved: Mapping, wanted: Mapping[str, Any]) -> list[str]:
     """``"path: saved=... asked=..."`` for every result field of ``wanted`` that ``saved`` differs in.
 
     ``saved`` is a JSON dict as written by :func:`write_config`, ``wanted``
-    maps section names to config dataclasses.
+    maps section names to config dataclasses. A field the saved config does not
+    have at all was added to the code after that run; it matches when it is asked
+    at its declared default, which is the behaviour that run had (a new field
+    defaults to the earlier behaviour: the project's rule for adding one).
     """
     differ = []
     for section, config in wanted.items():
+        defaults = _declared_defaults(config, f"{section}.")
         for path, want in result_fields(config, f"{section}.").items():
             found = _lookup(saved, path)
+            if found == _ABSENT and path in defaults and defaults[path] == want:
+                continue
             if found != want:
                 differ.append(f"{path}: saved={found!r} asked={want!r}")
     return differ

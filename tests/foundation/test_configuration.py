@@ -1,6 +1,7 @@
 """pijepa_trl.configuration: flags from dataclasses, saved configs, the reuse rule."""
 
 import argparse
+import json
 from dataclasses import dataclass, field
 
 import pytest
@@ -109,6 +110,15 @@ def test_round_trip_and_the_reuse_rule(tmp_path):
     with pytest.raises(ReuseRefused, match="stage.inner.ratio: saved=0.5 asked=0.25"):
         check_reuse(tmp_path, {"stage": other}, what="the stage")
     assert not check_reuse(tmp_path / "empty", {"stage": config}, what="the stage")
+    # a field added after the run was saved: its default is what that run did
+    saved = to_dict(config)
+    del saved["inner"]["width"], saved["name"]
+    write_config(tmp_path / "old", {})
+    (tmp_path / "old" / "config.json").write_text(json.dumps({"stage": saved}))
+    assert check_reuse(tmp_path / "old", {"stage": config}, what="the stage")
+    wider = Outer(seeds=(5,), inner=Inner(ratio=0.5, width=16))
+    with pytest.raises(ReuseRefused, match="stage.inner.width: saved='<absent>' asked=16"):
+        check_reuse(tmp_path / "old", {"stage": wider}, what="the stage")
 
 
 def to_dict_section(config):
