@@ -335,18 +335,26 @@ def from_dict(cls: type, data: Mapping):
     return cls(**kwargs)
 
 
-def result_fields(config, prefix: str = "") -> dict[str, Any]:
-    """``{dotted field: JSON value}`` of every field that can change a result (not RUNTIME)."""
-    out: dict[str, Any] = {}
+def _result_leaves(config, prefix: str = ""):
+    """``(dotted name, field, value)`` of every non-dataclass field that can change a result
+    (not RUNTIME), nested dataclasses walked."""
     for f in dataclasses.fields(config):
         if f.metadata.get("runtime"):
             continue
         value = getattr(config, f.name)
         if dataclasses.is_dataclass(value):
-            out.update(result_fields(value, f"{prefix}{f.name}."))
+            yield from _result_leaves(value, f"{prefix}{f.name}.")
         else:
-            out[f"{prefix}{f.name}"] = json.loads(json.dumps(value, default=str))
-    return out
+            yield f"{prefix}{f.name}", f, value
+
+
+def _json(value):
+    return json.loads(json.dumps(value, default=str))
+
+
+def result_fields(config, prefix: str = "") -> dict[str, Any]:
+    """``{dotted field: JSON value}`` of every field that can change a result (not RUNTIME)."""
+    return {path: _json(value) for path, _, value in _result_leaves(config, prefix)}
 
 
 _ABSENT = "<absent>"
@@ -364,16 +372,11 @@ def _lookup(data: Mapping, path: str):
 def _declared_defaults(config, prefix: str = "") -> dict[str, Any]:
     """``{dotted field: JSON default}`` of the result fields that declare a default."""
     out: dict[str, Any] = {}
-    for f in dataclasses.fields(config):
-        if f.metadata.get("runtime"):
-            continue
-        value = getattr(config, f.name)
-        if dataclasses.is_dataclass(value):
-            out.update(_declared_defaults(value, f"{prefix}{f.name}."))
-        elif f.default is not dataclasses.MISSING:
-            out[f"{prefix}{f.name}"] = json.loads(json.dumps(f.default, default=str))
+    for path, f, _ in _result_leaves(config, prefix):
+        if f.default is not dataclasses.MISSING:
+            out[path] = _json(f.default)
         elif f.default_factory is not dataclasses.MISSING:
-            out[f"{prefix}{f.name}"] = json.loads(json.dumps(f.default_factory(), default=str))
+            out[path] = _json(f.default_factory())
     return out
 
 

@@ -47,7 +47,13 @@ from pijepa_trl.io import atomic_write_text
 from pijepa_trl.metrics import aggregate, trajectory_errors
 from pijepa_trl.navworld.checker import follows_instruction
 from pijepa_trl.navworld.world import world_of
-from pijepa_trl.policy.data import PolicyBatchSampler, instruction_start, observation_latents
+from pijepa_trl.policy.data import (
+    COUNTERFACTUAL,
+    ORIGINAL,
+    PolicyBatchSampler,
+    instruction_start,
+    observation_latents,
+)
 from pijepa_trl.policy.loss import DiffusionPolicyLoss
 from pijepa_trl.policy.train import mean_forward_step
 
@@ -282,7 +288,7 @@ def input_reliance(
     """The policy's diffusion loss on ``split`` windows, and with its inputs swapped between windows.
 
     Draws ``batches`` batches of the split's windows as training draws them (original and
-    counterfactual segments, a paraphrase per window), and scores each three times with
+    counterfactual segments with the checkpoint's dataset weights, a paraphrase per window), and scores each three times with
     the same noise: as drawn, with the latents permuted across the batch, and with the
     instructions permuted across the batch. A loss that rises little when the latents are
     swapped belongs to a policy that acts on the words alone (or to data whose chunks the
@@ -302,8 +308,8 @@ def input_reliance(
     """
     net = policy.policy
     cfg = net.config
-    extras = getattr(policy, "extras", None) or {}
-    goal_only = bool((extras.get("config") or {}).get("goal_only", False))
+    trained = (getattr(policy, "extras", None) or {}).get("config") or {}  # its training config
+    goal_only = bool(trained.get("goal_only", False))
     if policy.text_encoder is None and not goal_only:
         raise ValueError("input_reliance: the policy has no text encoder to encode instructions")
     sampler = PolicyBatchSampler(
@@ -314,6 +320,10 @@ def input_reliance(
         horizon=cfg.horizon,
         history=cfg.history,
         split=split,
+        weights={
+            ORIGINAL: trained.get("original_weight", 1.0),
+            COUNTERFACTUAL: trained.get("counterfactual_weight", 1.0),
+        },
         batch_size=batch_size,
         preload=False,
         goal_only=goal_only,
