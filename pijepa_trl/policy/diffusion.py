@@ -4,7 +4,15 @@ The score network follows Octo's ``ScoreActor``: learnable Fourier time
 features and a small MLP encode the diffusion step; they are concatenated with
 the readout embedding and the flattened noisy chunk and passed through a
 residual MLP (``MLPResNet``: LayerNorm -> Dense(4h) -> SiLU -> Dense(h) per
-block) that predicts the noise (epsilon parameterisation).
+block) that predicts the noise (epsilon parameterisation, Octo's), or the
+velocity ``v = sqrt(abar) eps - sqrt(1 - abar) x0`` (Salimans & Ho's
+v-parameterisation, an option).
+
+Why v: the epsilon loss weighs an error of the clean chunk x0 by the
+signal-to-noise ratio abar / (1 - abar), which vanishes at the noisy steps,
+the steps where the chunk can only come from the observation. The v loss weighs
+it by 1 + SNR, so at least 1 at every step; sampling is unchanged, the
+prediction being turned back into epsilon.
 
 Speed: the first dense layer is split into its time, observation and action
 parts, so the observation part is computed once per observation and the time
@@ -16,12 +24,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 SAMPLERS = ("ddpm", "ddim")
+Prediction = Literal["epsilon", "v"]
+PREDICTIONS: tuple[str, ...] = get_args(Prediction)
 
 
 @dataclass
@@ -40,6 +51,9 @@ class DiffusionHeadConfig:
     """Dropout inside the residual blocks (training only)."""
     max_action: float = 1.0
     """Samples are clipped to [-max_action, max_action] (normalised actions)."""
+    prediction: Prediction = "epsilon"
+    """What the network predicts and its loss regresses: ``"epsilon"`` (the noise, Octo's)
+    or ``"v"`` (the velocity; weighs the chunk's error at every noise level)."""
 
     def __post_init__(self) -> None:
         for name in ("hidden_dim", "num_blocks", "time_dim", "diffusion_steps"):
@@ -59,6 +73,11 @@ class DiffusionHeadConfig:
         if self.max_action <= 0:
             raise ValueError(
                 f"DiffusionHeadConfig.max_action: expected > 0, found {self.max_action}"
+            )
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(
+                f"DiffusionHeadConfig.prediction: expected one of {PREDICTIONS}, "
+                f"found {self.prediction!r}"
             )
 
 
@@ -120,7 +139,7 @@ class _ResBlock(nn.Module):
 
 
 class DiffusionActionHead(nn.Module):
-    """Epsilon-prediction network plus the DDPM schedule, loss and samplers.
+    """Epsilon- (or v-) prediction network plus the DDPM schedule, loss and samplers.
 
     Works on normalised chunks ``(..., H, A)`` in ``[-1, 1]``.
 
@@ -182,12 +201,27 @@ class DiffusionActionHead(nn.Module):
         """(...,) integer steps -> (..., hidden) first-layer contribution of the time."""
         return self.in_time(self.time_mlp(self.time_features(t.to(self.betas.dtype))))
 
-    def _eps(
+    def _output(
         self, x: torch.Tensor, cond_hidden: torch.Tensor, time_hidden: torch.Tensor
     ) -> torch.Tensor:
-        """Noise prediction from a flat noisy chunk (M, H*A) and precomputed first-layer parts."""
+        """The network's prediction (epsilon or v, per ``config.prediction``) from a flat noisy
+        chunk (M, H*A) and precomputed first-layer parts."""
         h = self.blocks(self.in_action(x) + cond_hidden + time_hidden)
         return self.out(F.silu(h))
+
+    def _eps(
+        self,
+        x: torch.Tensor,
+        cond_hidden: torch.Tensor,
+        time_hidden: torch.Tensor,
+        alpha_bar: torch.Tensor,
+    ) -> torch.Tensor:
+        """Noise prediction at a step with cumulative ``alpha_bar`` (scalar or (M, 1))."""
+        out = self._output(x, cond_hidden, time_hidden)
+        if self.config.prediction == "epsilon":
+            return out
+        # x = s x0 + r eps and v = s eps - r x0 with s^2 + r^2 = 1, so eps = r x + s v.
+        return (1 - alpha_bar).sqrt() * x + alpha_bar.sqrt() * out
 
     def predict_noise(
         self, noisy: torch.Tensor, t: torch.Tensor, cond: torch.Tensor
@@ -203,7 +237,8 @@ class DiffusionActionHead(nn.Module):
             (M, H, A) predicted noise.
         """
         flat = noisy.flatten(-2)  # (M, H*A)
-        eps = self._eps(flat, self.in_cond(cond), self._time_hidden(t))
+        ab = self.alpha_bars[t].to(flat.dtype)[:, None]  # (M, 1)
+        eps = self._eps(flat, self.in_cond(cond), self._time_hidden(t), ab)
         return eps.view_as(noisy)
 
     def loss(
@@ -214,7 +249,7 @@ class DiffusionActionHead(nn.Module):
         mask: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """DDPM epsilon loss: mean squared error of the predicted noise.
+        """DDPM loss: mean squared error of the predicted noise (or velocity, for ``"v"``).
 
         Args:
             cond: (M, cond_dim) conditioning embeddings.
@@ -238,7 +273,13 @@ class DiffusionActionHead(nn.Module):
         )
         ab = self.alpha_bars[t].to(actions.dtype)[:, None, None]  # (M, 1, 1)
         noisy = ab.sqrt() * actions + (1 - ab).sqrt() * noise
-        err = (self.predict_noise(noisy, t, cond) - noise).pow(2)  # (M, H, A)
+        if self.config.prediction == "epsilon":
+            target = noise
+        else:
+            target = ab.sqrt() * noise - (1 - ab).sqrt() * actions  # v
+        flat = noisy.flatten(-2)  # (M, H*A)
+        out = self._output(flat, self.in_cond(cond), self._time_hidden(t)).view_as(noisy)
+        err = (out - target).pow(2)  # (M, H, A)
         if mask is None:
             return err.mean()
         weight = mask.to(err.dtype)[..., None].expand_as(err)
@@ -292,7 +333,7 @@ class DiffusionActionHead(nn.Module):
                 v.to(cond.dtype) for v in (self.betas, self.alphas, self.alpha_bars)
             )
             for i, t in enumerate(ts.tolist()):
-                eps = self._eps(x, cond_hidden, time_hidden[i])
+                eps = self._eps(x, cond_hidden, time_hidden[i], abar[t])
                 x = (x - betas[t] / (1 - abar[t]).sqrt() * eps) / alphas[t].sqrt()
                 if t > 0:
                     x = x + betas[t].sqrt() * noise[i]
@@ -308,8 +349,8 @@ class DiffusionActionHead(nn.Module):
             abar = self.alpha_bars.to(cond.dtype)
             noise = randn((n, *x.shape), generator=generator, device=cond.device, dtype=cond.dtype)
             for i, t in enumerate(ts.tolist()):
-                eps = self._eps(x, cond_hidden, time_hidden[i])
                 a_t = abar[t]
+                eps = self._eps(x, cond_hidden, time_hidden[i], a_t)
                 a_prev = abar[ts[i + 1]] if i + 1 < n else abar.new_tensor(1.0)
                 x0 = ((x - (1 - a_t).sqrt() * eps) / a_t.sqrt()).clamp(-lim, lim)
                 eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()  # consistent with the clipped x0

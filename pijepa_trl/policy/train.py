@@ -9,6 +9,7 @@ the mean forward step of the train split (for the "go straight" baseline).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import warnings
 from dataclasses import dataclass, field
@@ -22,7 +23,7 @@ from pijepa_trl.data.windows import fit_action_normalizer
 from pijepa_trl.encoders import load_text_encoder
 from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.policy.data import COUNTERFACTUAL, ORIGINAL, PolicyBatchSampler
-from pijepa_trl.policy.diffusion import SAMPLERS, DiffusionHeadConfig
+from pijepa_trl.policy.diffusion import PREDICTIONS, SAMPLERS, DiffusionHeadConfig, Prediction
 from pijepa_trl.policy.loss import DiffusionPolicyLoss
 from pijepa_trl.policy.model import OctoPolicy, OctoPolicyConfig
 from pijepa_trl.policy.module import OctoPolicyModule
@@ -73,10 +74,14 @@ class PolicyTrainingConfig:
     preload: bool = field(default=True, metadata=RUNTIME)
     """Load every train latent into memory once."""
     model_overrides: dict = field(default_factory=dict)
-    """Fields of :class:`OctoPolicyConfig` replacing the preset's (e.g. ``{"transformer": {...}}``)."""
+    """Fields of :class:`OctoPolicyConfig` replacing the preset's (e.g. ``{"transformer": {...}}``);
+    a ``"head"`` dict replaces only the head fields it names (the rest follow this config)."""
     readout_regression: float = 0.0
     """Weight of the auxiliary regression of the chunk from the readout embedding
     (:attr:`OctoPolicyConfig.readout_regression`; 0: the paper's diffusion loss alone)."""
+    diffusion_prediction: Prediction = "epsilon"
+    """What the diffusion head predicts (:attr:`DiffusionHeadConfig.prediction`):
+    ``"epsilon"`` (Octo's) or ``"v"``."""
     goal_only: bool = False
     """Train without language (every instruction empty); needed, explicitly, for stores
     without instructions (``PolicyBatchSampler(goal_only=...)``)."""
@@ -93,6 +98,11 @@ class PolicyTrainingConfig:
         for name in ("original_weight", "counterfactual_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, found {getattr(self, name)}")
+        if self.diffusion_prediction not in PREDICTIONS:
+            raise ValueError(
+                f"diffusion_prediction: expected one of {PREDICTIONS}, "
+                f"found {self.diffusion_prediction!r}"
+            )
         if self.original_weight + self.counterfactual_weight <= 0:
             raise ValueError("original_weight + counterfactual_weight must be > 0")
 
@@ -109,10 +119,16 @@ class PolicyTrainingConfig:
             obs_pool=self.obs_pool,
             readout_regression=self.readout_regression,
             head=DiffusionHeadConfig(
-                hidden_dim=256, num_blocks=3, diffusion_steps=self.diffusion_steps
+                hidden_dim=256,
+                num_blocks=3,
+                diffusion_steps=self.diffusion_steps,
+                prediction=self.diffusion_prediction,
             ),
         )
-        options.update(self.model_overrides)
+        overrides = dict(self.model_overrides)
+        if isinstance(overrides.get("head"), dict):  # fields given replace the derived head's
+            overrides["head"] = dataclasses.replace(options["head"], **overrides["head"])
+        options.update(overrides)
         return build(
             latent_tokens=latent_tokens,
             latent_dim=latent_dim,

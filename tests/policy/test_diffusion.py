@@ -89,3 +89,87 @@ def test_bad_arguments():
         DiffusionHeadConfig(time_dim=7)
     with pytest.raises(ValueError, match="diffusion_steps"):
         DiffusionHeadConfig(diffusion_steps=0)
+
+
+def _oracle(head: DiffusionActionHead, x0: torch.Tensor) -> DiffusionActionHead:
+    """Make ``head`` predict exactly what its parameterisation asks for a known clean chunk.
+
+    The time embedding is replaced by the step itself, so the oracle can look up abar.
+    """
+    hidden = head.config.hidden_dim
+    flat = x0.flatten(-2)  # (M, H*A)
+
+    def time_hidden(t):
+        return t.to(torch.float32)[..., None].expand(*t.shape, hidden)
+
+    def output(x, cond_hidden, th):
+        ab = head.alpha_bars[th[..., 0].round().long()]
+        ab = ab[:, None] if ab.ndim else ab
+        eps = (x - ab.sqrt() * flat) / (1 - ab).sqrt()
+        if head.config.prediction == "epsilon":
+            return eps
+        return ab.sqrt() * eps - (1 - ab).sqrt() * flat  # v
+
+    head._time_hidden, head._output = time_hidden, output
+    return head
+
+
+def _head_predicting(prediction: str) -> DiffusionActionHead:
+    return DiffusionActionHead(
+        config=DiffusionHeadConfig(
+            hidden_dim=16, num_blocks=1, diffusion_steps=8, time_dim=8, prediction=prediction
+        ),
+        cond_dim=8,
+        horizon=3,
+        action_dim=4,
+    ).eval()
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "v"])
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
+def test_exact_prediction_samples_the_clean_chunk(prediction, sampler):
+    # A network predicting exactly (epsilon or v) of one clean chunk must sample that chunk:
+    # checks that each parameterisation is turned back into the sampler's noise correctly.
+    x0 = torch.rand(1, 3, 4, generator=torch.Generator().manual_seed(0)) * 1.6 - 0.8
+    head = _oracle(_head_predicting(prediction), x0.expand(6, 3, 4))
+    chunks = head.sample(
+        torch.zeros(3, 8),
+        num_samples=2,
+        generator=torch.Generator().manual_seed(1),
+        sampler=sampler,
+    )
+    torch.testing.assert_close(chunks, x0.expand(3, 2, 3, 4), atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "v"])
+def test_exact_prediction_has_zero_loss_and_recovers_the_noise(prediction):
+    actions = torch.rand(5, 3, 4, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    head = _oracle(_head_predicting(prediction), actions)
+    loss = head.loss(torch.zeros(5, 8), actions, generator=torch.Generator().manual_seed(2))
+    assert float(loss) < 1e-9
+    t = torch.tensor([0, 2, 4, 6, 7])
+    noise = torch.randn(5, 3, 4, generator=torch.Generator().manual_seed(3))
+    ab = head.alpha_bars[t][:, None, None]
+    noisy = ab.sqrt() * actions + (1 - ab).sqrt() * noise
+    torch.testing.assert_close(head.predict_noise(noisy, t, torch.zeros(5, 8)), noise)
+
+
+def test_v_loss_regresses_the_velocity():
+    # The untrained network's v loss is the MSE to v = sqrt(abar) eps - sqrt(1 - abar) x0
+    # with the same draws of the step and the noise as the loss makes.
+    head = _head_predicting("v")
+    cond, actions = torch.randn(4, 8), torch.rand(4, 3, 4) * 2 - 1
+    loss = head.loss(cond, actions, generator=torch.Generator().manual_seed(5))
+    g = torch.Generator().manual_seed(5)
+    t = torch.randint(0, 8, (4,), generator=g)
+    noise = torch.randn(4, 3, 4, generator=g)
+    ab = head.alpha_bars[t][:, None, None]
+    noisy = ab.sqrt() * actions + (1 - ab).sqrt() * noise
+    out = head._output(noisy.flatten(-2), head.in_cond(cond), head._time_hidden(t)).view_as(noisy)
+    v = ab.sqrt() * noise - (1 - ab).sqrt() * actions
+    torch.testing.assert_close(loss, (out - v).pow(2).mean())
+
+
+def test_unknown_prediction_is_refused():
+    with pytest.raises(ValueError, match="prediction.*'x0'"):
+        DiffusionHeadConfig(prediction="x0")

@@ -71,16 +71,15 @@ def test_sampler_rejects_episodes_without_instructions(tmp_path):
         )
 
 
-@pytest.fixture(scope="module")
-def trained(data, tmp_path_factory):
+def _train_small(data, out, **options):
     store, cache = data
-    out = tmp_path_factory.mktemp("run")
     cfg = PolicyTrainingConfig(
         horizon=4,
         diffusion_steps=8,
         model_overrides=tiny_overrides(),
         loss_repeats=4,
         counterfactual_weight=2.0,
+        **options,
     )
     tcfg = TrainerConfig(
         steps=250,
@@ -96,6 +95,11 @@ def trained(data, tmp_path_factory):
     cfg = dataclasses.replace(cfg, trainer=tcfg)
     module, result = train_policy(store=store, features=cache, config=cfg, text_encoder=text)
     return module, result, out
+
+
+@pytest.fixture(scope="module")
+def trained(data, tmp_path_factory):
+    return _train_small(data, tmp_path_factory.mktemp("run"))
 
 
 def test_training_writes_a_loadable_checkpoint(trained, data):
@@ -114,10 +118,9 @@ def test_training_writes_a_loadable_checkpoint(trained, data):
         load_policy(out, text_encoder=load_text_encoder("navworld", length=6, dim=8))
 
 
-def test_trained_policy_follows_the_instruction(trained, data):
+def _assert_follows_left_forward_right(module, data):
     from tensordict import TensorDict
 
-    module, _, _ = trained
     store, cache = data
     val = store.indices("val")[0]  # a start observation shared by three instructions
     latent = torch.from_numpy(cache.latent(val)[0]).expand(3, -1, -1)
@@ -128,6 +131,20 @@ def test_trained_policy_follows_the_instruction(trained, data):
     final_lateral = mean[:, :, 1].sum(-1)  # start-frame y: left positive
     print("final lateral", final_lateral.tolist())
     assert final_lateral[0] > final_lateral[1] + 0.1 > final_lateral[2] + 0.2, final_lateral
+
+
+def test_trained_policy_follows_the_instruction(trained, data):
+    _assert_follows_left_forward_right(trained[0], data)
+
+
+def test_v_prediction_policy_trains_reloads_and_follows(data, tmp_path):
+    module, result, out = _train_small(data, tmp_path, diffusion_prediction="v")
+    assert module.policy.config.head.prediction == "v"
+    again = load_policy(out, text_encoder=load_text_encoder("navworld", length=6, dim=16))
+    assert again.policy.config.head.prediction == "v"
+    _assert_follows_left_forward_right(again, data)
+    with pytest.raises(ValueError, match="diffusion_prediction"):
+        PolicyTrainingConfig(diffusion_prediction="x0")
 
 
 def test_instruction_following_report_and_csv(trained, data, tmp_path):
