@@ -29,6 +29,7 @@ from pijepa_trl.evaluation.tables import (
     markdown_table,
     paired_table,
     planner_settings,
+    policy_settings,
     world_model_table,
     write_csv,
 )
@@ -208,6 +209,12 @@ def write_reports(
             "seed, never on these validation windows (README, \"The main job's departures "
             "from the paper\"); `--mppi '{}' --closed-loop-mppi '{}' --closed-loop-plan-cost "
             "terminal` runs the paper's planner."
+        ]
+    policy = getattr(config, "policy", None)
+    if hasattr(policy, "diffusion_prediction"):  # a PolicyTrainingConfig
+        md += [
+            "\n## Policy settings\n\n"
+            + policy_settings(policy.diffusion_prediction, policy.readout_regression)
         ]
     md += ["\n## Stage times (s)\n", "\n".join(f"- {k}: {v:.1f}" for k, v in stage_times.items())]
     if extra.get("schedule"):

@@ -145,6 +145,22 @@ def world_model_table(quality: Mapping) -> str:
     return "\n".join(lines) + "\n"
 
 
+def policy_settings(diffusion_prediction: str, readout_regression: float) -> str:
+    """Markdown: the policy's training objective, and where it departs from Octo's.
+
+    Example:
+        >>> policy_settings("v", 1.0)
+        "Octo's objective (epsilon prediction, the diffusion loss alone), with these departures: `diffusion_prediction` 'v' (Octo: 'epsilon'), `readout_regression` 1.0 (Octo: none)."
+    """
+    changed = []
+    if diffusion_prediction != "epsilon":
+        changed.append(f"`diffusion_prediction` {diffusion_prediction!r} (Octo: 'epsilon')")
+    if readout_regression > 0:
+        changed.append(f"`readout_regression` {readout_regression} (Octo: none)")
+    head = "Octo's objective (epsilon prediction, the diffusion loss alone)"
+    return f"{head}, with these departures: {', '.join(changed)}." if changed else f"{head}."
+
+
 def planner_settings(mppi: Mapping, closed_loop_mppi: Mapping, closed_loop_plan_cost: str) -> str:
     """Markdown: the MPPI settings of a run and where they depart from the paper's.
 

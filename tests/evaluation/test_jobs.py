@@ -349,3 +349,13 @@ def test_planner_settings_name_every_departure_from_the_paper():
     assert "- open and closed loop: `std_max` 1.0 (paper: 0.05)" in text  # 32 is the paper's
     assert "- closed loop only: `std_max` 0.5 (paper: 0.05); candidates scored by the 'min'" in text
     assert planner_settings({}, {}, "terminal").endswith("unchanged.")
+
+
+def test_policy_settings_name_every_departure_from_octo():
+    from pijepa_trl.evaluation.tables import policy_settings
+
+    assert policy_settings("epsilon", 0.0).endswith("the diffusion loss alone).")
+    text = policy_settings("v", 0.5)
+    assert "`diffusion_prediction` 'v' (Octo: 'epsilon')" in text
+    assert "`readout_regression` 0.5 (Octo: none)" in text
+    assert "readout_regression" not in policy_settings("v", 0.0)

@@ -59,6 +59,7 @@ def test_plan_cast_smoke_then_cached(tmp_path):
         in results_md
     )
     assert "- closed loop only: `keep_previous_plan` True (paper: False)" in results_md
+    assert "## Policy settings\n\nOcto's objective (epsilon prediction" in results_md
     # Second run: data, features and checkpoints come from the cache.
     stamp = (out / "world_model" / "checkpoint.pt").stat().st_mtime_ns
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
