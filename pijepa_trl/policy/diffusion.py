@@ -35,6 +35,12 @@ Prediction = Literal["epsilon", "v"]
 PREDICTIONS: tuple[str, ...] = get_args(Prediction)
 
 
+def check_prediction(value: str, name: str = "prediction") -> None:
+    """Refuse a diffusion parameterisation other than :data:`PREDICTIONS`, naming the field."""
+    if value not in PREDICTIONS:
+        raise ValueError(f"{name}: expected one of {PREDICTIONS}, found {value!r}")
+
+
 @dataclass
 class DiffusionHeadConfig:
     """Sizes and schedule of the diffusion action head."""
@@ -74,11 +80,7 @@ class DiffusionHeadConfig:
             raise ValueError(
                 f"DiffusionHeadConfig.max_action: expected > 0, found {self.max_action}"
             )
-        if self.prediction not in PREDICTIONS:
-            raise ValueError(
-                f"DiffusionHeadConfig.prediction: expected one of {PREDICTIONS}, "
-                f"found {self.prediction!r}"
-            )
+        check_prediction(self.prediction, "DiffusionHeadConfig.prediction")
 
 
 def cosine_beta_schedule(steps: int, s: float = 0.008) -> torch.Tensor:

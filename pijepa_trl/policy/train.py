@@ -23,7 +23,12 @@ from pijepa_trl.data.windows import fit_action_normalizer
 from pijepa_trl.encoders import load_text_encoder
 from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.policy.data import COUNTERFACTUAL, ORIGINAL, PolicyBatchSampler
-from pijepa_trl.policy.diffusion import PREDICTIONS, SAMPLERS, DiffusionHeadConfig, Prediction
+from pijepa_trl.policy.diffusion import (
+    SAMPLERS,
+    DiffusionHeadConfig,
+    Prediction,
+    check_prediction,
+)
 from pijepa_trl.policy.loss import DiffusionPolicyLoss
 from pijepa_trl.policy.model import OctoPolicy, OctoPolicyConfig
 from pijepa_trl.policy.module import OctoPolicyModule
@@ -98,11 +103,7 @@ class PolicyTrainingConfig:
         for name in ("original_weight", "counterfactual_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, found {getattr(self, name)}")
-        if self.diffusion_prediction not in PREDICTIONS:
-            raise ValueError(
-                f"diffusion_prediction: expected one of {PREDICTIONS}, "
-                f"found {self.diffusion_prediction!r}"
-            )
+        check_prediction(self.diffusion_prediction, "diffusion_prediction")
         if self.original_weight + self.counterfactual_weight <= 0:
             raise ValueError("original_weight + counterfactual_weight must be > 0")
 
