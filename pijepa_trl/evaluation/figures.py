@@ -71,3 +71,41 @@ def plot_trajectories(
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
+
+
+def plot_token_errors(path: str | os.PathLike, tokens: Mapping) -> None:
+    """Where in the frame the world model errs (``token_errors``): its MSE and its ratio
+    to copying the last frame, per token, as heatmaps over the token grid (bars per
+    token when the tokens have no square grid). Written atomically to ``path`` (PNG).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    panels = (
+        ("world model MSE", np.asarray(tokens["rollout_mse"]), "viridis"),
+        ("ratio to copying the last frame", np.asarray(tokens["ratio_to_copy"]), "magma"),
+    )
+    grid = tokens.get("grid")
+    fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.8))
+    for ax, (title, values, cmap) in zip(axes, panels):
+        if grid:
+            rows, cols = grid  # cells centred on 1..rows, 1..cols, as the table counts them
+            extent = (0.5, cols + 0.5, rows + 0.5, 0.5)
+            image = ax.imshow(values.reshape(grid), cmap=cmap, extent=extent)
+            fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04)
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.set_xlabel("token column")
+            ax.set_ylabel("token row (top of the frame first)")
+        else:
+            ax.bar(np.arange(1, len(values) + 1), values)
+            ax.set_xlabel("token")
+        ax.set_title(title, fontsize=9)
+    fig.suptitle(f"Validation rollouts, step {tokens['step']}", fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)

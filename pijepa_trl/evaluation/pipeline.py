@@ -66,6 +66,8 @@ from pijepa_trl.evaluation.stages import (
 )
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.training.checkpoint import safe_torch_load
+from pijepa_trl.world_model.evaluate import rollout_errors, token_errors
+from pijepa_trl.world_model.train import WorldModelEvalConfig, validation_batch
 
 
 def layout_of(config: PlanCastConfig) -> RunLayout:
@@ -317,6 +319,7 @@ def _evaluate(
 
     extra = {
         **checkpoint_reports(setup.layout),
+        "world_model_tokens": world_model_token_report(context, config),
         "schedule": schedule_summary(runs, origin=t0, one_graph=one_graph),
     }
     if ("instruction_following", "policy") in results:
@@ -391,6 +394,31 @@ def checkpoint_reports(layout: RunLayout) -> dict:
         "training_throughput": {name: st.get("samples_per_s") for name, st in states.items()},
         "world_model_quality": _rollout_quality(states["world_model"].get("last_eval") or {}),
     }
+
+
+def world_model_token_report(context: EvaluationContext, config) -> dict | None:
+    """Where in the frame the world model errs: :func:`~pijepa_trl.world_model.token_errors`
+    at the last rollout step, on the validation windows its checkpoint names
+    (``WorldModelEvalConfig``; the windows of ``world_model_quality`` when the store
+    is the one it trained on). None, with a log line, when this store has no such
+    windows: the diagnostic never fails a finished evaluation.
+    """
+    predictor = context.predictor
+    recorded = (getattr(predictor, "extras", {}).get("config") or {}).get("eval")
+    eval_config = WorldModelEvalConfig(**recorded) if recorded else WorldModelEvalConfig()
+    window = predictor.config.window
+    try:
+        batch = validation_batch(
+            context.store,
+            context.features.world_model,
+            predictor.normalizer,
+            context=window,
+            config=eval_config,
+        )
+    except ValueError as err:
+        log(config, f"world-model token errors skipped: {err}")
+        return None
+    return token_errors(rollout_errors(predictor, batch, context=window))
 
 
 def _rollout_quality(last: dict) -> dict | None:

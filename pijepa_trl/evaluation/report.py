@@ -21,7 +21,7 @@ from pijepa_trl.evaluation.diagnostics import (
     search_rows,
     search_table,
 )
-from pijepa_trl.evaluation.figures import plot_trajectories
+from pijepa_trl.evaluation.figures import plot_token_errors, plot_trajectories
 from pijepa_trl.evaluation.open_loop import paired_differences
 from pijepa_trl.evaluation.tables import (
     csv_rows,
@@ -31,12 +31,15 @@ from pijepa_trl.evaluation.tables import (
     planner_settings,
     policy_settings,
     world_model_table,
+    world_model_token_table,
     write_csv,
 )
 from pijepa_trl.io import atomic_write_json, atomic_write_text
 from pijepa_trl.policy.report import InstructionFollowingRow, write_instruction_following_csv
 
 FIGURE_WINDOWS = 8
+#: The world model's per-token error figure (``plot_token_errors``).
+TOKEN_FIGURE = "world_model_error.png"
 #: The method every other one is compared with, window by window.
 PAIRED_REFERENCE = "PiJEPA"
 
@@ -199,6 +202,16 @@ def write_reports(
             "per step, against copying the last context frame (ratio < 1: better than "
             "copying).\n",
             world_model_table(extra["world_model_quality"]),
+        ]
+    tokens = extra.get("world_model_tokens")
+    if tokens:
+        plot_token_errors(out / TOKEN_FIGURE, tokens)
+        md += [
+            f"\n## Where in the frame the world model errs (step {tokens['step']})\n\n"
+            "Its latent MSE per token of the encoder's grid on the same windows, and in "
+            "brackets its ratio to copying the last context frame "
+            f"(`{TOKEN_FIGURE}`; `world_model_tokens` in `summary.json`).\n",
+            world_model_token_table(tokens),
         ]
     budget = getattr(config, "budget", None)
     if budget is not None:

@@ -145,6 +145,55 @@ def world_model_table(quality: Mapping) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: Largest token grid :func:`world_model_token_table` prints cell by cell (larger: by row).
+TOKEN_GRID_CELLS = 8
+
+
+def world_model_token_table(tokens: Mapping) -> str:
+    """Markdown: where in the frame the world model errs (``token_errors`` of a rollout).
+
+    A square grid of at most :data:`TOKEN_GRID_CELLS` per side is printed cell by cell
+    (the world model's MSE, its ratio to copying in brackets), a larger one row by row
+    (means over the row's tokens), and tokens without a grid as the range of ratios.
+
+    Example:
+        >>> t = {"step": 8, "grid": [2, 2], "rollout_mse": [0.1, 0.2, 0.3, 0.4],
+        ...      "copy_mse": [0.2, 0.4, 0.3, 0.8], "ratio_to_copy": [0.5, 0.5, 1.0, 0.5]}
+        >>> print(world_model_token_table(t))
+        | token row | column 1 | column 2 |
+        |---|---|---|
+        | 1 (top) | 0.100 (0.50) | 0.200 (0.50) |
+        | 2 (bottom) | 0.300 (1.00) | 0.400 (0.50) |
+        <BLANKLINE>
+    """
+    model, copy, ratio = tokens["rollout_mse"], tokens["copy_mse"], tokens["ratio_to_copy"]
+    grid = tokens.get("grid")
+    if not grid:
+        order = sorted(ratio)
+        return (
+            f"{len(ratio)} tokens (no square grid): ratio to copying from {order[0]:.2f} to "
+            f"{order[-1]:.2f}, median {order[len(order) // 2]:.2f}.\n"
+        )
+    rows, cols = grid
+
+    def label(r: int) -> str:
+        return f"{r + 1} (top)" if r == 0 else f"{r + 1} (bottom)" if r == rows - 1 else str(r + 1)
+
+    if rows <= TOKEN_GRID_CELLS and cols <= TOKEN_GRID_CELLS:
+        head = "| token row | " + " | ".join(f"column {c + 1}" for c in range(cols)) + " |"
+        lines = [head, "|---" * (cols + 1) + "|"]
+        for r in range(rows):
+            cells = [f"{model[r * cols + c]:.3f} ({ratio[r * cols + c]:.2f})" for c in range(cols)]
+            lines.append(f"| {label(r)} | " + " | ".join(cells) + " |")
+        return "\n".join(lines) + "\n"
+    lines = ["| token row | world model | copy last frame | ratio |", "|---|---|---|---|"]
+    for r in range(rows):
+        m = sum(model[r * cols : (r + 1) * cols]) / cols
+        c = sum(copy[r * cols : (r + 1) * cols]) / cols
+        lines.append(f"| {label(r)} | {m:.4f} | {c:.4f} | {m / max(c, 1e-12):.2f} |")
+    return "\n".join(lines) + "\n"
+
+
 def policy_settings(diffusion_prediction: str, readout_regression: float) -> str:
     """Markdown: the policy's training objective, and where it departs from Octo's.
 

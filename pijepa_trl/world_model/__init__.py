@@ -3,10 +3,20 @@
 from pijepa_trl.world_model.config import PredictorConfig
 from pijepa_trl.world_model.data import LatentWindows
 from pijepa_trl.world_model.env import JEPAWorldModelEnv
-from pijepa_trl.world_model.evaluate import rollout_errors, rollout_metrics
+from pijepa_trl.world_model.evaluate import (
+    rollout_errors,
+    rollout_metrics,
+    token_errors,
+    token_grid,
+)
 from pijepa_trl.world_model.loss import WorldModelLoss, WorldModelLossConfig
 from pijepa_trl.world_model.predictor import FrameCausalPredictor, goal_cost
-from pijepa_trl.world_model.train import WorldModelEvalConfig, load_world_model, train_world_model
+from pijepa_trl.world_model.train import (
+    WorldModelEvalConfig,
+    load_world_model,
+    train_world_model,
+    validation_batch,
+)
 
 __all__ = [
     "FrameCausalPredictor",
@@ -20,5 +30,8 @@ __all__ = [
     "load_world_model",
     "rollout_errors",
     "rollout_metrics",
+    "token_errors",
+    "token_grid",
     "train_world_model",
+    "validation_batch",
 ]

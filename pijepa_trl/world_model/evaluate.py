@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict
 
@@ -25,24 +27,81 @@ def rollout_errors(
 
     Returns:
         ``{"model": (H,), "copy": (H,)}``: the model's error and the error of
-        copying the last context frame, per horizon step.
+        copying the last context frame, per horizon step; and the same per
+        token, ``{"model_tokens": (H, n), "copy_tokens": (H, n)}`` (their mean
+        over tokens is the per-step error), for :func:`token_errors`.
     """
     z, a = batch[keys.LATENT], batch[keys.ACTION]
     B, T = z.shape[:2]
     H = T - context
     if H < 1:
         raise ValueError(f"batch: expected windows longer than context={context}, found {T} frames")
+    n = z.shape[2]
     model_err = torch.zeros(H, dtype=torch.float64)
     copy_err = torch.zeros(H, dtype=torch.float64)
+    model_tok = torch.zeros(H, n, dtype=torch.float64)
+    copy_tok = torch.zeros(H, n, dtype=torch.float64)
+    device = next(predictor.parameters()).device
     for s in range(0, B, chunk):
-        zc, ac = z[s : s + chunk], a[s : s + chunk]
+        zc, ac = z[s : s + chunk].to(device), a[s : s + chunk].to(device)
         preds = predictor.rollout(
             zc[:, :context], ac[:, context - 1 :], past_actions=ac[:, : context - 1]
         )
         target = zc[:, context:]  # (b, H, n, d)
-        model_err += (preds - target).double().pow(2).mean(dim=(2, 3)).sum(0)
-        copy_err += (zc[:, context - 1 : context] - target).double().pow(2).mean(dim=(2, 3)).sum(0)
-    return {"model": (model_err / B).float(), "copy": (copy_err / B).float()}
+        model_sq = (preds - target).double().pow(2)
+        copy_sq = (zc[:, context - 1 : context] - target).double().pow(2)
+        model_err += model_sq.mean(dim=(2, 3)).sum(0).cpu()
+        copy_err += copy_sq.mean(dim=(2, 3)).sum(0).cpu()
+        model_tok += model_sq.mean(dim=3).sum(0).cpu()
+        copy_tok += copy_sq.mean(dim=3).sum(0).cpu()
+    return {
+        "model": (model_err / B).float(),
+        "copy": (copy_err / B).float(),
+        "model_tokens": (model_tok / B).float(),
+        "copy_tokens": (copy_tok / B).float(),
+    }
+
+
+def token_grid(num_tokens: int) -> tuple[int, int] | None:
+    """(rows, cols) of a square token grid, or None: every bundled encoder writes its
+    patch tokens row-major on a square grid (4 x 4 NavWorld, 16 x 16 DINOv2 at 224 px).
+
+    Example:
+        >>> token_grid(16), token_grid(10)
+        ((4, 4), None)
+    """
+    side = math.isqrt(num_tokens)
+    return (side, side) if side * side == num_tokens else None
+
+
+def token_errors(errors: dict[str, torch.Tensor], step: int | None = None) -> dict:
+    """Where in the frame a world model errs: per-token errors of :func:`rollout_errors`
+    at one rollout ``step`` (1-based; None: the last), as plain lists for ``summary.json``.
+
+    Returns ``{"step", "grid", "rollout_mse", "copy_mse", "ratio_to_copy"}``: the
+    grid is :func:`token_grid`'s (None when the tokens do not form a square), the
+    three lists hold one value per token in the encoder's order.
+
+    Example:
+        >>> e = {"model_tokens": torch.tensor([[1.0, 2.0], [2.0, 2.0]]),
+        ...      "copy_tokens": torch.tensor([[2.0, 2.0], [4.0, 8.0]])}
+        >>> token_errors(e)["ratio_to_copy"]
+        [0.5, 0.25]
+    """
+    model, copy = errors["model_tokens"], errors["copy_tokens"]  # (H, n)
+    H, n = model.shape
+    h = H if step is None else int(step)
+    if not 1 <= h <= H:
+        raise ValueError(f"step: expected 1..{H} (the rollout's steps), found {step}")
+    m, c = model[h - 1].double(), copy[h - 1].double()
+    grid = token_grid(n)
+    return {
+        "step": h,
+        "grid": list(grid) if grid is not None else None,
+        "rollout_mse": m.tolist(),
+        "copy_mse": c.tolist(),
+        "ratio_to_copy": (m / c.clamp_min(1e-12)).tolist(),
+    }
 
 
 def rollout_metrics(errors: dict[str, torch.Tensor]) -> dict[str, float]:

@@ -8,6 +8,7 @@ from dataclasses import field
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 
 from pijepa_trl.configuration import check_reuse, to_dict, write_config
 from pijepa_trl.data.episodes import EpisodeStore
@@ -45,6 +46,36 @@ class WorldModelEvalConfig:
             raise ValueError(
                 f"horizon and count: expected >= 1, found {self.horizon}, {self.count}"
             )
+
+
+def validation_batch(
+    store: EpisodeStore,
+    features: FeatureCache,
+    normalizer: BoundsNormalizer,
+    *,
+    context: int,
+    config: WorldModelEvalConfig,
+) -> TensorDict:
+    """The deterministic validation windows a world model is scored on (``config``), as a
+    batch of ``context + config.horizon`` frames: the same during training and after it."""
+    windows = LatentWindows(
+        store=store,
+        cache=features,
+        split=config.split,
+        context=context,
+        horizon=config.horizon,
+        normalizer=normalizer,
+    )
+    return windows.gather(
+        eval_windows(
+            store,
+            split=config.split,
+            context=context,
+            horizon=config.horizon,
+            count=config.count,
+            seed=config.seed,
+        )
+    )
 
 
 def _world_model_trainer() -> TrainerConfig:
@@ -128,23 +159,8 @@ def train_world_model(
     predictor.set_latent_stats(mean, std)
     loss = WorldModelLoss(predictor=predictor, config=loss_config)
 
-    val = LatentWindows(
-        store=store,
-        cache=features,
-        split=eval_config.split,
-        context=loss_config.context,
-        horizon=eval_config.horizon,
-        normalizer=normalizer,
-    )
-    val_batch = val.gather(
-        eval_windows(
-            store,
-            split=eval_config.split,
-            context=loss_config.context,
-            horizon=eval_config.horizon,
-            count=eval_config.count,
-            seed=eval_config.seed,
-        )
+    val_batch = validation_batch(
+        store, features, normalizer, context=loss_config.context, config=eval_config
     )
 
     def evaluate(model: FrameCausalPredictor) -> dict[str, float]:

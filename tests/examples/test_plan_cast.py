@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from pijepa_trl.metrics import ERROR_KEYS
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -46,8 +48,15 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     quality = first_summary["world_model_quality"]  # the checkpoint's validation rollout
     assert quality["steps"] == list(range(1, 9)) and len(quality["copy_mse"]) == 8
     assert quality["final_ratio_to_copy"] == quality["rollout_mse"][-1] / quality["copy_mse"][-1]
+    # where in the frame it errs: the same windows, token by token (and a figure)
+    tokens = first_summary["world_model_tokens"]
+    assert tokens["step"] == 8 and tokens["grid"][0] * tokens["grid"][1] == len(tokens["copy_mse"])
+    mean = sum(tokens["rollout_mse"]) / len(tokens["rollout_mse"])
+    assert mean == pytest.approx(quality["rollout_mse"][-1], rel=1e-5)
+    assert (out / "world_model_error.png").is_file()
     results_md = (out / "results.md").read_text()
     assert "## The world model on validation windows" in results_md
+    assert "## Where in the frame the world model errs (step 8)" in results_md
     assert "## What the policy acts on (validation windows)" in results_md
     assert (
         "| Behaviour | n | Accuracy | Straight ahead | n, straight fails | Accuracy there |"

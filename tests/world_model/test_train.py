@@ -13,7 +13,11 @@ from pijepa_trl.world_model import (
     PredictorConfig,
     WorldModelLossConfig,
     load_world_model,
+    rollout_errors,
+    rollout_metrics,
+    token_errors,
     train_world_model,
+    validation_batch,
 )
 from pijepa_trl.world_model.train import WorldModelEvalConfig, WorldModelTrainingConfig
 
@@ -88,6 +92,29 @@ def test_train_evaluate_load_and_plan(tiny_data, tmp_path):
     assert (tmp_path / "run" / "config.json").is_file()
     assert extras["tokens_shape"] == [4, 8]
     assert not torch.equal(predictor.latent_std, torch.ones(8))  # statistics fitted and saved
+    # The validation windows, rebuilt from the checkpoint's config, give the errors training
+    # logged; the per-token errors average to them, step by step.
+    eval_config = WorldModelEvalConfig(**extras["config"]["eval"])
+    batch = validation_batch(
+        store,
+        FeatureCache(tiny_data / "cache", store=store),
+        normalizer,
+        context=pcfg.window,
+        config=eval_config,
+    )
+    errors = rollout_errors(predictor, batch, context=pcfg.window)
+    assert rollout_metrics(errors)["final_ratio_to_copy"] == pytest.approx(
+        ev["final_ratio_to_copy"]
+    )
+    assert errors["model_tokens"].shape == (4, 4)  # (H, n)
+    torch.testing.assert_close(errors["model_tokens"].mean(-1), errors["model"])
+    torch.testing.assert_close(errors["copy_tokens"].mean(-1), errors["copy"])
+    tokens = token_errors(errors)
+    assert tokens["step"] == 4 and tokens["grid"] == [2, 2]
+    assert np.mean(tokens["rollout_mse"]) == pytest.approx(ev["rollout_mse_final"], rel=1e-5)
+    assert token_errors(errors, step=1)["copy_mse"] == pytest.approx(
+        errors["copy_tokens"][0].tolist()
+    )
     env = JEPAWorldModelEnv(predictor=predictor)
     assert env.predictor.config == pcfg
     with pytest.raises(ValueError, match="another config.*width: checkpoint=16 expected=32"):
