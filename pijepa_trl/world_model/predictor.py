@@ -554,6 +554,29 @@ def _scaled_attention(
     return torch.matmul(logits.softmax(dim=-1), v)
 
 
+def _ring_biases(
+    model: FrameCausalPredictor, Tc: int, H: int, dtype: torch.dtype
+) -> tuple[torch.Tensor, ...]:
+    """The relative-time bias of each of H steps over the ring's w slots: H x (depth, h, 1, w*n).
+
+    Step t processes frame ``Tc + t``; ring slot s holds frame ``f`` with ``f % w == s``,
+    at offset ``(Tc + t - s) % w`` from the query frame; -inf for slots whose frame
+    does not exist yet. Computed for all steps at once (a handful of ops per call
+    instead of per step).
+    """
+    cfg = model.config
+    L, heads, w, n = cfg.depth, cfg.heads, cfg.window, cfg.num_tokens
+    device = model.time_bias.device
+    frames = Tc + torch.arange(H, device=device)  # (H,)
+    delta = (frames[:, None] - torch.arange(w, device=device)) % w  # (H, w)
+    valid = (frames[:, None] - delta) >= 0
+    bias = model.time_bias[:, :, delta]  # (depth, h, H, w)
+    bias = bias.masked_fill(~valid, float("-inf")).to(dtype)
+    bias = bias[..., None].expand(L, heads, H, w, n).reshape(L, heads, H, 1, w * n)
+    return bias.permute(2, 0, 1, 3, 4).unbind(0)
+
+
+@torch.no_grad()
 def plan_rollout(
     model: FrameCausalPredictor,
     latent: torch.Tensor,
@@ -565,7 +588,13 @@ def plan_rollout(
     """Inference rollout with a ring-buffer KV cache; see :meth:`FrameCausalPredictor.final_prediction`.
 
     latent (B, n, d), actions (B, H, A), cache (B, depth, 2, h, Lc, Dh) -> (B, n, d),
-    or with ``goal`` (B, n, d) each step's latent distance to it (B, H).
+    or with ``goal`` (B, n, d) each step's latent distance to it (B, H). Inference
+    only: no autograd graph is built, whatever the grad mode.
+
+    The arithmetic is the blocks' own (``_Block.forward``), op for op; what is
+    hoisted out of the step loop is only the Python around it (module calls,
+    multi-dimensional indexing, per-step bias construction), which at the embedded
+    default's sizes costs as much as a third of an eager step.
     """
     cfg = model.config
     B, n, _ = latent.shape
@@ -573,9 +602,10 @@ def plan_rollout(
     L, heads, Dh, D, w = cfg.depth, cfg.heads, cfg.head_dim, cfg.width, cfg.window
     Tc = cache.shape[-2] // n  # frames already cached (<= w - 1)
     dtype, device = latent.dtype, latent.device
-    # AdaLN modulation of every step at once: (B, H, 6*depth+2, D)
+    # AdaLN modulation of every step at once, split per step: H x (B, 6*depth+2, 1, D)
     mods = model.modulation(model.action_encoder(actions))
     mods = mods.view(B, H, L * _MODS_PER_BLOCK + 2, D) + model._scale_offset
+    step_mods = mods[:, :, :, None].unbind(1)
     # ring of w frames per layer: (depth, 2, B, h, w*n, Dh); slot of frame f is f % w
     ring = latent.new_zeros(L, 2, B, heads, w * n, Dh)
     for f in range(Tc):
@@ -583,43 +613,57 @@ def plan_rollout(
         ring[:, :, :, :, s : s + n] = cache[:, :, :, :, f * n : (f + 1) * n].permute(
             1, 2, 0, 3, 4, 5
         )
+    keys_, values = ring[:, 0].unbind(0), ring[:, 1].unbind(0)  # depth x (B, h, w*n, Dh)
+    # depth x w views (2, B, h, n, Dh) of each slot, written in place (narrow: one view each)
+    slot_views = [[ring[i].narrow(-2, s * n, n) for s in range(w)] for i in range(L)]
+    biases = _ring_biases(model, Tc, H, dtype)
     # fold the 1/sqrt(Dh) attention scale into the query rows of each block's qkv projection
     scale = torch.ones(3 * D, dtype=dtype, device=device)
     scale[:D] = Dh**-0.5
-    qkv_w = [blk.qkv.weight * scale[:, None] for blk in model.blocks]  # (3D, D) each
-    qkv_b = [blk.qkv.bias * scale for blk in model.blocks]  # (3D,) each
-    slots = torch.arange(w, device=device)
+    blocks = [
+        (
+            blk.qkv.weight * scale[:, None],  # (3D, D)
+            blk.qkv.bias * scale,
+            blk.proj.weight,
+            blk.proj.bias,
+            blk.mlp[0].weight,
+            blk.mlp[0].bias,
+            blk.mlp[2].weight,
+            blk.mlp[2].bias,
+            blk.norm1.eps,
+            blk.norm2.eps,
+        )
+        for blk in model.blocks
+    ]
+    width = (D,)
     z, step_costs = latent, []
     for t in range(H):
-        frame = Tc + t  # index of the frame processed at this step
-        # relative offset of each slot's frame from the query frame; -inf for empty/expired slots
-        delta = (frame - slots) % w  # (w,) slot s holds frame  frame - delta
-        valid = (frame - delta) >= 0
-        bias = model.time_bias[:, :, delta]  # (depth, h, w)
-        bias = bias.masked_fill(~valid, float("-inf")).to(dtype)
-        bias = bias[:, :, None, :, None].expand(L, heads, 1, w, n).reshape(L, heads, 1, w * n)
-        s = (frame % w) * n  # slot written by this step
+        s = (Tc + t) % w  # ring slot written by this step
         zs = (z - model.latent_mean) / model.latent_std  # (B, n, d)
-        x = model.in_proj(zs) + model.spatial_pos  # (B, n, D)
-        mod_t = mods[:, t, :, None]  # (B, 6*depth+2, 1, D)
-        for i, blk in enumerate(model.blocks):
-            shift1, scale1, gate1, shift2, scale2, gate2 = mod_t[
-                :, i * _MODS_PER_BLOCK : (i + 1) * _MODS_PER_BLOCK
-            ].unbind(1)  # (B, 1, D)
-            hn = torch.addcmul(shift1, blk.norm1(x), scale1)  # (B, n, D)
-            qkv = F.linear(hn, qkv_w[i], qkv_b[i]).view(B, n, 3, heads, Dh)
+        x = F.linear(zs, model.in_proj.weight, model.in_proj.bias) + model.spatial_pos  # (B, n, D)
+        m = step_mods[t].unbind(1)  # (6*depth+2) x (B, 1, D)
+        for i, (qkv_w, qkv_b, proj_w, proj_b, fc1_w, fc1_b, fc2_w, fc2_b, eps1, eps2) in enumerate(
+            blocks
+        ):
+            shift1, scale1, gate1, shift2, scale2, gate2 = m[
+                i * _MODS_PER_BLOCK : (i + 1) * _MODS_PER_BLOCK
+            ]
+            hn = torch.addcmul(shift1, F.layer_norm(x, width, eps=eps1), scale1)  # (B, n, D)
+            qkv = F.linear(hn, qkv_w, qkv_b).view(B, n, 3, heads, Dh)
             q = qkv[:, :, 0].transpose(1, 2)  # (B, h, n, Dh)
-            ring[i, :, :, :, s : s + n] = qkv[:, :, 1:].permute(2, 0, 3, 1, 4)  # (2, B, h, n, Dh)
-            k, v = ring[i, 0], ring[i, 1]  # (B, h, w*n, Dh)
-            att = _scaled_attention(q, k, v, bias[i])  # (B, h, n, Dh)
+            slot_views[i][s].copy_(qkv[:, :, 1:].permute(2, 0, 3, 1, 4))  # (2, B, h, n, Dh)
+            att = _scaled_attention(q, keys_[i], values[i], biases[t][i])  # (B, h, n, Dh)
             att = att.transpose(1, 2).reshape(B, n, D)
-            x = torch.addcmul(x, gate1, blk.proj(att))
-            hn = torch.addcmul(shift2, blk.norm2(x), scale2)
-            x = torch.addcmul(x, gate2, blk.mlp(hn))
-        shift, scale_f = mod_t[:, -2:].unbind(1)  # (B, 1, D)
-        out = model.out_proj(torch.addcmul(shift, model.final_norm(x), scale_f))  # (B, n, d)
+            x = torch.addcmul(x, gate1, F.linear(att, proj_w, proj_b))
+            hn = torch.addcmul(shift2, F.layer_norm(x, width, eps=eps2), scale2)
+            mlp = F.linear(F.gelu(F.linear(hn, fc1_w, fc1_b)), fc2_w, fc2_b)
+            x = torch.addcmul(x, gate2, mlp)
+        normed = F.layer_norm(x, width, eps=model.final_norm.eps)
+        out = F.linear(
+            torch.addcmul(m[-2], normed, m[-1]), model.out_proj.weight, model.out_proj.bias
+        )
         if cfg.predict_delta:
-            out = zs + out
+            out = zs + out  # (B, n, d)
         z = out * model.latent_std + model.latent_mean
         if goal is not None:
             step_costs.append(goal_cost(z, goal))  # (B,)

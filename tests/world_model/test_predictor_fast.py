@@ -64,6 +64,9 @@ def test_final_prediction_needs_no_autograd_and_leaves_inputs_alone():
     before = cache.clone()
     out = model.final_prediction(z[:, -1], actions, cache)
     assert not out.requires_grad
+    # the step costs too, though called with grad enabled and weights that require grad
+    costs = model.plan_step_costs(z[:, -1], actions, cache, torch.zeros(2, N, D))
+    assert torch.is_grad_enabled() and not costs.requires_grad
     torch.testing.assert_close(cache, before, rtol=0, atol=0)
 
 
