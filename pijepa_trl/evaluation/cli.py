@@ -1,8 +1,10 @@
-"""``pijepa plan`` (the main job) and ``pijepa evaluate`` (existing checkpoints, same reports).
+"""``pijepa plan`` (the main job), ``pijepa evaluate`` (existing checkpoints, same reports)
+and ``pijepa pool`` (several runs' results side by side and pooled).
 
-Both command lines are generated from their config dataclasses
+The command lines are generated from their config dataclasses
 (:class:`~pijepa_trl.evaluation.config.PlanCastConfig`,
-:class:`~pijepa_trl.evaluation.config.EvaluateConfig`): every field is a
+:class:`~pijepa_trl.evaluation.config.EvaluateConfig`,
+:class:`~pijepa_trl.evaluation.config.PoolConfig`): every field is a
 flag, with the field's docstring as help and its default once. Budget fields
 are flat (``--windows``), nested configs are dotted
 (``--world-model.trainer.steps``, ``--policy.preset``, ``--cast.white-threshold``).
@@ -13,9 +15,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import torch
+
 from pijepa_trl.configuration import add_arguments, check_writable, from_namespace
-from pijepa_trl.evaluation.config import EvaluateConfig, PlanCastConfig
+from pijepa_trl.evaluation.config import EvaluateConfig, PlanCastConfig, PoolConfig
+from pijepa_trl.evaluation.figures import plot_pooled
 from pijepa_trl.evaluation.pipeline import evaluate_checkpoints, run_plan_cast
+from pijepa_trl.evaluation.pooled import load_run, pool_runs, pooled_markdown
+from pijepa_trl.io import atomic_write_json, atomic_write_text
 
 #: Fields the job sets itself (from --seed, --device, --out, --image-size, the cache, the window).
 PLAN_EXCLUDE = (
@@ -101,8 +108,46 @@ def run_evaluate(config: EvaluateConfig) -> int:
     return _print_results(config.out)
 
 
+POOL_DESCRIPTION = """\
+Put the main job's results of several runs side by side and pool them: the
+open-loop error and the closed-loop success of the reference method (PiJEPA)
+against every other one, per run as each run's results.md gives them, and
+pooled with every run weighted the same (a stratified paired bootstrap). For
+instance over NavWorld worlds of several generator seeds:
+
+  for s in 0 1 2; do pijepa plan --seed $s --out runs/s$s; done
+  pijepa pool runs/s0 runs/s1 runs/s2 --out runs/pooled
+"""
+
+
+def pool_config(args: argparse.Namespace) -> PoolConfig:
+    config = from_namespace(PoolConfig, args)
+    if config.out:
+        check_writable(config.out)
+    return config
+
+
+def run_pool(config: PoolConfig) -> int:
+    result = pool_runs(
+        [load_run(r) for r in config.runs],
+        reference=config.reference,
+        metric=config.metric,
+        n_resamples=config.resamples,
+        generator=torch.Generator().manual_seed(config.seed),
+    )
+    text = pooled_markdown(result)
+    print(text)
+    if config.out:
+        out = Path(config.out)
+        atomic_write_text(out / "pooled.md", text)
+        atomic_write_json(out / "pooled.json", result)
+        plot_pooled(out / "pooled.png", result)
+        print(f"written to {out}/ (pooled.md, pooled.json, pooled.png)")
+    return 0
+
+
 def register(subparsers) -> None:
-    """Add ``plan`` and ``evaluate`` to the ``pijepa`` console script."""
+    """Add ``plan``, ``evaluate`` and ``pool`` to the ``pijepa`` console script."""
     p = subparsers.add_parser(
         "plan",
         help="the main job: data -> features -> world model + policy -> the paper's table",
@@ -119,6 +164,14 @@ def register(subparsers) -> None:
     )
     add_arguments(p, EvaluateConfig, flatten={"budget"}, exclude=("budget.episodes",))
     p.set_defaults(build=evaluate_config, run=run_evaluate, parser=p)
+    p = subparsers.add_parser(
+        "pool",
+        help="several runs' results side by side and pooled (e.g. over world seeds)",
+        description=POOL_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_arguments(p, PoolConfig)
+    p.set_defaults(build=pool_config, run=run_pool, parser=p)
 
 
 def log_path(config) -> Path | None:

@@ -14,11 +14,13 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pijepa_trl.configuration import RUNTIME, check_device, from_dict
+from pijepa_trl.configuration import POSITIONAL, RUNTIME, check_device, from_dict
 from pijepa_trl.data.cast import CastConfig
 from pijepa_trl.data.gnm import GNMConfig
 from pijepa_trl.encoders import available_encoders
+from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
+from pijepa_trl.metrics import ERROR_KEYS
 from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.policy.train import PolicyTrainingConfig
 from pijepa_trl.training import TrainerConfig
@@ -340,12 +342,48 @@ def check_encoder_name(field_name: str, name: str) -> None:
         )
 
 
+@dataclass
+class PoolConfig:
+    """``pijepa pool``: the main job's results of several runs, side by side and pooled."""
+
+    runs: tuple[str, ...] = field(metadata=POSITIONAL)
+    """Output folders of main-job runs (for instance one per NavWorld generator seed)."""
+    out: str | None = None
+    """Folder for pooled.md, pooled.json and pooled.png (none: print the tables only)."""
+    reference: str = "PiJEPA"
+    """The method compared with every other one."""
+    metric: str = "ate_xy_final"
+    """The open-loop error compared (one of the trajectory errors of results.csv)."""
+    resamples: int = 2000
+    """Bootstrap resamples of the pooled interval."""
+    seed: int = 0
+    """Seed of the pooled bootstrap."""
+
+    def __post_init__(self) -> None:
+        if not self.runs:
+            raise ValueError("runs: expected at least one main-job output folder, found none")
+        resolved = [Path(r).resolve() for r in self.runs]
+        if len(set(resolved)) != len(resolved):
+            raise ValueError(f"runs: expected distinct folders, found {list(self.runs)}")
+        for run in self.runs:
+            if not (Path(run) / OPEN_LOOP_CASES).is_file():
+                raise FileNotFoundError(
+                    f"runs: expected a main-job output folder holding {OPEN_LOOP_CASES}, found "
+                    f"{run!r} without it (a cached rerun of the main job writes it)"
+                )
+        if self.metric not in ERROR_KEYS:
+            raise ValueError(f"metric: expected one of {list(ERROR_KEYS)}, found {self.metric!r}")
+        if self.resamples < 100:
+            raise ValueError(f"resamples: expected >= 100, found {self.resamples}")
+
+
 __all__ = [
     "Budget",
     "ENCODERS",
     "EvaluateConfig",
     "FORMATS",
     "PlanCastConfig",
+    "PoolConfig",
     "TrainerConfig",
     "check_device",
     "check_encoder_name",

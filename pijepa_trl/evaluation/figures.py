@@ -109,3 +109,49 @@ def plot_token_errors(path: str | os.PathLike, tokens: Mapping) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
+
+
+def plot_pooled(path: str | os.PathLike, result: Mapping) -> None:
+    """Forest plot: each run's and the pooled difference with its interval, one panel per table."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pijepa_trl.evaluation.pooled import run_label
+
+    ref = result["reference"]
+    panels = [("open_loop", f"open loop: {ref} - method, {result['metric']} (m)")]
+    if result.get("closed_loop"):
+        panels.append(("closed_loop", f"closed loop: {ref} - method, success rate"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 0.5 * result["runs"] + 2))
+    axes = [axes] if len(panels) == 1 else list(axes)
+    for ax, (kind, title) in zip(axes, panels, strict=True):
+        table = result[kind]
+        rows = [*table["per_run"], {"run": "pooled", "seed": None, **table["pooled"]}]
+        methods = list(table["pooled"]["diffs"])
+        for j, m in enumerate(methods):
+            ys, xs, lo, hi = [], [], [], []
+            for i, row in enumerate(rows):
+                d = row["diffs"][m]
+                mean, low, high = (
+                    (d["mean"], d["low"], d["high"])
+                    if kind == "open_loop"
+                    else (d["success_diff"], d["success_diff_low"], d["success_diff_high"])
+                )
+                ys.append(i + 0.15 * (j - (len(methods) - 1) / 2))
+                xs.append(mean)
+                lo.append(mean - low)
+                hi.append(high - mean)
+            ax.errorbar(
+                xs, ys, xerr=[lo, hi], fmt="o", capsize=3, label=m, color=METHOD_COLOURS.get(m)
+            )
+        ax.axvline(0.0, color="grey", lw=1)
+        ax.set_yticks(range(len(rows)), [run_label(r) for r in rows])
+        ax.invert_yaxis()
+        ax.set_title(title, fontsize=10)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)

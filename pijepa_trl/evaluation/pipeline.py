@@ -346,6 +346,7 @@ def _evaluate(
         stage_times=stage_times,
         config=config,
         behaviours=window_behaviours(store, batch.windows),
+        closed_loop_results=closed,
     )
 
 

@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping
 from pathlib import Path
 
 import torch
 
 from pijepa_trl.configuration import to_dict
+from pijepa_trl.evaluation.cases import (
+    CLOSED_LOOP_CASES,
+    OPEN_LOOP_CASES,
+    write_closed_loop_cases,
+    write_open_loop_cases,
+)
 from pijepa_trl.evaluation.closed_loop import (
+    ClosedLoopResult,
     closed_loop_behaviour_table,
     closed_loop_table,
     paired_closed_loop_table,
@@ -101,16 +109,22 @@ def write_reports(
     stage_times: dict,
     config,
     behaviours: list[str] | None = None,
+    closed_loop_results: Mapping[str, ClosedLoopResult] | None = None,
 ) -> dict:
     """Write results.md, results.csv, trajectories.png and the extra reports into ``out``.
 
     ``behaviours`` (one per window) adds the per-behaviour table; planners that
-    wrote their search (``open_loop.diagnostics``) get the search table.
+    wrote their search (``open_loop.diagnostics``) get the search table. Every
+    open-loop window and closed-loop task (``closed_loop_results``) is also
+    written case by case (:mod:`pijepa_trl.evaluation.cases`), for pooling runs.
     """
     summary = open_loop.summary(generator=torch.Generator().manual_seed(0))
     n_windows, n_seeds = next(iter(open_loop.errors.values()))["ate_xy_rmse"].shape
     rows = csv_rows(summary, latency)
     write_csv(out / "results.csv", rows)
+    write_open_loop_cases(out / OPEN_LOOP_CASES, open_loop.errors, behaviours)
+    if closed_loop_results:
+        write_closed_loop_cases(out / CLOSED_LOOP_CASES, closed_loop_results)
 
     # Figure: the first windows, seed 0, every method against the ground truth.
     k = min(FIGURE_WINDOWS, n_windows)

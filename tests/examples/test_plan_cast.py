@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from pijepa_trl.evaluation.pooled import load_run, pool_runs
 from pijepa_trl.metrics import ERROR_KEYS
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -32,6 +33,8 @@ def test_plan_cast_smoke_then_cached(tmp_path):
         "trajectories.png",
         "instruction_following.csv",
         "closed_loop.csv",
+        "open_loop_windows.csv",
+        "closed_loop_tasks.csv",
         "summary.json",
     ):
         assert (out / name).is_file(), name
@@ -43,6 +46,14 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     assert header == ["behaviour", "n", "accuracy", "straight_accuracy", "turn_n", "turn_accuracy"]
     assert "ATE XY" in first.stdout
     first_summary = json.loads((out / "summary.json").read_text())
+    # the per-case files give back the run's own paired figures (what `pijepa pool` reads)
+    pooled = pool_runs([load_run(out)])
+    ours = pooled["open_loop"]["per_run"][0]["diffs"]["Octo"]
+    theirs = first_summary["open_loop_paired"]["Octo"]["ate_xy_final"]
+    assert ours["mean"] == pytest.approx(-theirs["mean"], abs=1e-6)
+    assert ours["low"] == pytest.approx(-theirs["high"], abs=1e-6)
+    closed = pooled["closed_loop"]["per_run"][0]["diffs"]["Octo"]
+    assert closed["success_diff"] == first_summary["closed_loop_paired"]["Octo"]["success_diff"]
     inputs = first_summary["policy_inputs"]  # the policy's loss with its inputs swapped
     assert inputs["windows"] > 0 and inputs["loss_instructions_swapped"] > inputs["loss"] > 0
     quality = first_summary["world_model_quality"]  # the checkpoint's validation rollout

@@ -1,0 +1,361 @@
+"""Pool the main job's results over several runs, e.g. NavWorld worlds of several generator seeds.
+
+One run's paired intervals say how sure a margin is on *its* worlds; a claim
+about the method needs it on worlds it was not tuned on. Given the output
+folders of several runs (``pijepa plan --seed S --out runs/sS``), this module
+reads their per-case files (:mod:`pijepa_trl.evaluation.cases`) and reports,
+for the reference method (PiJEPA) against every other one:
+
+* per run, the paired differences exactly as that run's ``results.md`` gives
+  them (same bootstrap, same resampling seed);
+* pooled, the mean over runs of each run's mean (every run weighs the same,
+  whatever its number of windows or tasks), with a stratified paired bootstrap:
+  each resample redraws the windows (tasks) of every run from that run alone,
+  the same draws for every method. Worlds are then fixed, not sampled: the
+  interval is about these runs' worlds, and the spread between runs is shown
+  beside it.
+
+Open loop: the chosen error (default ATE XY Final), averaged over a window's
+planning seeds, and its relative difference ``(ref - method) / method``.
+Closed loop: the success rate and the final distance.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from pijepa_trl.evaluation.cases import (
+    CLOSED_LOOP_CASES,
+    OPEN_LOOP_CASES,
+    read_closed_loop_cases,
+    read_open_loop_cases,
+)
+from pijepa_trl.evaluation.closed_loop import ClosedLoopResult, paired_closed_loop
+from pijepa_trl.evaluation.open_loop import paired_differences
+from pijepa_trl.metrics import ERROR_KEYS
+
+REFERENCE = "PiJEPA"
+
+
+@dataclass
+class RunCases:
+    """One run's per-case results."""
+
+    name: str
+    seed: int | None
+    open_loop: dict[str, dict[str, torch.Tensor]]
+    """``{method: {error key: (N, S)}}`` windows x planning seeds."""
+    closed_loop: dict[str, ClosedLoopResult]
+    """``{method: result}``; empty when the run had no closed loop."""
+
+    @property
+    def windows(self) -> int:
+        return next(iter(self.open_loop.values()))[ERROR_KEYS[0]].shape[0]
+
+    @property
+    def tasks(self) -> int:
+        return next(iter(self.closed_loop.values())).success.numel() if self.closed_loop else 0
+
+
+def _run_seed(folder: Path) -> int | None:
+    """The main job's ``--seed`` from the run's ``config.json`` (None if it has none)."""
+    try:
+        config = json.loads((folder / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    seed = config.get("plan", config).get("seed") if isinstance(config, dict) else None
+    return seed if isinstance(seed, int) else None
+
+
+def load_run(folder: str | Path) -> RunCases:
+    """Read a main-job output folder (its ``open_loop_windows.csv``, and
+    ``closed_loop_tasks.csv`` when it ran the closed loop)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: expected a main-job output folder, found no folder")
+    errors, _ = read_open_loop_cases(folder / OPEN_LOOP_CASES)
+    closed = {}
+    if (folder / CLOSED_LOOP_CASES).is_file():
+        closed = read_closed_loop_cases(folder / CLOSED_LOOP_CASES)
+    return RunCases(name=folder.name, seed=_run_seed(folder), open_loop=errors, closed_loop=closed)
+
+
+def _check_methods(runs: Sequence[RunCases], reference: str) -> list[str]:
+    """The open-loop methods every run shares, reference last; errors if they differ."""
+    if not runs:
+        raise ValueError("runs: expected at least one run, found none")
+    first = list(runs[0].open_loop)
+    for run in runs[1:]:
+        if sorted(run.open_loop) != sorted(first):
+            raise ValueError(
+                f"runs {runs[0].name!r} and {run.name!r}: expected the same methods, found "
+                f"{sorted(first)} and {sorted(run.open_loop)}"
+            )
+    if reference not in first:
+        raise ValueError(f"reference: expected one of {sorted(first)}, found {reference!r}")
+    return [m for m in first if m != reference] + [reference]
+
+
+def _stratified_means(
+    values: Sequence[Mapping[str, torch.Tensor]],
+    *,
+    n_resamples: int,
+    generator: torch.Generator,
+) -> dict[str, torch.Tensor]:
+    """Equal-weight mean over runs of each method's per-case values, redrawn within each run.
+
+    ``values``: per run ``{method: (N_r,)}``. Returns ``{method: (n_resamples,)}``; the
+    same draws serve every method of a run, so differences stay paired.
+    """
+    totals: dict[str, torch.Tensor] = {}
+    for per_method in values:
+        n = next(iter(per_method.values())).numel()
+        idx = torch.randint(0, n, (n_resamples, n), generator=generator)
+        for method, v in per_method.items():
+            means = v.double()[idx].mean(dim=1)  # (n_resamples,)
+            totals[method] = totals.get(method, 0) + means
+    return {m: t / len(values) for m, t in totals.items()}
+
+
+def _interval(samples: torch.Tensor, confidence: float = 0.95) -> tuple[float, float]:
+    alpha = (1 - confidence) / 2
+    low, high = torch.quantile(samples, torch.tensor([alpha, 1 - alpha], dtype=samples.dtype))
+    return float(low), float(high)
+
+
+def pool_runs(
+    runs: Sequence[RunCases],
+    *,
+    reference: str = REFERENCE,
+    metric: str = "ate_xy_final",
+    n_resamples: int = 2000,
+    generator: torch.Generator | None = None,
+) -> dict:
+    """Per-run and pooled paired differences, ``reference`` minus each method.
+
+    Open loop on ``metric`` (< 0: the reference errs less), closed loop on the
+    success rate (> 0: it succeeds more often) and the final distance. Returns a
+    JSON-ready dict; :func:`pooled_markdown` renders it.
+    """
+    if metric not in ERROR_KEYS:
+        raise ValueError(f"metric: expected one of {list(ERROR_KEYS)}, found {metric!r}")
+    if n_resamples < 100:
+        raise ValueError(f"n_resamples: expected >= 100, found {n_resamples}")
+    methods = _check_methods(runs, reference)
+    others = methods[:-1]
+    generator = generator or torch.Generator().manual_seed(0)
+
+    open_rows, open_values = [], []
+    for run in runs:
+        per_window = {m: run.open_loop[m][metric].mean(dim=1) for m in methods}  # (N,) each
+        open_values.append(per_window)
+        # as the run's results.md: method - reference, its own bootstrap seed
+        paired = paired_differences(
+            run.open_loop,
+            reference=reference,
+            error_keys=(metric,),
+            generator=torch.Generator().manual_seed(0),
+        )
+        open_rows.append(
+            {
+                "run": run.name,
+                "seed": run.seed,
+                "windows": run.windows,
+                "means": {m: float(per_window[m].mean()) for m in methods},
+                "diffs": {
+                    m: {
+                        "mean": -paired[m][metric]["mean"],
+                        "low": -paired[m][metric]["high"],
+                        "high": -paired[m][metric]["low"],
+                        "relative": -paired[m][metric]["mean"] / float(per_window[m].mean()),
+                    }
+                    for m in others
+                },
+            }
+        )
+    boot = _stratified_means(open_values, n_resamples=n_resamples, generator=generator)
+    pooled_means = {m: sum(r["means"][m] for r in open_rows) / len(runs) for m in methods}
+    open_pooled = {"means": pooled_means, "diffs": {}}
+    for m in others:
+        diff = boot[reference] - boot[m]
+        rel = diff / boot[m]
+        mean = pooled_means[reference] - pooled_means[m]
+        open_pooled["diffs"][m] = {
+            "mean": mean,
+            "low": _interval(diff)[0],
+            "high": _interval(diff)[1],
+            "relative": mean / pooled_means[m],
+            "relative_low": _interval(rel)[0],
+            "relative_high": _interval(rel)[1],
+            "runs_excluding_zero": sum(r["diffs"][m]["high"] < 0 for r in open_rows),
+        }
+
+    result = {
+        "reference": reference,
+        "metric": metric,
+        "runs": len(runs),
+        "n_resamples": n_resamples,
+        "open_loop": {"per_run": open_rows, "pooled": open_pooled},
+    }
+    closed_runs = [r for r in runs if r.closed_loop]
+    if closed_runs:
+        result["closed_loop"] = _pool_closed_loop(
+            closed_runs, reference=reference, n_resamples=n_resamples, generator=generator
+        )
+    return result
+
+
+def _pool_closed_loop(
+    runs: Sequence[RunCases], *, reference: str, n_resamples: int, generator: torch.Generator
+) -> dict:
+    names = [m for m in runs[0].closed_loop if m != reference] + [reference]
+    rows, success_values, distance_values = [], [], []
+    for run in runs:
+        if sorted(run.closed_loop) != sorted(names):
+            raise ValueError(
+                f"run {run.name!r}: expected the closed-loop methods {sorted(names)}, found "
+                f"{sorted(run.closed_loop)}"
+            )
+        sizes = {m: r.success.numel() for m, r in run.closed_loop.items()}
+        if len(set(sizes.values())) != 1:
+            raise ValueError(
+                f"run {run.name!r}: expected every closed-loop method on the same tasks, "
+                f"found {sizes} tasks"
+            )
+        success_values.append({m: run.closed_loop[m].success.float() for m in names})
+        distance_values.append({m: run.closed_loop[m].final_distance for m in names})
+        paired = paired_closed_loop(
+            run.closed_loop, reference=reference, generator=torch.Generator().manual_seed(0)
+        )
+        rows.append(
+            {
+                "run": run.name,
+                "seed": run.seed,
+                "tasks": run.tasks,
+                "success_rate": {m: float(success_values[-1][m].mean()) for m in names},
+                "diffs": {m: paired[m] for m in names if m != reference},
+            }
+        )
+    success = _stratified_means(success_values, n_resamples=n_resamples, generator=generator)
+    distance = _stratified_means(distance_values, n_resamples=n_resamples, generator=generator)
+    rates = {m: sum(r["success_rate"][m] for r in rows) / len(rows) for m in names}
+    pooled = {"success_rate": rates, "diffs": {}}
+    for m in names[:-1]:
+        s_low, s_high = _interval(success[reference] - success[m])
+        d_low, d_high = _interval(distance[reference] - distance[m])
+        pooled["diffs"][m] = {
+            "success_diff": rates[reference] - rates[m],
+            "success_diff_low": s_low,
+            "success_diff_high": s_high,
+            "final_distance_diff": sum(r["diffs"][m]["final_distance_diff"] for r in rows)
+            / len(rows),
+            "final_distance_diff_low": d_low,
+            "final_distance_diff_high": d_high,
+            "tasks": sum(r["tasks"] for r in rows),
+        }
+    return {"per_run": rows, "pooled": pooled}
+
+
+def run_label(row: Mapping) -> str:
+    """``name (seed S)`` of a per-run row."""
+    return row["run"] + ("" if row["seed"] is None else f" (seed {row['seed']})")
+
+
+def pooled_markdown(result: Mapping) -> str:
+    """The pooled report: an open-loop and a closed-loop table, per run and pooled."""
+    ref, metric, n = result["reference"], result["metric"], result["runs"]
+    ol = result["open_loop"]
+    methods = list(ol["pooled"]["means"])
+    others = [m for m in methods if m != ref]
+    lines = [
+        f"# {ref} over {n} run{'s' if n > 1 else ''}\n",
+        f"Each run's rows are its own `results.md` figures ({ref} minus each method, paired "
+        "95% bootstrap over its windows or tasks). The pooled row weighs every run the same; "
+        "its interval redraws each run's windows (tasks) within that run "
+        f"({result['n_resamples']} resamples).\n",
+        f"## Open loop: {metric} (m), {ref} minus each method (< 0: {ref} errs less)\n",
+        "| Run | windows | "
+        + " | ".join(methods)
+        + " | "
+        + " | ".join(f"{ref} - {m} [95%]" for m in others)
+        + " |",
+        "|---|---|" + "---|" * (len(methods) + len(others)),
+    ]
+
+    def diff_cell(d: Mapping, relative: bool = True) -> str:
+        cell = f"{d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}]"
+        if relative:
+            cell += f", {100 * d['relative']:+.0f}%"
+        return cell
+
+    for row in ol["per_run"]:
+        lines.append(
+            f"| {run_label(row)} | {row['windows']} | "
+            + " | ".join(f"{row['means'][m]:.3f}" for m in methods)
+            + " | "
+            + " | ".join(diff_cell(row["diffs"][m]) for m in others)
+            + " |"
+        )
+    pooled = ol["pooled"]
+    cells = []
+    for m in others:
+        d = pooled["diffs"][m]
+        cells.append(
+            diff_cell(d, relative=False)
+            + f", {100 * d['relative']:+.0f}% [{100 * d['relative_low']:+.0f}, "
+            f"{100 * d['relative_high']:+.0f}]"
+        )
+    lines.append(
+        f"| **pooled** | {sum(r['windows'] for r in ol['per_run'])} | "
+        + " | ".join(f"{pooled['means'][m]:.3f}" for m in methods)
+        + " | "
+        + " | ".join(cells)
+        + " |"
+    )
+    wins = ", ".join(
+        f"{pooled['diffs'][m]['runs_excluding_zero']} of {n} against {m}" for m in others
+    )
+    lines.append(f"\nRuns whose interval lies below 0: {wins}.\n")
+
+    cl = result.get("closed_loop")
+    if cl:
+        names = list(cl["pooled"]["success_rate"])
+        rest = [m for m in names if m != ref]
+        lines += [
+            f"## Closed loop: success rate, {ref} minus each method (> 0: {ref} succeeds more)\n",
+            "| Run | tasks | "
+            + " | ".join(names)
+            + " | "
+            + " | ".join(f"{ref} - {m} [95%]" for m in rest)
+            + " |",
+            "|---|---|" + "---|" * (len(names) + len(rest)),
+        ]
+
+        def success_cell(d: Mapping) -> str:
+            return (
+                f"{d['success_diff']:+.3f} [{d['success_diff_low']:+.3f}, "
+                f"{d['success_diff_high']:+.3f}]"
+            )
+
+        for row in cl["per_run"]:
+            lines.append(
+                f"| {run_label(row)} | {row['tasks']} | "
+                + " | ".join(f"{row['success_rate'][m]:.3f}" for m in names)
+                + " | "
+                + " | ".join(success_cell(row["diffs"][m]) for m in rest)
+                + " |"
+            )
+        p = cl["pooled"]
+        lines.append(
+            f"| **pooled** | {sum(r['tasks'] for r in cl['per_run'])} | "
+            + " | ".join(f"{p['success_rate'][m]:.3f}" for m in names)
+            + " | "
+            + " | ".join(success_cell(p["diffs"][m]) for m in rest)
+            + " |"
+        )
+    return "\n".join(lines) + "\n"

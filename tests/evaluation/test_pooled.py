@@ -1,0 +1,224 @@
+"""Per-case result files and pooling runs (``pijepa pool``)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from pijepa_trl.cli import main
+from pijepa_trl.evaluation.cases import (
+    CLOSED_LOOP_CASES,
+    OPEN_LOOP_CASES,
+    read_closed_loop_cases,
+    read_open_loop_cases,
+    write_closed_loop_cases,
+    write_open_loop_cases,
+)
+from pijepa_trl.evaluation.closed_loop import ClosedLoopResult, paired_closed_loop
+from pijepa_trl.evaluation.open_loop import paired_differences
+from pijepa_trl.evaluation.pooled import RunCases, load_run, pool_runs, pooled_markdown
+from pijepa_trl.metrics import ERROR_KEYS
+
+METHODS = ("Octo", "Octo-WM", "PiJEPA")
+
+
+def open_errors(windows: int, seeds: int, *, shift: float = 0.0, seed: int = 0):
+    """{method: {key: (N, S) float32}}; PiJEPA errs ``shift`` less than Octo on average."""
+    g = torch.Generator().manual_seed(seed)
+    base = torch.rand(windows, seeds, generator=g) + 0.5
+    out = {}
+    for i, method in enumerate(METHODS):
+        noise = 0.1 * torch.rand(windows, seeds, generator=g)
+        value = base + noise - (shift * i / (len(METHODS) - 1))
+        out[method] = {k: (value * (j + 1)).float() for j, k in enumerate(ERROR_KEYS)}
+    return out
+
+
+def closed_results(tasks: int, *, seed: int = 0, rates=(0.6, 0.8)):
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for method, rate in zip(("Octo", "PiJEPA"), rates, strict=True):
+        out[method] = ClosedLoopResult(
+            success=torch.rand(tasks, generator=g) < rate,
+            final_distance=torch.rand(tasks, generator=g).float(),
+            steps=torch.randint(1, 20, (tasks,), generator=g),
+            behaviour=[("stop", "turn")[t % 2] for t in range(tasks)],
+        )
+    return out
+
+
+def write_run(folder, *, windows=12, seeds=2, tasks=16, seed=0, shift=0.1, run_seed=None):
+    folder.mkdir(parents=True)
+    behaviours = [f"b{w % 3}" for w in range(windows)]
+    write_open_loop_cases(
+        folder / OPEN_LOOP_CASES, open_errors(windows, seeds, shift=shift, seed=seed), behaviours
+    )
+    write_closed_loop_cases(folder / CLOSED_LOOP_CASES, closed_results(tasks, seed=seed))
+    if run_seed is not None:
+        (folder / "config.json").write_text(json.dumps({"plan": {"seed": run_seed}}))
+    return folder
+
+
+def test_open_loop_cases_round_trip_exactly(tmp_path):
+    errors = open_errors(5, 3)
+    behaviours = ["stop", "turn", "stop", "forward", "turn"]
+    write_open_loop_cases(tmp_path / OPEN_LOOP_CASES, errors, behaviours)
+    back, back_behaviours = read_open_loop_cases(tmp_path / OPEN_LOOP_CASES)
+    assert back_behaviours == behaviours and list(back) == list(errors)
+    for method in errors:
+        for key in ERROR_KEYS:
+            assert torch.equal(back[method][key].float(), errors[method][key])
+
+
+def test_closed_loop_cases_round_trip_exactly(tmp_path):
+    results = closed_results(9)
+    write_closed_loop_cases(tmp_path / CLOSED_LOOP_CASES, results)
+    back = read_closed_loop_cases(tmp_path / CLOSED_LOOP_CASES)
+    for method, r in results.items():
+        assert torch.equal(back[method].success, r.success)
+        assert torch.equal(back[method].final_distance.float(), r.final_distance)
+        assert torch.equal(back[method].steps, r.steps)
+        assert back[method].behaviour == r.behaviour
+
+
+def replace_cell(path, row: int, column: int, value: str) -> None:
+    """Overwrite one cell of a CSV file (row 1 is the first case)."""
+    lines = path.read_text().splitlines()
+    cells = lines[row].split(",")
+    cells[column] = value
+    lines[row] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda text: text.replace("ate_xy_final", "ate_final", 1), "expected the columns"),
+        (lambda text: text + text.splitlines()[1] + "\n", "twice"),
+        (lambda text: "\n".join(text.splitlines()[:-1]) + "\n", "same 12 windows"),
+        (lambda text: text.replace("\nOcto,1,", "\nOcto,x,", 1), "expected an integer"),
+    ],
+)
+def test_a_damaged_open_loop_file_is_refused_with_what_was_expected(tmp_path, edit, message):
+    path = write_run(tmp_path / "run") / OPEN_LOOP_CASES
+    path.write_text(edit(path.read_text()))
+    with pytest.raises(ValueError, match=message):
+        read_open_loop_cases(path)
+
+
+def test_a_nan_error_is_refused(tmp_path):
+    path = write_run(tmp_path / "run") / OPEN_LOOP_CASES
+    replace_cell(path, 1, 6, "nan")
+    with pytest.raises(ValueError, match="row 2: expected a number in 'ate_xy_final', found NaN"):
+        read_open_loop_cases(path)
+
+
+def test_a_missing_or_damaged_closed_loop_file_is_refused(tmp_path):
+    with pytest.raises(FileNotFoundError, match="per-case file the main job writes"):
+        read_closed_loop_cases(tmp_path / CLOSED_LOOP_CASES)
+    path = write_run(tmp_path / "run") / CLOSED_LOOP_CASES
+    replace_cell(path, 1, 3, "yes")
+    with pytest.raises(ValueError, match="expected success 0 or 1, found 'yes'"):
+        read_closed_loop_cases(path)
+
+
+def test_each_run_row_is_that_runs_own_paired_figures(tmp_path):
+    folder = write_run(tmp_path / "s3", run_seed=3)
+    run = load_run(folder)
+    assert (run.name, run.seed, run.windows, run.tasks) == ("s3", 3, 12, 16)
+    result = pool_runs([run])
+    row = result["open_loop"]["per_run"][0]
+    expected = paired_differences(
+        run.open_loop,
+        reference="PiJEPA",
+        error_keys=("ate_xy_final",),
+        generator=torch.Generator().manual_seed(0),
+    )["Octo"]["ate_xy_final"]
+    got = row["diffs"]["Octo"]
+    assert got["mean"] == pytest.approx(-expected["mean"])
+    assert (got["low"], got["high"]) == pytest.approx((-expected["high"], -expected["low"]))
+    closed = result["closed_loop"]["per_run"][0]["diffs"]["Octo"]
+    assert (
+        closed
+        == paired_closed_loop(run.closed_loop, generator=torch.Generator().manual_seed(0))["Octo"]
+    )
+
+
+def constant_run(name: str, windows: int, diff: float) -> RunCases:
+    """PiJEPA errs exactly ``diff`` m more than Octo (and Octo-WM) on every window."""
+    octo = torch.full((windows, 1), 1.0)
+    errs = {m: {k: octo + (diff if m == "PiJEPA" else 0.0) for k in ERROR_KEYS} for m in METHODS}
+    return RunCases(name=name, seed=None, open_loop=errs, closed_loop={})
+
+
+def test_every_run_weighs_the_same_whatever_its_size():
+    result = pool_runs([constant_run("a", 10, -1.0), constant_run("b", 30, -3.0)])
+    pooled = result["open_loop"]["pooled"]["diffs"]["Octo"]
+    # the mean of the two runs' means, not of their 40 windows (-2.5)
+    assert pooled["mean"] == pytest.approx(-2.0)
+    assert (pooled["low"], pooled["high"]) == pytest.approx((-2.0, -2.0))
+    assert pooled["relative"] == pytest.approx(-2.0)
+    assert pooled["runs_excluding_zero"] == 2
+    assert "closed_loop" not in result
+
+
+def test_pooling_more_worlds_narrows_the_interval(tmp_path):
+    runs = [load_run(write_run(tmp_path / f"s{s}", seed=s, windows=40)) for s in range(4)]
+    one = pool_runs(runs[:1])["open_loop"]["pooled"]["diffs"]["Octo"]
+    four = pool_runs(runs)["open_loop"]["pooled"]["diffs"]["Octo"]
+    assert four["low"] <= four["mean"] <= four["high"]
+    assert four["high"] - four["low"] < 0.75 * (one["high"] - one["low"])
+    closed = pool_runs(runs)["closed_loop"]["pooled"]["diffs"]["Octo"]
+    assert closed["tasks"] == 64
+    assert closed["success_diff_low"] <= closed["success_diff"] <= closed["success_diff_high"]
+
+
+def test_pooling_is_deterministic_given_the_generator(tmp_path):
+    runs = [load_run(write_run(tmp_path / f"s{s}", seed=s)) for s in range(2)]
+    a = pool_runs(runs, generator=torch.Generator().manual_seed(5))
+    b = pool_runs(runs, generator=torch.Generator().manual_seed(5))
+    assert a == b
+
+
+def test_runs_must_share_their_methods_and_name_the_reference(tmp_path):
+    a = constant_run("a", 5, -1.0)
+    b = constant_run("b", 5, -1.0)
+    del b.open_loop["Octo-WM"]
+    with pytest.raises(ValueError, match="expected the same methods"):
+        pool_runs([a, b])
+    with pytest.raises(ValueError, match="reference: expected one of"):
+        pool_runs([a], reference="Dreamer")
+    with pytest.raises(ValueError, match="metric: expected one of"):
+        pool_runs([a], metric="success")
+    uneven = load_run(write_run(tmp_path / "r"))
+    uneven.closed_loop["Octo"] = closed_results(5)["Octo"]
+    with pytest.raises(ValueError, match="same tasks"):
+        pool_runs([uneven])
+
+
+def test_markdown_has_a_row_per_run_and_the_pooled_row(tmp_path):
+    runs = [load_run(write_run(tmp_path / f"s{s}", seed=s, run_seed=s)) for s in range(3)]
+    text = pooled_markdown(pool_runs(runs))
+    assert "# PiJEPA over 3 runs" in text
+    for s in range(3):
+        assert f"| s{s} (seed {s}) | 12 |" in text
+        assert f"| s{s} (seed {s}) | 16 |" in text
+    assert text.count("| **pooled** |") == 2
+    assert "PiJEPA - Octo-WM [95%]" in text
+
+
+def test_pool_command_writes_the_report_and_refuses_bad_input(tmp_path, capsys):
+    runs = [str(write_run(tmp_path / f"s{s}", seed=s)) for s in range(2)]
+    out = tmp_path / "pooled"
+    assert main(["pool", *runs, "--out", str(out), "--resamples", "200"]) == 0
+    assert "| **pooled** |" in capsys.readouterr().out
+    for name in ("pooled.md", "pooled.json", "pooled.png"):
+        assert (out / name).is_file(), name
+    assert json.loads((out / "pooled.json").read_text())["runs"] == 2
+    assert main(["pool", runs[0], str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holding open_loop_windows.csv" in err[0]
+    assert main(["pool", runs[0], "--resamples", "10"]) == 2
+    assert "resamples: expected >= 100, found 10" in capsys.readouterr().err
