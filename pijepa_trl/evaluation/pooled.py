@@ -182,16 +182,17 @@ def pool_runs(
     pooled_means = {m: sum(r["means"][m] for r in open_rows) / len(runs) for m in methods}
     open_pooled = {"means": pooled_means, "diffs": {}}
     for m in others:
-        diff = boot[reference] - boot[m]
-        rel = diff / boot[m]
+        diff = boot[reference] - boot[m]  # (n_resamples,)
+        low, high = _interval(diff)
+        rel_low, rel_high = _interval(diff / boot[m])
         mean = pooled_means[reference] - pooled_means[m]
         open_pooled["diffs"][m] = {
             "mean": mean,
-            "low": _interval(diff)[0],
-            "high": _interval(diff)[1],
+            "low": low,
+            "high": high,
             "relative": mean / pooled_means[m],
-            "relative_low": _interval(rel)[0],
-            "relative_high": _interval(rel)[1],
+            "relative_low": rel_low,
+            "relative_high": rel_high,
             "runs_excluding_zero": sum(r["diffs"][m]["high"] < 0 for r in open_rows),
         }
 
