@@ -106,9 +106,14 @@ def bootstrap_interval(
         raise ValueError(f"confidence: expected a value in (0, 1), found {confidence}")
     idx = torch.randint(0, flat.numel(), (n_resamples, flat.numel()), generator=generator)
     means = flat[idx].mean(dim=1)  # (n_resamples,)
+    return (float(flat.mean()), *percentile_interval(means, confidence))
+
+
+def percentile_interval(samples: torch.Tensor, confidence: float = 0.95) -> tuple[float, float]:
+    """The central ``confidence`` interval of bootstrap ``samples`` (1-D), by percentiles."""
     alpha = (1 - confidence) / 2
-    low, high = torch.quantile(means, torch.tensor([alpha, 1 - alpha], dtype=means.dtype))
-    return float(flat.mean()), float(low), float(high)
+    low, high = torch.quantile(samples, torch.tensor([alpha, 1 - alpha], dtype=samples.dtype))
+    return float(low), float(high)
 
 
 def aggregate(

@@ -11,7 +11,8 @@ afterwards (:mod:`pijepa_trl.evaluation.pooled`) without re-running anything:
 * ``closed_loop_tasks.csv``: one row per method x task of the closed loop,
   with the task's behaviour, success (0/1), final distance (m) and steps.
 
-Floats are written with 9 significant digits, enough to read float32 back exactly.
+Floats are written with 9 significant digits, enough to read float32 back exactly;
+the readers return float32, so statistics on what they read equal the run's own.
 """
 
 from __future__ import annotations
@@ -128,7 +129,7 @@ def _integer(text: str, *, path: Path, line: int, column: str) -> int:
 def read_open_loop_cases(
     path: str | Path,
 ) -> tuple[dict[str, dict[str, torch.Tensor]], list[str]]:
-    """``open_loop_windows.csv`` -> ``({method: {key: (N, S) float64}}, behaviour per window)``.
+    """``open_loop_windows.csv`` -> ``({method: {key: (N, S) float32}}, behaviour per window)``.
 
     Every method must hold the same windows x seeds, each once.
     """
@@ -157,7 +158,7 @@ def read_open_loop_cases(
                 f"{len(seeds)} seeds, found {len(per_method)} cases for {method!r}"
             )
         grid = torch.tensor(
-            [[per_method[w, s] for s in seeds] for w in windows], dtype=torch.float64
+            [[per_method[w, s] for s in seeds] for w in windows], dtype=torch.float32
         )  # (N, S, keys)
         errors[method] = {k: grid[..., i] for i, k in enumerate(ERROR_KEYS)}
     return errors, [behaviour[w] for w in windows]
@@ -190,7 +191,7 @@ def read_closed_loop_cases(path: str | Path) -> dict[str, ClosedLoopResult]:
             )
         out[method] = ClosedLoopResult(
             success=torch.tensor(success),
-            final_distance=torch.tensor(distance, dtype=torch.float64),
+            final_distance=torch.tensor(distance, dtype=torch.float32),
             steps=torch.tensor(
                 [_integer(r["steps"], path=path, line=line, column="steps") for line, r in items]
             ),

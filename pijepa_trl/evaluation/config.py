@@ -20,7 +20,7 @@ from pijepa_trl.data.gnm import GNMConfig
 from pijepa_trl.encoders import available_encoders
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
-from pijepa_trl.metrics import ERROR_KEYS
+from pijepa_trl.evaluation.pooled import check_pool_settings
 from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.policy.train import PolicyTrainingConfig
 from pijepa_trl.training import TrainerConfig
@@ -371,10 +371,7 @@ class PoolConfig:
                     f"runs: expected a main-job output folder holding {OPEN_LOOP_CASES}, found "
                     f"{run!r} without it (a cached rerun of the main job writes it)"
                 )
-        if self.metric not in ERROR_KEYS:
-            raise ValueError(f"metric: expected one of {list(ERROR_KEYS)}, found {self.metric!r}")
-        if self.resamples < 100:
-            raise ValueError(f"resamples: expected >= 100, found {self.resamples}")
+        check_pool_settings(self.metric, self.resamples)
 
 
 __all__ = [

@@ -37,7 +37,7 @@ from pijepa_trl.evaluation.cases import (
 )
 from pijepa_trl.evaluation.closed_loop import ClosedLoopResult, paired_closed_loop
 from pijepa_trl.evaluation.open_loop import paired_differences
-from pijepa_trl.metrics import ERROR_KEYS
+from pijepa_trl.metrics import ERROR_KEYS, percentile_interval
 
 REFERENCE = "PiJEPA"
 
@@ -76,13 +76,19 @@ def load_run(folder: str | Path) -> RunCases:
     """Read a main-job output folder (its ``open_loop_windows.csv``, and
     ``closed_loop_tasks.csv`` when it ran the closed loop)."""
     folder = Path(folder)
-    if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: expected a main-job output folder, found no folder")
     errors, _ = read_open_loop_cases(folder / OPEN_LOOP_CASES)
     closed = {}
     if (folder / CLOSED_LOOP_CASES).is_file():
         closed = read_closed_loop_cases(folder / CLOSED_LOOP_CASES)
     return RunCases(name=folder.name, seed=_run_seed(folder), open_loop=errors, closed_loop=closed)
+
+
+def check_pool_settings(metric: str, n_resamples: int) -> None:
+    """``ValueError`` unless ``metric`` is a trajectory error and ``n_resamples`` >= 100."""
+    if metric not in ERROR_KEYS:
+        raise ValueError(f"metric: expected one of {list(ERROR_KEYS)}, found {metric!r}")
+    if n_resamples < 100:
+        raise ValueError(f"resamples: expected >= 100, found {n_resamples}")
 
 
 def _check_methods(runs: Sequence[RunCases], reference: str) -> list[str]:
@@ -122,12 +128,6 @@ def _stratified_means(
     return {m: t / len(values) for m, t in totals.items()}
 
 
-def _interval(samples: torch.Tensor, confidence: float = 0.95) -> tuple[float, float]:
-    alpha = (1 - confidence) / 2
-    low, high = torch.quantile(samples, torch.tensor([alpha, 1 - alpha], dtype=samples.dtype))
-    return float(low), float(high)
-
-
 def pool_runs(
     runs: Sequence[RunCases],
     *,
@@ -142,10 +142,7 @@ def pool_runs(
     success rate (> 0: it succeeds more often) and the final distance. Returns a
     JSON-ready dict; :func:`pooled_markdown` renders it.
     """
-    if metric not in ERROR_KEYS:
-        raise ValueError(f"metric: expected one of {list(ERROR_KEYS)}, found {metric!r}")
-    if n_resamples < 100:
-        raise ValueError(f"n_resamples: expected >= 100, found {n_resamples}")
+    check_pool_settings(metric, n_resamples)
     methods = _check_methods(runs, reference)
     others = methods[:-1]
     generator = generator or torch.Generator().manual_seed(0)
@@ -183,8 +180,8 @@ def pool_runs(
     open_pooled = {"means": pooled_means, "diffs": {}}
     for m in others:
         diff = boot[reference] - boot[m]  # (n_resamples,)
-        low, high = _interval(diff)
-        rel_low, rel_high = _interval(diff / boot[m])
+        low, high = percentile_interval(diff)
+        rel_low, rel_high = percentile_interval(diff / boot[m])
         mean = pooled_means[reference] - pooled_means[m]
         open_pooled["diffs"][m] = {
             "mean": mean,
@@ -247,8 +244,8 @@ def _pool_closed_loop(
     rates = {m: sum(r["success_rate"][m] for r in rows) / len(rows) for m in names}
     pooled = {"success_rate": rates, "diffs": {}}
     for m in names[:-1]:
-        s_low, s_high = _interval(success[reference] - success[m])
-        d_low, d_high = _interval(distance[reference] - distance[m])
+        s_low, s_high = percentile_interval(success[reference] - success[m])
+        d_low, d_high = percentile_interval(distance[reference] - distance[m])
         pooled["diffs"][m] = {
             "success_diff": rates[reference] - rates[m],
             "success_diff_low": s_low,
@@ -267,96 +264,73 @@ def run_label(row: Mapping) -> str:
     return row["run"] + ("" if row["seed"] is None else f" (seed {row['seed']})")
 
 
+def _table(
+    size: str, values: Sequence[str], diffs: Sequence[str], rows: Sequence[tuple]
+) -> list[str]:
+    """A markdown table of runs: ``rows`` of (label, size, value cells, difference cells)."""
+    header = ["Run", size, *values, *diffs]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for label, count, value_cells, diff_cells in rows:
+        lines.append("| " + " | ".join([label, str(count), *value_cells, *diff_cells]) + " |")
+    return lines
+
+
+def _open_loop_cell(d: Mapping) -> str:
+    """``mean [low, high], relative%``, and the relative interval where there is one."""
+    cell = f"{d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}], {100 * d['relative']:+.0f}%"
+    if "relative_low" in d:
+        cell += f" [{100 * d['relative_low']:+.0f}, {100 * d['relative_high']:+.0f}]"
+    return cell
+
+
+def _success_cell(d: Mapping) -> str:
+    return f"{d['success_diff']:+.3f} [{d['success_diff_low']:+.3f}, {d['success_diff_high']:+.3f}]"
+
+
 def pooled_markdown(result: Mapping) -> str:
     """The pooled report: an open-loop and a closed-loop table, per run and pooled."""
     ref, metric, n = result["reference"], result["metric"], result["runs"]
-    ol = result["open_loop"]
-    methods = list(ol["pooled"]["means"])
-    others = [m for m in methods if m != ref]
     lines = [
         f"# {ref} over {n} run{'s' if n > 1 else ''}\n",
         f"Each run's rows are its own `results.md` figures ({ref} minus each method, paired "
         "95% bootstrap over its windows or tasks). The pooled row weighs every run the same; "
         "its interval redraws each run's windows (tasks) within that run "
         f"({result['n_resamples']} resamples).\n",
-        f"## Open loop: {metric} (m), {ref} minus each method (< 0: {ref} errs less)\n",
-        "| Run | windows | "
-        + " | ".join(methods)
-        + " | "
-        + " | ".join(f"{ref} - {m} [95%]" for m in others)
-        + " |",
-        "|---|---|" + "---|" * (len(methods) + len(others)),
     ]
-
-    def diff_cell(d: Mapping, relative: bool = True) -> str:
-        cell = f"{d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}]"
-        if relative:
-            cell += f", {100 * d['relative']:+.0f}%"
-        return cell
-
-    for row in ol["per_run"]:
-        lines.append(
-            f"| {run_label(row)} | {row['windows']} | "
-            + " | ".join(f"{row['means'][m]:.3f}" for m in methods)
-            + " | "
-            + " | ".join(diff_cell(row["diffs"][m]) for m in others)
-            + " |"
-        )
-    pooled = ol["pooled"]
-    cells = []
-    for m in others:
-        d = pooled["diffs"][m]
-        cells.append(
-            diff_cell(d, relative=False)
-            + f", {100 * d['relative']:+.0f}% [{100 * d['relative_low']:+.0f}, "
-            f"{100 * d['relative_high']:+.0f}]"
-        )
-    lines.append(
-        f"| **pooled** | {sum(r['windows'] for r in ol['per_run'])} | "
-        + " | ".join(f"{pooled['means'][m]:.3f}" for m in methods)
-        + " | "
-        + " | ".join(cells)
-        + " |"
-    )
-    wins = ", ".join(
-        f"{pooled['diffs'][m]['runs_excluding_zero']} of {n} against {m}" for m in others
-    )
-    lines.append(f"\nRuns whose interval lies below 0: {wins}.\n")
-
-    cl = result.get("closed_loop")
-    if cl:
-        names = list(cl["pooled"]["success_rate"])
-        rest = [m for m in names if m != ref]
-        lines += [
+    sections = [
+        (
+            "open_loop",
+            "windows",
+            "means",
+            _open_loop_cell,
+            f"## Open loop: {metric} (m), {ref} minus each method (< 0: {ref} errs less)\n",
+        ),
+        (
+            "closed_loop",
+            "tasks",
+            "success_rate",
+            _success_cell,
             f"## Closed loop: success rate, {ref} minus each method (> 0: {ref} succeeds more)\n",
-            "| Run | tasks | "
-            + " | ".join(names)
-            + " | "
-            + " | ".join(f"{ref} - {m} [95%]" for m in rest)
-            + " |",
-            "|---|---|" + "---|" * (len(names) + len(rest)),
-        ]
+        ),
+    ]
+    for kind, size, value_key, cell, title in sections:
+        table = result.get(kind)
+        if not table:
+            continue
+        pooled = table["pooled"]
+        names = list(pooled[value_key])
+        others = [m for m in names if m != ref]
 
-        def success_cell(d: Mapping) -> str:
-            return (
-                f"{d['success_diff']:+.3f} [{d['success_diff_low']:+.3f}, "
-                f"{d['success_diff_high']:+.3f}]"
-            )
+        def row(label: str, count: int, r: Mapping) -> tuple:
+            values = [f"{r[value_key][m]:.3f}" for m in names]  # noqa: B023 - used at once
+            return label, count, values, [cell(r["diffs"][m]) for m in others]  # noqa: B023
 
-        for row in cl["per_run"]:
-            lines.append(
-                f"| {run_label(row)} | {row['tasks']} | "
-                + " | ".join(f"{row['success_rate'][m]:.3f}" for m in names)
-                + " | "
-                + " | ".join(success_cell(row["diffs"][m]) for m in rest)
-                + " |"
+        rows = [row(run_label(r), r[size], r) for r in table["per_run"]]
+        rows.append(row("**pooled**", sum(r[size] for r in table["per_run"]), pooled))
+        lines += [title, *_table(size, names, [f"{ref} - {m} [95%]" for m in others], rows)]
+        if kind == "open_loop":
+            wins = ", ".join(
+                f"{pooled['diffs'][m]['runs_excluding_zero']} of {n} against {m}" for m in others
             )
-        p = cl["pooled"]
-        lines.append(
-            f"| **pooled** | {sum(r['tasks'] for r in cl['per_run'])} | "
-            + " | ".join(f"{p['success_rate'][m]:.3f}" for m in names)
-            + " | "
-            + " | ".join(success_cell(p["diffs"][m]) for m in rest)
-            + " |"
-        )
+            lines.append(f"\nRuns whose interval lies below 0: {wins}.\n")
     return "\n".join(lines) + "\n"

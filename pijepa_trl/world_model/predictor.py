@@ -474,7 +474,6 @@ class FrameCausalPredictor(nn.Module):
             z = pred[:, 0]  # (B, n, d)
             yield z
 
-    @torch.no_grad()
     def final_prediction(
         self, latent: torch.Tensor, actions: torch.Tensor, cache: torch.Tensor
     ) -> torch.Tensor:
