@@ -42,6 +42,11 @@ MAIN_JOB_MPPI = {"keep_prior_samples": True, "std_max": 1.0, "heading_on_circle"
 #: keep the previous control step's plan, one step on, among the candidates (MPC's warm
 #: start, beside the policy's samples).
 MAIN_JOB_CLOSED_LOOP_MPPI = {"keep_previous_plan": True}
+#: Default MPPI's own departure, chosen on the same tuning worlds (README, "The main job's
+#: departures from the paper"; 0.453 -> 0.417 m ATE XY Final, while PiJEPA was 0.205 m with
+#: white noise and 0.210 m with this): sampling noise correlated along the plan (iCEM), so
+#: that a search with no policy to start from tries smooth paths rather than jitter.
+MAIN_JOB_DEFAULT_MPPI = {"noise_beta": 2.0}
 
 
 @dataclass
@@ -79,6 +84,9 @@ class Budget:
     closed_loop_mppi: dict = field(default_factory=lambda: dict(MAIN_JOB_CLOSED_LOOP_MPPI))
     """Overrides of ``mppi`` for the closed loop's planners only, as JSON (``{}``: the
     open loop's settings; the default is :data:`MAIN_JOB_CLOSED_LOOP_MPPI`)."""
+    default_mppi: dict = field(default_factory=lambda: dict(MAIN_JOB_DEFAULT_MPPI))
+    """Overrides of ``mppi`` for Default MPPI only (the zero-mean Gaussian prior), as JSON
+    (``{}``: PiJEPA's settings; the default is :data:`MAIN_JOB_DEFAULT_MPPI`)."""
     closed_loop_parts: int = 2
     """Units the closed loop of each MPPI-based method is split into (whole rounds of 16
     tasks each, run by separate workers; the tasks and outcomes are those of one unit)."""
@@ -99,10 +107,15 @@ class Budget:
     final distance 0.2312 vs 0.2315: rounding grows over a closed loop's steps). Off by
     default: the README's numbers are the eager rollout's."""
 
-    def mppi_config(self, *, closed_loop: bool = False) -> MPPIConfig:
-        """The planners' settings: ``mppi`` over the paper's, and for the closed loop
-        ``closed_loop_mppi`` over those."""
-        return MPPIConfig(**{**self.mppi, **(self.closed_loop_mppi if closed_loop else {})})
+    def mppi_config(self, *, closed_loop: bool = False, default_mppi: bool = False) -> MPPIConfig:
+        """The planners' settings: ``mppi`` over the paper's, for the closed loop
+        ``closed_loop_mppi`` over those, and for Default MPPI ``default_mppi`` over all."""
+        merged = {
+            **self.mppi,
+            **(self.closed_loop_mppi if closed_loop else {}),
+            **(self.default_mppi if default_mppi else {}),
+        }
+        return MPPIConfig(**merged)
 
     def __post_init__(self) -> None:
         for name in (
@@ -131,7 +144,7 @@ class Budget:
                 f"found {self.closed_loop_plan_cost!r}"
             )
         fields = {f.name for f in dataclasses.fields(MPPIConfig)}
-        for name in ("mppi", "closed_loop_mppi"):
+        for name in ("mppi", "closed_loop_mppi", "default_mppi"):
             value = getattr(self, name)
             if not isinstance(value, dict):
                 raise ValueError(
@@ -142,7 +155,7 @@ class Budget:
                 raise ValueError(
                     f"{name}: unknown MPPIConfig fields {unknown}; expected some of {sorted(fields)}"
                 )
-        self.mppi_config(closed_loop=True)  # checks the values
+        self.mppi_config(closed_loop=True, default_mppi=True)  # checks the values
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")
         self.seeds = tuple(int(s) for s in self.seeds)

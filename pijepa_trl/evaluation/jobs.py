@@ -56,6 +56,7 @@ from pijepa_trl.evaluation.config import Budget
 from pijepa_trl.evaluation.graph import Task, run_graph
 from pijepa_trl.evaluation.layout import RunLayout
 from pijepa_trl.evaluation.methods import (
+    DEFAULT_MPPI,
     METHOD_SPECS,
     METHODS,
     POLICY,
@@ -426,6 +427,8 @@ def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
     }
     if unit[1] in MPPI_METHODS:
         inputs["mppi"] = dict(sorted(budget.mppi.items()))
+    if unit[1] == DEFAULT_MPPI and budget.default_mppi:
+        inputs["default_mppi"] = dict(sorted(budget.default_mppi.items()))
     if WORLD_MODEL in needs and budget.compile_rollout:  # rounding differs from the eager path
         inputs["compile_rollout"] = True
     if kind == "open_loop":
@@ -585,6 +588,10 @@ class EvaluationContext:
         """The closed loop's MPPI settings: ``mppi`` with ``closed_loop_mppi``'s overrides."""
         return self.setup.budget.mppi_config(closed_loop=True)
 
+    def default_mppi(self, *, closed_loop: bool = False) -> MPPIConfig:
+        """Default MPPI's settings: those of PiJEPA with ``default_mppi``'s overrides."""
+        return self.setup.budget.mppi_config(closed_loop=closed_loop, default_mppi=True)
+
     @cached_property
     def methods(self) -> Methods:
         """Every method by name (both models loaded), and the timed policy wrapper."""
@@ -596,6 +603,7 @@ class EvaluationContext:
             wm_normalizer=self.normalizer,
             generator=self.generator,
             mppi=self.mppi,
+            default_mppi=self.default_mppi(),
         )
         return Methods(by_name, timed_policy)
 
@@ -627,6 +635,7 @@ class EvaluationContext:
                 wm_normalizer=self.normalizer,
                 generator=self.generator,
                 mppi=self.closed_loop_mppi if closed_loop else self.mppi,
+                default_mppi=self.default_mppi(closed_loop=closed_loop),
                 names=(name,),
             )
             self._one_method[key] = built[name]

@@ -47,6 +47,9 @@ class MethodParts:
     prior: PolicyPrior | None
     """The policy prior (None when no method built needs the policy)."""
     mppi: MPPIConfig
+    """PiJEPA's MPPI settings."""
+    default_mppi: MPPIConfig
+    """Default MPPI's (the zero-mean Gaussian prior's) MPPI settings."""
     generator: torch.Generator
     normalizer: BoundsNormalizer
     """The world model's local-frame action normaliser."""
@@ -84,11 +87,11 @@ METHOD_SPECS = (
         closed_loop_cost=6.5,
     ),
     MethodSpec(
-        "MPPI",
+        "MPPI",  # DEFAULT_MPPI
         lambda p: PolicyPriorMPPIPlanner(
             p.wm_env,
             prior=GaussianPrior(),
-            config=p.mppi,
+            config=p.default_mppi,
             generator=p.generator,
             normalizer=p.normalizer,
         ),
@@ -118,6 +121,8 @@ METHOD_SPECS = (
         closed_loop_cost=64.0,
     ),
 )
+#: The name of Default MPPI (the zero-mean Gaussian prior), the one method of ``default_mppi``.
+DEFAULT_MPPI = "MPPI"
 #: Method names in the paper's table order.
 METHODS = tuple(m.name for m in METHOD_SPECS)
 #: Each method's spec by name.
@@ -151,13 +156,15 @@ def build_methods(
     wm_normalizer: BoundsNormalizer,
     generator: torch.Generator,
     mppi: MPPIConfig | None = None,
+    default_mppi: MPPIConfig | None = None,
     names: tuple[str, ...] = METHODS,
 ) -> tuple[dict[str, TensorDictModuleBase], TimedModule | None]:
     """The methods, sharing one world-model env, one policy and one generator.
 
     ``wm_env`` and ``policy`` may be left out when none of ``names`` needs
     them (``MethodSpec.needs``): ``Octo`` alone builds from the policy and the
-    world model's normaliser. Returns the methods and the timed wrapper around
+    world model's normaliser. ``mppi`` configures PiJEPA, ``default_mppi`` Default MPPI
+    (None: both ``mppi``; None for ``mppi``: the paper's). Returns the methods and the timed wrapper around
     the policy (None without a policy; set its ``timer`` to time the policy
     stage of every method that uses it).
     """
@@ -170,10 +177,16 @@ def build_methods(
         if lacking:
             raise ValueError(f"{spec.name}: needs the {' and the '.join(lacking)}, found none")
     mppi = mppi or MPPIConfig()
+    default_mppi = default_mppi or mppi
     timed_policy = TimedModule(policy, stage="policy") if policy is not None else None
     prior = PolicyPrior(timed_policy, normalizer=wm_normalizer) if policy is not None else None
     parts = MethodParts(
-        wm_env=wm_env, prior=prior, mppi=mppi, generator=generator, normalizer=wm_normalizer
+        wm_env=wm_env,
+        prior=prior,
+        mppi=mppi,
+        default_mppi=default_mppi,
+        generator=generator,
+        normalizer=wm_normalizer,
     )
     built = {m.name: m.build(parts) for m in METHOD_SPECS if m.name in names}
     return built, timed_policy

@@ -231,11 +231,16 @@ def write_reports(
     if budget is not None:
         md += [
             "\n## Planner settings\n\n"
-            + planner_settings(budget.mppi, budget.closed_loop_mppi, budget.closed_loop_plan_cost)
+            + planner_settings(
+                budget.mppi,
+                budget.closed_loop_mppi,
+                budget.closed_loop_plan_cost,
+                budget.default_mppi,
+            )
             + "\n\nThe departures were chosen on tuning worlds of another NavWorld generator "
             "seed, never on these validation windows (README, \"The main job's departures "
-            "from the paper\"); `--mppi '{}' --closed-loop-mppi '{}' --closed-loop-plan-cost "
-            "terminal` runs the paper's planner."
+            "from the paper\"); `--mppi '{}' --closed-loop-mppi '{}' --default-mppi '{}' "
+            "--closed-loop-plan-cost terminal` runs the paper's planner."
         ]
     policy = getattr(config, "policy", None)
     if hasattr(policy, "diffusion_prediction"):  # a PolicyTrainingConfig

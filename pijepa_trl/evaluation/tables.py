@@ -210,17 +210,23 @@ def policy_settings(diffusion_prediction: str, readout_regression: float) -> str
     return f"{head}, with these departures: {', '.join(changed)}." if changed else f"{head}."
 
 
-def planner_settings(mppi: Mapping, closed_loop_mppi: Mapping, closed_loop_plan_cost: str) -> str:
+def planner_settings(
+    mppi: Mapping,
+    closed_loop_mppi: Mapping,
+    closed_loop_plan_cost: str,
+    default_mppi: Mapping | None = None,
+) -> str:
     """Markdown: the MPPI settings of a run and where they depart from the paper's.
 
-    ``mppi`` and ``closed_loop_mppi`` are the budget's overrides (``MPPIConfig`` fields);
-    each departure is named with the paper's value.
+    ``mppi``, ``closed_loop_mppi`` and ``default_mppi`` are the budget's overrides
+    (``MPPIConfig`` fields); each departure is named with the paper's value.
 
     Example:
-        >>> print(planner_settings({"std_max": 1.0}, {}, "terminal"))  # doctest: +NORMALIZE_WHITESPACE
+        >>> print(planner_settings({"std_max": 1.0}, {}, "terminal", {"noise_beta": 2.0}))  # doctest: +NORMALIZE_WHITESPACE
         The paper's MPPI (J=4, N=32, K=4, lambda=0.8, sigma in [0.01, 0.05], H=8), with these departures:
         <BLANKLINE>
         - open and closed loop: `std_max` 1.0 (paper: 0.05)
+        - Default MPPI only: `noise_beta` 2.0 (paper: 0.0)
     """
     paper = MPPIConfig()
 
@@ -243,6 +249,9 @@ def planner_settings(mppi: Mapping, closed_loop_mppi: Mapping, closed_loop_plan_
     closed_parts = [p for p in (closed, cost) if p]
     if closed_parts:
         lines.append(f"- closed loop only: {'; '.join(closed_parts)}")
+    default = departures({k: v for k, v in (default_mppi or {}).items() if mppi.get(k, None) != v})
+    if default:
+        lines.append(f"- Default MPPI only: {default}")
     head = (
         f"The paper's MPPI (J={paper.iterations}, N={paper.num_samples}, K={paper.num_elites}, "
         f"lambda={paper.temperature}, sigma in [{paper.std_min}, {paper.std_max}], "

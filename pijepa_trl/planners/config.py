@@ -69,6 +69,11 @@ class MPPIConfig:
     """Put each sampled step's (sin, cos) back on the unit circle before scoring
     (:class:`~pijepa_trl.planners.projection.HeadingOnCircle`; needs the world
     model's action normaliser). The paper samples them independently."""
+    noise_beta: float = 0.0
+    """Colour of the sampling noise along the horizon (iCEM): its power spectrum falls as
+    ``1 / f**noise_beta`` (:func:`~pijepa_trl.planners.noise.coloured_noise`). 0 is the
+    paper's white noise, every step drawn independently; 2 varies slowly over the plan
+    (smooth turns and speed changes). Every step keeps the std sigma."""
     eps: float = 1e-8
     """Added to every denominator."""
 
@@ -102,5 +107,7 @@ class MPPIConfig:
             raise ValueError(
                 f"generic_cost: expected one of {GENERIC_COSTS}, found {self.generic_cost!r}"
             )
+        if not (math.isfinite(self.noise_beta) and self.noise_beta >= 0):
+            raise ValueError(f"noise_beta: expected a finite value >= 0, found {self.noise_beta!r}")
         if not self.eps > 0:
             raise ValueError(f"eps: expected > 0, found {self.eps!r}")

@@ -13,6 +13,7 @@ from pijepa_trl import keys
 from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.planners.config import MPPIConfig
 from pijepa_trl.planners.gaussian_prior import GaussianPrior
+from pijepa_trl.planners.noise import coloured_noise
 from pijepa_trl.planners.outputs import write_plan_outputs
 from pijepa_trl.planners.prior_base import ActionPrior, PriorOutput, check_prior_output
 from pijepa_trl.planners.projection import HeadingOnCircle
@@ -156,11 +157,14 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
         return shifted.clamp(cfg.action_low, cfg.action_high).unsqueeze(-3)
 
     def sample(self, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
-        """N candidates (*B, N, H, A) = clamp(mu + sigma * eps, low, high), eps ~ N(0, I)."""
+        """N candidates (*B, N, H, A) = clamp(mu + sigma * eps, low, high), eps ~ N(0, I)
+        (``config.noise_beta`` > 0: unit-variance noise correlated along H)."""
         cfg = self.config
         batch = mean.shape[:-2]
         shape = (*batch, cfg.num_samples, *mean.shape[-2:])  # (*B, N, H, A)
-        noise = torch.randn(shape, generator=self.generator, dtype=mean.dtype, device=mean.device)
+        noise = coloured_noise(
+            shape, cfg.noise_beta, generator=self.generator, dtype=mean.dtype, device=mean.device
+        )
         candidates = mean.unsqueeze(-3) + std.unsqueeze(-3) * noise
         candidates = candidates.clamp(cfg.action_low, cfg.action_high)
         if self.project is not None:

@@ -13,7 +13,9 @@ from pijepa_trl.evaluation.jobs import (
     unit_fingerprint,
 )
 from pijepa_trl.evaluation.layout import RunLayout
+from pijepa_trl.evaluation.methods import build_methods
 from pijepa_trl.evaluation.stages import WorldModelInterface
+from pijepa_trl.planners import MPPIConfig
 
 #: The world model's window and normaliser state (the stand-in checkpoints hold neither).
 INTERFACE = WorldModelInterface(3, {"low": torch.zeros(4), "high": torch.ones(4)})
@@ -342,6 +344,58 @@ def test_the_main_job_keeps_the_previous_plan_in_closed_loop_only():
         Budget(closed_loop_mppi=[1])
 
 
+def test_default_mppi_overrides_reach_default_mppi_only(tmp_path):
+    """``default_mppi`` (the main job: coloured noise): Default MPPI's units get it, in
+    their planner (open and closed loop) and their fingerprint; PiJEPA and Octo do not."""
+    from pijepa_trl.normalization import BoundsNormalizer
+    from tests.world_model.conftest import make_predictor
+
+    config = _config(tmp_path)
+    units = [
+        ("open_loop", "Octo"),
+        ("open_loop", "PiJEPA"),
+        ("closed_loop", "PiJEPA", 0, 2),
+        ("open_loop", "MPPI"),
+        ("closed_loop", "MPPI", 0, 2),
+    ]
+    base = {u: unit_fp(config, u) for u in units}
+    config.budget.default_mppi = {"noise_beta": 1.5, "iterations": 3}
+    assert {u for u in units if unit_fp(config, u) != base[u]} == set(units[3:])
+    normalizer = BoundsNormalizer(-torch.ones(4), torch.ones(4))
+    config.interface = WorldModelInterface(3, normalizer.state_dict())
+    context = EvaluationContext(_setup(config))
+    context.__dict__["predictor"] = make_predictor(window=3)  # no checkpoint to load
+    for closed_loop in (False, True):
+        mppi = context.method("MPPI", plan_cost="min", closed_loop=closed_loop).config
+        assert (mppi.noise_beta, mppi.iterations) == (1.5, 3)
+        assert mppi.std_max == context.mppi.std_max  # the rest comes from ``mppi``
+    assert context.method("MPPI", closed_loop=True).config.keep_previous_plan
+    assert context.mppi.noise_beta == 0.0  # PiJEPA's
+    env = context.method("MPPI").env
+    for default, beta in ((None, 0.5), (MPPIConfig(noise_beta=2.0), 2.0)):
+        built, _ = build_methods(
+            wm_env=env,
+            wm_normalizer=normalizer,
+            generator=torch.Generator(),
+            mppi=MPPIConfig(noise_beta=0.5),
+            default_mppi=default,
+            names=("MPPI",),
+        )
+        assert built["MPPI"].config.noise_beta == beta  # None: PiJEPA's settings
+
+
+def test_the_main_job_colours_default_mppis_noise_only():
+    budget = Budget()
+    assert budget.default_mppi == {"noise_beta": 2.0}
+    assert budget.mppi_config().noise_beta == 0.0
+    assert budget.mppi_config(default_mppi=True).noise_beta == 2.0
+    assert budget.mppi_config(default_mppi=True).std_max == budget.mppi_config().std_max
+    with pytest.raises(ValueError, match=r"default_mppi: unknown MPPIConfig fields \['beta'\]"):
+        Budget(default_mppi={"beta": 2.0})
+    with pytest.raises(ValueError, match="noise_beta: expected a finite value >= 0"):
+        Budget(default_mppi={"noise_beta": -2.0})
+
+
 def test_planner_settings_name_every_departure_from_the_paper():
     from pijepa_trl.evaluation.tables import planner_settings
 
@@ -349,6 +403,10 @@ def test_planner_settings_name_every_departure_from_the_paper():
     assert "- open and closed loop: `std_max` 1.0 (paper: 0.05)" in text  # 32 is the paper's
     assert "- closed loop only: `std_max` 0.5 (paper: 0.05); candidates scored by the 'min'" in text
     assert planner_settings({}, {}, "terminal").endswith("unchanged.")
+    text = planner_settings({"std_max": 1.0}, {}, "terminal", {"std_max": 1.0, "noise_beta": 2.0})
+    assert text.endswith(
+        "- Default MPPI only: `noise_beta` 2.0 (paper: 0.0)"
+    )  # std_max: everywhere
 
 
 def test_policy_settings_name_every_departure_from_octo():
