@@ -13,6 +13,8 @@ NumPy's global state, not from a ``torch.Generator``, and works on arrays.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -27,10 +29,11 @@ def coloured_noise(
     """Gaussian noise of ``shape`` (..., H, A), unit variance per element, correlated along H.
 
     The spectrum ``S(f) ~ f**-beta`` is imposed on H-point sequences (one per
-    leading index and per action dimension): random Fourier coefficients scaled by
-    ``f**(-beta/2)`` over 2H points (the lowest frequency, 1/(2H), stands in for
-    f = 0), the inverse real FFT, its first H steps, divided by their exact std. ``beta = 0`` returns
-    ``torch.randn(shape)`` itself (the same draws as plain white noise).
+    leading index and per action dimension): random Fourier coefficients over 2H
+    points scaled by ``f**(-beta/2)`` (the lowest frequency, 1/(2H), stands in for
+    f = 0), the inverse real FFT, its first H steps, divided by their exact std.
+    ``beta = 0`` returns ``torch.randn(shape)`` itself (the same draws as plain
+    white noise).
 
     Example:
         >>> g = torch.Generator().manual_seed(0)
@@ -41,8 +44,8 @@ def coloured_noise(
         >>> lag1 > 0.5, abs(float((coloured_noise((20000, 8, 2), 0.0, generator=g)[:, 1:] * x[:, :-1]).mean())) < 0.05
         (True, True)
     """
-    if not (beta >= 0 and beta == beta):
-        raise ValueError(f"beta: expected >= 0, found {beta!r}")
+    if not (math.isfinite(beta) and beta >= 0):
+        raise ValueError(f"beta: expected a finite value >= 0, found {beta!r}")
     if len(shape) < 2:
         raise ValueError(f"shape: expected (..., H, A), found {tuple(shape)}")
     if beta == 0:
@@ -53,13 +56,13 @@ def coloured_noise(
     n = 2 * H
     freqs = torch.fft.rfftfreq(n, dtype=torch.float64)  # (F,) F = H + 1
     scale = freqs.clamp(min=1.0 / n).pow(-beta / 2)  # (F,)
-    # a real series has no imaginary part at f = 0 (nor at the Nyquist frequency for even H)
+    # a real series has no imaginary part at f = 0 nor at the Nyquist frequency (n is even)
     has_imag = torch.ones_like(scale)
     has_imag[0] = 0
     twice = torch.full_like(scale, 2.0)  # interior frequencies appear twice in the full spectrum
     twice[0] = 1
-    has_imag[-1], twice[-1] = 0, 1  # n is even
-    # x_t = (1/H) sum over the full spectrum: each interior term 2 Re(c_k e^(i w t)) has
+    has_imag[-1], twice[-1] = 0, 1
+    # x_t = (1/n) sum over the full spectrum: each interior term 2 Re(c_k e^(i w t)) has
     # variance 4 s_k^2, the real-only ones s_k^2
     var = (twice.pow(2) * scale.pow(2)).sum() / n**2
     draws = torch.randn(

@@ -59,10 +59,12 @@ def test_white_noise_is_the_plain_draw_and_seeds_repeat():
 
 
 def test_rejects_bad_arguments():
-    with pytest.raises(ValueError, match="beta: expected >= 0"):
+    with pytest.raises(ValueError, match="beta: expected a finite value >= 0"):
         coloured_noise((4, 8, 2), -1.0)
-    with pytest.raises(ValueError, match="beta: expected >= 0"):
+    with pytest.raises(ValueError, match="beta: expected a finite value >= 0"):
         coloured_noise((4, 8, 2), float("nan"))
+    with pytest.raises(ValueError, match="beta: expected a finite value >= 0"):
+        coloured_noise((4, 8, 2), float("inf"))
     with pytest.raises(ValueError, match=r"shape: expected \(..., H, A\)"):
         coloured_noise((8,), 1.0)
     with pytest.raises(ValueError, match="noise_beta: expected a finite value >= 0"):
