@@ -250,15 +250,19 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
         if self.config.keep_previous_plan:
             previous = self.previous_plan(td, prior.mean)
             kept = previous if kept is None else torch.cat((kept, previous), dim=-3)
-        if kept is not None:
-            kept_costs = self.score(state, kept)  # (*B, M)
         all_costs = []
         for _ in range(self.config.iterations):
-            candidates = self.sample(mean, std)
-            costs = self.score(state, candidates)
-            if kept is not None:
-                candidates = torch.cat((kept, candidates), dim=-3)  # (*B, M + N, H, A)
-                costs = torch.cat((kept_costs, costs), dim=-1)
+            samples = self.sample(mean, std)  # (*B, N, H, A)
+            if kept is None:
+                candidates, costs = samples, self.score(state, samples)
+            elif kept_costs is None:
+                # the first iteration scores the kept ones with its samples: one rollout, not two
+                candidates = torch.cat((kept, samples), dim=-3)  # (*B, M + N, H, A)
+                costs = self.score(state, candidates)
+                kept_costs = costs[..., : kept.shape[-3]]  # (*B, M)
+            else:
+                candidates = torch.cat((kept, samples), dim=-3)
+                costs = torch.cat((kept_costs, self.score(state, samples)), dim=-1)
             all_costs.append(costs)
             elite_actions, elite_costs, weights = self.elites(candidates, costs)
             mean, std = self.update(elite_actions, weights)

@@ -234,6 +234,32 @@ def test_keep_prior_samples_never_loses_the_best_prior_sample(fast_env, keep):
         assert (out[keys.PLAN_COST] > good_cost).any()
 
 
+def test_kept_candidates_are_scored_with_the_first_samples(fast_env, monkeypatch):
+    """One rollout per iteration: the kept candidates join the first iteration's batch, with
+    the same costs (to the bit) as scored alone, and are not scored again."""
+    td = make_state(fast_env, (3,), goal_scale=0.02)
+    good = torch.rand(3, 8, 2, generator=gen(7)) * 2 - 1
+    cfg = MPPIConfig(keep_prior_samples=True, keep_previous_plan=True, iterations=3)
+    calls = []
+    score = fast_env.candidate_costs
+
+    def counted(state, actions):
+        calls.append(actions.shape[-3])
+        return score(state, actions)
+
+    monkeypatch.setattr(fast_env, "candidate_costs", counted)
+    out = PolicyPriorMPPIPlanner(fast_env, prior=_SamplesPrior(good), config=cfg, generator=gen())(
+        _with_previous_plan(td, good)
+    )
+    kept = 2 + 1  # the prior's two samples and the previous plan
+    assert calls == [kept + cfg.num_samples, cfg.num_samples, cfg.num_samples]
+    costs = out[keys.PLAN_COSTS]  # (3, J, M + N)
+    shifted = torch.cat((good[:, 1:], good[:, -1:]), dim=1)
+    alone = score(td, torch.stack((torch.full_like(good, 0.9), good, shifted), dim=1))
+    assert torch.equal(costs[:, 0, :kept], alone)
+    assert torch.equal(costs[:, 1, :kept], costs[:, 0, :kept])
+
+
 def _with_previous_plan(td, plan, start=None):
     td = td.clone()
     td.set(keys.PLAN, plan)
