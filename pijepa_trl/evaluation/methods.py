@@ -76,6 +76,8 @@ class MethodSpec:
     """Rough seconds of its closed-loop unit (32 tasks)."""
 
 
+#: The name of Default MPPI (the zero-mean Gaussian prior), the one method of ``default_mppi``.
+DEFAULT_MPPI = "MPPI"
 #: The methods, in the paper's table order.
 METHOD_SPECS = (
     MethodSpec(
@@ -87,7 +89,7 @@ METHOD_SPECS = (
         closed_loop_cost=6.5,
     ),
     MethodSpec(
-        "MPPI",  # DEFAULT_MPPI
+        DEFAULT_MPPI,
         lambda p: PolicyPriorMPPIPlanner(
             p.wm_env,
             prior=GaussianPrior(),
@@ -121,8 +123,6 @@ METHOD_SPECS = (
         closed_loop_cost=64.0,
     ),
 )
-#: The name of Default MPPI (the zero-mean Gaussian prior), the one method of ``default_mppi``.
-DEFAULT_MPPI = "MPPI"
 #: Method names in the paper's table order.
 METHODS = tuple(m.name for m in METHOD_SPECS)
 #: Each method's spec by name.

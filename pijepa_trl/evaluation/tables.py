@@ -238,7 +238,11 @@ def planner_settings(
     everywhere = departures(mppi)
     if everywhere:
         lines.append(f"- open and closed loop: {everywhere}")
-    closed = departures({k: v for k, v in closed_loop_mppi.items() if mppi.get(k, None) != v})
+
+    def beyond_mppi(overrides: Mapping) -> str:  # departures that ``mppi`` does not set already
+        return departures({k: v for k, v in overrides.items() if mppi.get(k, None) != v})
+
+    closed = beyond_mppi(closed_loop_mppi)
     cost = (
         ""
         if closed_loop_plan_cost == "terminal"
@@ -249,7 +253,7 @@ def planner_settings(
     closed_parts = [p for p in (closed, cost) if p]
     if closed_parts:
         lines.append(f"- closed loop only: {'; '.join(closed_parts)}")
-    default = departures({k: v for k, v in (default_mppi or {}).items() if mppi.get(k, None) != v})
+    default = beyond_mppi(default_mppi or {})
     if default:
         lines.append(f"- Default MPPI only: {default}")
     head = (

@@ -6,6 +6,8 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+from pijepa_trl.planners.noise import check_noise_beta
+
 Selection = Literal["sample", "mean", "best"]
 SELECTIONS = ("sample", "mean", "best")
 GenericCost = Literal["terminal", "sum"]
@@ -107,7 +109,6 @@ class MPPIConfig:
             raise ValueError(
                 f"generic_cost: expected one of {GENERIC_COSTS}, found {self.generic_cost!r}"
             )
-        if not (math.isfinite(self.noise_beta) and self.noise_beta >= 0):
-            raise ValueError(f"noise_beta: expected a finite value >= 0, found {self.noise_beta!r}")
+        check_noise_beta(self.noise_beta, "noise_beta")
         if not self.eps > 0:
             raise ValueError(f"eps: expected > 0, found {self.eps!r}")

@@ -253,15 +253,11 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
         all_costs = []
         for _ in range(self.config.iterations):
             samples = self.sample(mean, std)  # (*B, N, H, A)
-            if kept is None:
-                candidates, costs = samples, self.score(state, samples)
-            elif kept_costs is None:
-                # the first iteration scores the kept ones with its samples: one rollout, not two
-                candidates = torch.cat((kept, samples), dim=-3)  # (*B, M + N, H, A)
-                costs = self.score(state, candidates)
-                kept_costs = costs[..., : kept.shape[-3]]  # (*B, M)
+            candidates = samples if kept is None else torch.cat((kept, samples), dim=-3)
+            if kept_costs is None:  # every candidate is new; the kept ones join the first
+                costs = self.score(state, candidates)  # rollout instead of one of their own
+                kept_costs = None if kept is None else costs[..., : kept.shape[-3]]  # (*B, M)
             else:
-                candidates = torch.cat((kept, samples), dim=-3)
                 costs = torch.cat((kept_costs, self.score(state, samples)), dim=-1)
             all_costs.append(costs)
             elite_actions, elite_costs, weights = self.elites(candidates, costs)

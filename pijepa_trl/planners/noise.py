@@ -13,9 +13,32 @@ NumPy's global state, not from a ``torch.Generator``, and works on arrays.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
+
+
+def check_noise_beta(beta: float, name: str = "beta") -> None:
+    """Raise unless ``beta`` is a finite value >= 0 (the one check of the noise's colour)."""
+    if not (math.isfinite(beta) and beta >= 0):
+        raise ValueError(f"{name}: expected a finite value >= 0, found {beta!r}")
+
+
+@functools.lru_cache(maxsize=32)
+def _spectrum(H: int, beta: float) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Scales of the real and imaginary Fourier parts (F,) for 2H-point series, and the
+    per-step std of their inverse FFT (computed once per horizon and colour)."""
+    n = 2 * H
+    freqs = torch.fft.rfftfreq(n, dtype=torch.float64)  # (F,) F = H + 1
+    scale = freqs.clamp(min=1.0 / n).pow(-beta / 2)  # the lowest frequency stands in for 0
+    # a real series has no imaginary part at f = 0 nor at the Nyquist frequency (n is even)
+    interior = torch.ones_like(scale, dtype=torch.bool)
+    interior[0] = interior[-1] = False
+    # x_t = (1/n) sum over the full spectrum: each interior term 2 Re(c_k e^(i w t)) has
+    # variance 4 s_k^2, the two real-only ones s_k^2
+    var = (scale.pow(2) * torch.where(interior, 4.0, 1.0)).sum() / n**2
+    return scale, scale * interior, float(var.sqrt())
 
 
 def coloured_noise(
@@ -44,8 +67,7 @@ def coloured_noise(
         >>> lag1 > 0.5, abs(float((coloured_noise((20000, 8, 2), 0.0, generator=g)[:, 1:] * x[:, :-1]).mean())) < 0.05
         (True, True)
     """
-    if not (math.isfinite(beta) and beta >= 0):
-        raise ValueError(f"beta: expected a finite value >= 0, found {beta!r}")
+    check_noise_beta(beta)
     if len(shape) < 2:
         raise ValueError(f"shape: expected (..., H, A), found {tuple(shape)}")
     if beta == 0:
@@ -53,24 +75,12 @@ def coloured_noise(
     *lead, H, A = shape
     # series of twice the horizon, cropped to H: an FFT series is periodic, and its
     # first and last steps would otherwise be as correlated as neighbours
-    n = 2 * H
-    freqs = torch.fft.rfftfreq(n, dtype=torch.float64)  # (F,) F = H + 1
-    scale = freqs.clamp(min=1.0 / n).pow(-beta / 2)  # (F,)
-    # a real series has no imaginary part at f = 0 nor at the Nyquist frequency (n is even)
-    has_imag = torch.ones_like(scale)
-    has_imag[0] = 0
-    twice = torch.full_like(scale, 2.0)  # interior frequencies appear twice in the full spectrum
-    twice[0] = 1
-    has_imag[-1], twice[-1] = 0, 1
-    # x_t = (1/n) sum over the full spectrum: each interior term 2 Re(c_k e^(i w t)) has
-    # variance 4 s_k^2, the real-only ones s_k^2
-    var = (twice.pow(2) * scale.pow(2)).sum() / n**2
+    scale_re, scale_im, std = _spectrum(H, float(beta))
     draws = torch.randn(
-        (*lead, A, 2, freqs.numel()), generator=generator, dtype=torch.float64, device=device
+        (*lead, A, 2, H + 1), generator=generator, dtype=torch.float64, device=device
     )
-    scale = scale.to(draws.device)
     coeffs = torch.complex(
-        draws[..., 0, :] * scale, draws[..., 1, :] * scale * has_imag.to(draws.device)
+        draws[..., 0, :] * scale_re.to(draws.device), draws[..., 1, :] * scale_im.to(draws.device)
     )
-    series = torch.fft.irfft(coeffs, n=n, dim=-1)[..., :H] / var.sqrt()  # (*lead, A, H)
+    series = torch.fft.irfft(coeffs, n=2 * H, dim=-1)[..., :H] / std  # (*lead, A, H)
     return series.transpose(-1, -2).to(dtype)  # (*lead, H, A)
