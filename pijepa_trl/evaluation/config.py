@@ -42,11 +42,13 @@ MAIN_JOB_MPPI = {"keep_prior_samples": True, "std_max": 1.0, "heading_on_circle"
 #: keep the previous control step's plan, one step on, among the candidates (MPC's warm
 #: start, beside the policy's samples).
 MAIN_JOB_CLOSED_LOOP_MPPI = {"keep_previous_plan": True}
-#: Default MPPI's own departure, chosen on the same tuning worlds (README, "The main job's
-#: departures from the paper"; 0.453 -> 0.417 m ATE XY Final, while PiJEPA was 0.205 m with
-#: white noise and 0.210 m with this): sampling noise correlated along the plan (iCEM), so
-#: that a search with no policy to start from tries smooth paths rather than jitter.
-MAIN_JOB_DEFAULT_MPPI = {"noise_beta": 2.0}
+#: Default MPPI's own departures, chosen on the same tuning worlds (README, "The main job's
+#: departures from the paper"; ATE XY Final 0.453 -> 0.417 m with the noise, -> 0.396 m with
+#: the plan too, while PiJEPA was 0.205 m with white noise and 0.210 m with coloured): sampling
+#: noise correlated along the plan (iCEM), so that a search with no policy to start from tries
+#: smooth paths rather than jitter, and the plan returned as the weighted mean of 8 elites
+#: rather than one elite drawn from 4, which averages out the noise of a broad search.
+MAIN_JOB_DEFAULT_MPPI = {"noise_beta": 2.0, "selection": "mean", "num_elites": 8}
 
 
 @dataclass

@@ -384,11 +384,14 @@ def test_default_mppi_overrides_reach_default_mppi_only(tmp_path):
         assert built["MPPI"].config.noise_beta == beta  # None: PiJEPA's settings
 
 
-def test_the_main_job_colours_default_mppis_noise_only():
+def test_the_main_jobs_default_mppi_departures_reach_default_mppi_only():
     budget = Budget()
-    assert budget.default_mppi == {"noise_beta": 2.0}
-    assert budget.mppi_config().noise_beta == 0.0
-    assert budget.mppi_config(default_mppi=True).noise_beta == 2.0
+    assert budget.default_mppi == {"noise_beta": 2.0, "selection": "mean", "num_elites": 8}
+    pijepa, default = budget.mppi_config(), budget.mppi_config(default_mppi=True)
+    assert (pijepa.noise_beta, pijepa.selection, pijepa.num_elites) == (0.0, "sample", 4)
+    assert (default.noise_beta, default.selection, default.num_elites) == (2.0, "mean", 8)
+    closed = budget.mppi_config(closed_loop=True)
+    assert (closed.noise_beta, closed.selection, closed.num_elites) == (0.0, "sample", 4)
     assert budget.mppi_config(default_mppi=True).std_max == budget.mppi_config().std_max
     with pytest.raises(ValueError, match=r"default_mppi: unknown MPPIConfig fields \['beta'\]"):
         Budget(default_mppi={"beta": 2.0})
