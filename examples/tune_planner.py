@@ -71,6 +71,7 @@ def run(
     windows: int,
     seeds: list[int],
     default_mppi: bool,
+    pijepa: bool = True,
     progress: bool,
 ) -> dict:
     config = PlanCastConfig.from_run(out)
@@ -116,7 +117,7 @@ def run(
     )
     methods.update(base)
     for name, overrides in variants.items():
-        names = ("PiJEPA", "MPPI") if default_mppi else ("PiJEPA",)
+        names = (("PiJEPA",) if pijepa else ()) + (("MPPI",) if default_mppi else ())
         built, _ = build_methods(
             wm_env=env,
             policy=policy,
@@ -167,8 +168,14 @@ def main(argv: list[str] | None = None) -> int:
         metavar=("NAME", "JSON"),
         help="an MPPIConfig override set, e.g. --variant wide '{\"std_max\": 0.5}' (repeatable)",
     )
-    p.add_argument(
+    scored = p.add_mutually_exclusive_group()
+    scored.add_argument(
         "--default-mppi", action="store_true", help="also score Default MPPI per variant"
+    )
+    scored.add_argument(
+        "--default-mppi-only",
+        action="store_true",
+        help="score Default MPPI alone per variant (not PiJEPA)",
     )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", dest="progress", action="store_false")
@@ -194,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
         episodes=a.episodes,
         windows=a.windows,
         seeds=a.seeds,
-        default_mppi=a.default_mppi,
+        default_mppi=a.default_mppi or a.default_mppi_only,
+        pijepa=not a.default_mppi_only,
         progress=a.progress,
     )
     print(

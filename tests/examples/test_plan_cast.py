@@ -156,6 +156,18 @@ def test_plan_cast_smoke_then_cached(tmp_path):
         result["minus_octo"]["PiJEPA [keep]"]["low"]
         <= result["minus_octo"]["PiJEPA [keep]"]["high"]
     )
+    both = subprocess.run(
+        tune + tiny + ["--default-mppi", "--default-mppi-only"], capture_output=True, text=True
+    )
+    assert both.returncode == 2 and "not allowed with" in both.stderr
+    alone = subprocess.run(
+        tune + tiny + variant + ["--default-mppi-only"], capture_output=True, text=True, timeout=600
+    )
+    assert alone.returncode == 0, alone.stderr[-3000:]
+    result_alone = json.loads((out / "tuning" / "seed-7" / "tuning.json").read_text())
+    assert set(result_alone["ate_xy_final"]) == {"Octo", "Octo-WM", "MPPI [keep]"}
+    # the generator is re-seeded per method: Default MPPI scores the same without PiJEPA
+    assert result_alone["ate_xy_final"]["MPPI [keep]"] == result["ate_xy_final"]["MPPI [keep]"]
 
 
 def test_evaluate_scores_the_checkpoints_of_a_run_with_the_same_numbers(tmp_path):
