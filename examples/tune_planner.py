@@ -70,8 +70,7 @@ def run(
     episodes: int,
     windows: int,
     seeds: list[int],
-    default_mppi: bool,
-    pijepa: bool = True,
+    planners: tuple[str, ...],
     progress: bool,
 ) -> dict:
     config = PlanCastConfig.from_run(out)
@@ -117,14 +116,13 @@ def run(
     )
     methods.update(base)
     for name, overrides in variants.items():
-        names = (("PiJEPA",) if pijepa else ()) + (("MPPI",) if default_mppi else ())
         built, _ = build_methods(
             wm_env=env,
             policy=policy,
             wm_normalizer=normalizer,
             generator=generator,
             mppi=MPPIConfig(**overrides),
-            names=names,
+            names=planners,
         )
         for method, module in built.items():
             methods[f"{method} [{name}]"] = module
@@ -193,6 +191,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--variant: expected NAME and a JSON object of MPPIConfig fields ({e})")
     if a.tuning_seed == PlanCastConfig.from_run(out).seed:
         p.error(f"--tuning-seed {a.tuning_seed} is the run's own seed: its worlds are the run's")
+    planners = ("PiJEPA", "MPPI") if a.default_mppi else ("PiJEPA",)  # scored per variant
+    if a.default_mppi_only:
+        planners = ("MPPI",)
     torch.set_num_threads(a.threads)
     result = run(
         out,
@@ -201,8 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         episodes=a.episodes,
         windows=a.windows,
         seeds=a.seeds,
-        default_mppi=a.default_mppi or a.default_mppi_only,
-        pijepa=not a.default_mppi_only,
+        planners=planners,
         progress=a.progress,
     )
     print(
