@@ -9,7 +9,8 @@ afterwards (:mod:`pijepa_trl.evaluation.pooled`) without re-running anything:
   loop, with the window's behaviour and every trajectory error of
   :data:`pijepa_trl.metrics.ERROR_KEYS`;
 * ``closed_loop_tasks.csv``: one row per method x task of the closed loop,
-  with the task's behaviour, success (0/1), final distance (m) and steps.
+  with the task's behaviour, success (0/1), final distance (m), steps, and its
+  closest approach to the goal (m) with the heading error there (deg).
 
 Floats are written with 9 significant digits, enough to read float32 back exactly;
 the readers return float32, so statistics on what they read equal the run's own.
@@ -32,6 +33,8 @@ OPEN_LOOP_CASES = "open_loop_windows.csv"
 CLOSED_LOOP_CASES = "closed_loop_tasks.csv"
 OPEN_LOOP_COLUMNS = ("method", "window", "seed", "behaviour", *ERROR_KEYS)
 CLOSED_LOOP_COLUMNS = ("method", "task", "behaviour", "success", "final_distance", "steps")
+#: Written by this version, read when present (files of earlier runs lack them).
+CLOSED_LOOP_OPTIONAL = ("closest_distance", "closest_heading_deg")
 
 
 def _exact(x: float) -> str:
@@ -72,16 +75,18 @@ def write_closed_loop_cases(path: str | Path, results: Mapping[str, ClosedLoopRe
         for task, (ok, dist, steps) in enumerate(
             zip(r.success.tolist(), r.final_distance.tolist(), r.steps.tolist(), strict=True)
         ):
-            rows.append(
-                {
-                    "method": method,
-                    "task": task,
-                    "behaviour": behaviour[task],
-                    "success": int(bool(ok)),
-                    "final_distance": _exact(dist),
-                    "steps": int(steps),
-                }
-            )
+            row = {
+                "method": method,
+                "task": task,
+                "behaviour": behaviour[task],
+                "success": int(bool(ok)),
+                "final_distance": _exact(dist),
+                "steps": int(steps),
+            }
+            for column in CLOSED_LOOP_OPTIONAL:
+                values = getattr(r, column)
+                row[column] = "" if values is None else _exact(float(values[task]))
+            rows.append(row)
     write_csv(path, rows)
 
 
@@ -164,6 +169,16 @@ def read_open_loop_cases(
     return errors, [behaviour[w] for w in windows]
 
 
+def _optional_column(
+    items: list[tuple[int, dict[str, str]]], column: str, *, path: Path
+) -> torch.Tensor | None:
+    """A column of CLOSED_LOOP_OPTIONAL as floats, or None where the file or a row lacks it."""
+    if any(not r.get(column) for _, r in items):
+        return None
+    values = [_number(r[column], path=path, line=line, column=column) for line, r in items]
+    return torch.tensor(values, dtype=torch.float32)
+
+
 def read_closed_loop_cases(path: str | Path) -> dict[str, ClosedLoopResult]:
     """``closed_loop_tasks.csv`` -> ``{method: ClosedLoopResult}`` (tasks in file order)."""
     path = Path(path)
@@ -196,5 +211,6 @@ def read_closed_loop_cases(path: str | Path) -> dict[str, ClosedLoopResult]:
                 [_integer(r["steps"], path=path, line=line, column="steps") for line, r in items]
             ),
             behaviour=[r["behaviour"] for _, r in items],
+            **{c: _optional_column(items, c, path=path) for c in CLOSED_LOOP_OPTIONAL},
         )
     return out

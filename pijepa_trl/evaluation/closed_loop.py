@@ -6,7 +6,10 @@ the method drove the rounds before; rounds can also run in separate processes):
 start at a pose, goal = the pose the expert reaches H steps later, replan
 every step, stop at success (within the env's radius and heading tolerance of
 the goal) or after ``max_steps``. Reported per method: the success rate and
-the final distance to the goal, with 95% bootstrap intervals.
+the final distance to the goal, with 95% bootstrap intervals. How the failed
+tasks missed (:func:`failure_summary`): each task's closest approach to the
+goal and the heading error there, which tell a near miss (the goal passed by
+a few decimetres, or reached with the wrong heading) from a wrong way.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from pijepa_trl import keys
+from pijepa_trl.geometry import wrap_angle
 from pijepa_trl.metrics import bootstrap_interval
 from pijepa_trl.progress import progress_bar
 
@@ -29,12 +33,21 @@ GOAL_DISTANCE_KEY = "goal_distance"
 @dataclass
 class ClosedLoopResult:
     """Per-episode outcomes of one method: success (E,) bool, final distance (E,) m, steps (E,),
-    and each task's behaviour (E names; None when the env does not say)."""
+    and each task's behaviour (E names; None when the env does not say).
+
+    ``closest_distance`` (E,) m is the smallest distance to the goal over the poses the
+    task reached, and ``closest_heading_deg`` (E,) the heading error at that pose (None
+    when the env writes no poses, or for results read back from before they existed);
+    ``success_radius`` is the env's (m), which :func:`failure_summary` bands them by.
+    """
 
     success: torch.Tensor
     final_distance: torch.Tensor
     steps: torch.Tensor
     behaviour: list[str] | None = None
+    closest_distance: torch.Tensor | None = None
+    closest_heading_deg: torch.Tensor | None = None
+    success_radius: float | None = None
 
     def by_behaviour(self) -> dict[str, dict[str, float]]:
         """Tasks and success rate per behaviour (empty without behaviours)."""
@@ -78,8 +91,21 @@ def first_episode_outcome(rollout) -> ClosedLoopResult:
     first = done.float().argmax(-1)  # (B,) index of the first done step
     rows = torch.arange(done.shape[0])
     success = rollout.get((keys.NEXT, SUCCESS_KEY)).reshape(*rollout.batch_size)[rows, first]
-    dist = rollout.get((keys.NEXT, GOAL_DISTANCE_KEY)).reshape(*rollout.batch_size)[rows, first]
-    return ClosedLoopResult(success=success.bool(), final_distance=dist.float(), steps=first + 1)
+    distances = rollout.get((keys.NEXT, GOAL_DISTANCE_KEY)).reshape(*rollout.batch_size)  # (B, T)
+    result = ClosedLoopResult(
+        success=success.bool(), final_distance=distances[rows, first].float(), steps=first + 1
+    )
+    nxt = rollout.get(keys.NEXT)
+    present = nxt.keys()  # a TensorDict has no `in` of its own
+    if keys.POSE in present and keys.GOAL_POSE in present:
+        # the task's own steps only: those after its first done belong to a re-drawn task
+        steps = torch.arange(done.shape[1])
+        own = torch.where(steps <= first[:, None], distances.float(), torch.inf)  # (B, T)
+        closest = own.argmin(-1)  # (B,)
+        yaw = nxt.get(keys.POSE)[rows, closest, 2] - nxt.get(keys.GOAL_POSE)[rows, closest, 2]
+        result.closest_distance = own[rows, closest]
+        result.closest_heading_deg = torch.rad2deg(wrap_angle(yaw).abs()).float()
+    return result
 
 
 def round_seed(seed: int, round_index: int) -> int:
@@ -136,6 +162,7 @@ def run_closed_loop(
                     max_steps, policy, auto_reset=False, tensordict=start, break_when_any_done=False
                 )
             outcome = first_episode_outcome(rollout)
+            outcome.success_radius = getattr(env.config, "success_radius", None)
             if len(behaviours) == outcome.success.numel() and None not in behaviours:
                 outcome.behaviour = behaviours
             outcomes.append(outcome)
@@ -148,11 +175,19 @@ def run_closed_loop(
 def join_outcomes(outcomes: list[ClosedLoopResult]) -> ClosedLoopResult:
     """One result of several batches of tasks, in order (behaviours kept when all have them)."""
     behaviours = [o.behaviour for o in outcomes]
+
+    def joined(name: str) -> torch.Tensor | None:
+        parts = [getattr(o, name) for o in outcomes]
+        return None if any(p is None for p in parts) else torch.cat(parts)
+
     return ClosedLoopResult(
         success=torch.cat([o.success for o in outcomes]),
         final_distance=torch.cat([o.final_distance for o in outcomes]),
         steps=torch.cat([o.steps for o in outcomes]),
         behaviour=None if None in behaviours else [b for bs in behaviours for b in bs],
+        closest_distance=joined("closest_distance"),
+        closest_heading_deg=joined("closest_heading_deg"),
+        success_radius=outcomes[0].success_radius if outcomes else None,
     )
 
 
@@ -244,5 +279,73 @@ def closed_loop_table(summaries: Mapping[str, Mapping[str, float]]) -> str:
             f"{s['success_rate_high']:.2f}] | {s['final_distance']:.2f} "
             f"[{s['final_distance_low']:.2f}, {s['final_distance_high']:.2f}] | "
             f"{s['mean_steps']:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+#: Bands of a failed task's closest approach to the goal (m) past the success radius.
+NEAR_MISS_M, FAR_MISS_M = 0.5, 1.0
+
+
+def failure_summary(result: ClosedLoopResult) -> dict[str, float] | None:
+    """How the failed tasks of ``result`` missed, by their closest approach to the goal.
+
+    ``reached_radius``: the position came within the env's success radius but the
+    heading was off there; ``near``: the closest approach lies between the radius and
+    ``NEAR_MISS_M``; ``mid``: up to ``FAR_MISS_M``; ``far``: never within ``FAR_MISS_M``.
+    None when ``result`` holds no closest approaches or no radius.
+
+    Example:
+        >>> r = ClosedLoopResult(success=torch.tensor([True, False, False, False]),
+        ...     final_distance=torch.tensor([0.1, 0.9, 0.6, 1.5]), steps=torch.tensor([3, 16, 16, 16]),
+        ...     closest_distance=torch.tensor([0.1, 0.2, 0.4, 1.2]),
+        ...     closest_heading_deg=torch.tensor([2.0, 35.0, 5.0, 90.0]), success_radius=0.3)
+        >>> s = failure_summary(r)
+        >>> s["failed"], s["reached_radius"], s["near"], s["mid"], s["far"]
+        (3, 1, 1, 0, 1)
+    """
+    if result.closest_distance is None or result.success_radius is None:
+        return None
+    success_radius = result.success_radius
+    failed = ~result.success
+    closest = result.closest_distance[failed]
+    heading = result.closest_heading_deg[failed]
+    n = int(failed.sum())
+
+    def count(mask: torch.Tensor) -> int:
+        return int(mask.sum())
+
+    return {
+        "failed": n,
+        "reached_radius": count(closest <= success_radius),
+        "near": count((closest > success_radius) & (closest <= NEAR_MISS_M)),
+        "mid": count((closest > NEAR_MISS_M) & (closest <= FAR_MISS_M)),
+        "far": count(closest > FAR_MISS_M),
+        "closest_median": float(closest.float().quantile(0.5)) if n else float("nan"),
+        "heading_median_deg": float(heading.float().quantile(0.5)) if n else float("nan"),
+        "success_radius": float(success_radius),
+    }
+
+
+def failure_table(summaries: Mapping[str, Mapping[str, float] | None]) -> str:
+    """Markdown: how each method's failed tasks missed (:func:`failure_summary`)."""
+    rows = {name: s for name, s in summaries.items() if s}
+    if not rows:
+        return ""
+    radius = next(iter(rows.values()))["success_radius"]
+    lines = [
+        "| Method | failed tasks | closest approach, median (m) | heading error there, median "
+        f"(deg) | within {radius:g} m, heading off | {radius:g}-{NEAR_MISS_M:g} m | "
+        f"{NEAR_MISS_M:g}-{FAR_MISS_M:g} m | never within {FAR_MISS_M:g} m |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, s in rows.items():
+        if not s["failed"]:
+            lines.append(f"| {name} | 0 | | | | | | |")
+            continue
+        lines.append(
+            f"| {name} | {s['failed']} | {s['closest_median']:.2f} | "
+            f"{s['heading_median_deg']:.0f} | {s['reached_radius']} | {s['near']} | "
+            f"{s['mid']} | {s['far']} |"
         )
     return "\n".join(lines) + "\n"

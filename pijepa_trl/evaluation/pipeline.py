@@ -30,7 +30,7 @@ from pijepa_trl import keys
 from pijepa_trl.configuration import to_dict
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders.cache import FeatureCache
-from pijepa_trl.evaluation.closed_loop import paired_closed_loop
+from pijepa_trl.evaluation.closed_loop import failure_summary, paired_closed_loop
 from pijepa_trl.evaluation.config import (
     ENCODERS,
     FORMATS,
@@ -334,6 +334,7 @@ def _evaluate(
             if name in closed
         }
         extra["closed_loop_by_behaviour"] = {n: r.by_behaviour() for n, r in closed.items()}
+        extra["closed_loop_failures"] = {n: failure_summary(r) for n, r in closed.items()}
         extra["closed_loop_paired"] = paired_closed_loop(
             closed, generator=torch.Generator().manual_seed(0)
         )

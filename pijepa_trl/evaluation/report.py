@@ -20,6 +20,7 @@ from pijepa_trl.evaluation.closed_loop import (
     ClosedLoopResult,
     closed_loop_behaviour_table,
     closed_loop_table,
+    failure_table,
     paired_closed_loop_table,
 )
 from pijepa_trl.evaluation.diagnostics import (
@@ -155,6 +156,13 @@ def write_reports(
         table = closed_loop_behaviour_table(extra.get("closed_loop_by_behaviour", {}))
         if table:
             md += ["\nSuccess rate per behaviour of the task:\n\n" + table]
+        table = failure_table(extra.get("closed_loop_failures", {}))
+        if table:
+            md += [
+                "\nHow the failed tasks missed: each one's closest approach to the goal over "
+                "the poses it reached, and its heading error there (a task succeeds within the "
+                "radius and the heading tolerance at once):\n\n" + table
+            ]
         write_csv(out / "closed_loop.csv", [{"method": m, **s} for m, s in cl.items()])
     if "instruction_following" in extra:
         inst = _instruction_rows(extra["instruction_following"])

@@ -1,10 +1,15 @@
+import pytest
 import torch
 from tensordict.nn import TensorDictModuleBase
 
 from pijepa_trl import keys
 from pijepa_trl.evaluation.closed_loop import (
+    ClosedLoopResult,
     closed_loop_behaviour_table,
     closed_loop_table,
+    failure_summary,
+    failure_table,
+    first_episode_outcome,
     run_closed_loop,
 )
 from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig
@@ -43,6 +48,19 @@ def test_expert_succeeds_and_standing_still_fails():
     assert still["success_rate"] < expert["success_rate"]
     table = closed_loop_table({"expert": expert, "still": still})
     assert "| expert |" in table
+    # The closest approach: the expert's successes end within the radius, where they stop;
+    # standing still never comes closer than the pose it ends at.
+    ex, st = results["expert"], results["still"]
+    assert ex.success_radius == st.success_radius == config.success_radius
+    assert bool((ex.closest_distance[ex.success] <= config.success_radius).all())
+    assert torch.allclose(st.closest_distance, st.final_distance)
+    assert bool((ex.closest_distance <= ex.final_distance + 1e-6).all())
+    assert ex.closest_heading_deg.shape == (6,) and bool((ex.closest_heading_deg <= 180).all())
+    failed = failure_summary(st)
+    assert failed["failed"] == int((~st.success).sum())
+    bands = failed["reached_radius"] + failed["near"] + failed["mid"] + failed["far"]
+    assert bands == failed["failed"]
+    assert "| still |" in failure_table({"expert": failure_summary(ex), "still": failed})
 
 
 def test_paired_closed_loop_compares_the_same_tasks():
@@ -114,3 +132,59 @@ def test_every_round_gives_every_method_the_same_tasks():
     run_closed_loop(env, {"late": late}, rounds=2, first_round=1, progress=False)
     for a, b in zip(late.starts, still.starts[1:]):
         torch.testing.assert_close(a, b)
+
+
+def _rollout(distances, yaw, goal_yaw, done):
+    """A (B, T) rollout TensorDict with what first_episode_outcome reads."""
+    from tensordict import TensorDict
+
+    B, T = distances.shape
+    pose = torch.zeros(B, T, 3)
+    pose[..., 2] = yaw
+    goal = torch.zeros(B, T, 3)
+    goal[..., 2] = goal_yaw
+    nxt = TensorDict(
+        {
+            "goal_distance": distances[..., None],
+            "success": torch.zeros(B, T, 1, dtype=torch.bool),
+            keys.DONE: done[..., None],
+            keys.POSE: pose,
+            keys.GOAL_POSE: goal,
+        },
+        [B, T],
+    )
+    return TensorDict({keys.NEXT: nxt}, [B, T])
+
+
+def test_the_closest_approach_counts_only_the_first_tasks_steps():
+    # env 0 finishes at step 2, then a re-drawn task comes closer (0.05): not its own
+    distances = torch.tensor([[0.9, 0.6, 0.8, 0.05, 0.4], [1.2, 0.7, 0.45, 0.5, 0.6]])
+    done = torch.tensor([[False, False, True, False, True], [False, False, False, False, True]])
+    yaw = torch.tensor([[0.0, 0.3, 0.0, 0.0, 0.0], [0.0, 0.0, 3.0, 0.0, 0.0]])
+    goal_yaw = torch.tensor([[0.0] * 5, [-3.0] * 5])
+    out = first_episode_outcome(_rollout(distances, yaw, goal_yaw, done))
+    assert out.closest_distance.tolist() == [0.6000000238418579, 0.44999998807907104]
+    # heading errors wrap: 3.0 - (-3.0) rad is 0.283 rad the short way round
+    expected = torch.rad2deg(torch.tensor([0.3, 2 * torch.pi - 6.0]))
+    assert torch.allclose(out.closest_heading_deg, expected, atol=1e-4)
+    assert out.final_distance.tolist() == [0.800000011920929, 0.6000000238418579]
+
+
+def test_failure_bands_follow_the_radius_and_skip_results_without_them():
+    r = ClosedLoopResult(
+        success=torch.tensor([False, False, False, True]),
+        final_distance=torch.ones(4),
+        steps=torch.ones(4, dtype=torch.long),
+        closest_distance=torch.tensor([0.25, 0.45, 2.0, 0.1]),
+        closest_heading_deg=torch.tensor([40.0, 5.0, 90.0, 1.0]),
+        success_radius=0.3,
+    )
+    s = failure_summary(r)
+    assert (s["failed"], s["reached_radius"], s["near"], s["mid"], s["far"]) == (3, 1, 1, 0, 1)
+    assert s["closest_median"] == pytest.approx(0.45) and s["heading_median_deg"] == 40.0
+    r.success_radius = 0.5
+    s = failure_summary(r)
+    assert (s["reached_radius"], s["near"]) == (2, 0)
+    assert "| m | 3 | 0.45 | 40 | 2 | 0 | 0 | 1 |" in failure_table({"m": s})
+    r.closest_distance = None
+    assert failure_summary(r) is None and failure_table({"m": None}) == ""

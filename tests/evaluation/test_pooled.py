@@ -74,6 +74,10 @@ def test_open_loop_cases_round_trip_exactly(tmp_path):
 
 def test_closed_loop_cases_round_trip_exactly(tmp_path):
     results = closed_results(9)
+    g = torch.Generator().manual_seed(5)
+    for r in results.values():
+        r.closest_distance = torch.rand(9, generator=g)
+        r.closest_heading_deg = 180 * torch.rand(9, generator=g)
     write_closed_loop_cases(tmp_path / CLOSED_LOOP_CASES, results)
     back = read_closed_loop_cases(tmp_path / CLOSED_LOOP_CASES)
     for method, r in results.items():
@@ -81,6 +85,21 @@ def test_closed_loop_cases_round_trip_exactly(tmp_path):
         assert torch.equal(back[method].final_distance.float(), r.final_distance)
         assert torch.equal(back[method].steps, r.steps)
         assert back[method].behaviour == r.behaviour
+        assert torch.equal(back[method].closest_distance, r.closest_distance)
+        assert torch.equal(back[method].closest_heading_deg, r.closest_heading_deg)
+
+
+def test_closed_loop_cases_without_closest_approaches_read_back_without_them(tmp_path):
+    """Results with no closest approach, and files of runs from before the columns existed."""
+    path = tmp_path / CLOSED_LOOP_CASES
+    write_closed_loop_cases(path, closed_results(4))
+    assert all(r.closest_distance is None for r in read_closed_loop_cases(path).values())
+    old = [",".join(line.split(",")[:6]) for line in path.read_text().splitlines()]
+    assert old[0] == "method,task,behaviour,success,final_distance,steps"
+    path.write_text("\n".join(old) + "\n")
+    back = read_closed_loop_cases(path)
+    assert [r.success.numel() for r in back.values()] == [4, 4]
+    assert all(r.closest_heading_deg is None for r in back.values())
 
 
 def replace_cell(path, row: int, column: int, value: str) -> None:
