@@ -35,7 +35,13 @@ from pijepa_trl.evaluation.cases import (
     read_closed_loop_cases,
     read_open_loop_cases,
 )
-from pijepa_trl.evaluation.closed_loop import ClosedLoopResult, paired_closed_loop
+from pijepa_trl.evaluation.closed_loop import (
+    ClosedLoopResult,
+    failure_summary,
+    failure_table,
+    join_outcomes,
+    paired_closed_loop,
+)
 from pijepa_trl.evaluation.open_loop import paired_differences
 from pijepa_trl.metrics import ERROR_KEYS, percentile_interval
 
@@ -72,6 +78,22 @@ def _run_seed(folder: Path) -> int | None:
     return seed if isinstance(seed, int) else None
 
 
+def _success_radii(folder: Path) -> dict[str, float]:
+    """Each method's closed-loop success radius from the run's ``summary.json`` (the CSV
+    does not repeat it; empty for runs from before it was reported)."""
+    try:
+        failures = json.loads((folder / "summary.json").read_text()).get("closed_loop_failures")
+    except (OSError, ValueError, AttributeError):
+        return {}
+    if not isinstance(failures, dict):
+        return {}
+    return {
+        m: float(f["success_radius"])
+        for m, f in failures.items()
+        if isinstance(f, dict) and isinstance(f.get("success_radius"), int | float)
+    }
+
+
 def load_run(folder: str | Path) -> RunCases:
     """Read a main-job output folder (its ``open_loop_windows.csv``, and
     ``closed_loop_tasks.csv`` when it ran the closed loop)."""
@@ -80,6 +102,9 @@ def load_run(folder: str | Path) -> RunCases:
     closed = {}
     if (folder / CLOSED_LOOP_CASES).is_file():
         closed = read_closed_loop_cases(folder / CLOSED_LOOP_CASES)
+        for method, radius in _success_radii(folder).items():
+            if method in closed:
+                closed[method].success_radius = radius
     return RunCases(name=folder.name, seed=_run_seed(folder), open_loop=errors, closed_loop=closed)
 
 
@@ -256,7 +281,18 @@ def _pool_closed_loop(
             "final_distance_diff_high": d_high,
             "tasks": sum(r["tasks"] for r in rows),
         }
-    return {"per_run": rows, "pooled": pooled}
+    out = {"per_run": rows, "pooled": pooled}
+    failures = {m: _pooled_failures([run.closed_loop[m] for run in runs]) for m in names}
+    if any(failures.values()):
+        out["failures"] = failures
+    return out
+
+
+def _pooled_failures(results: Sequence[ClosedLoopResult]) -> dict | None:
+    """:func:`failure_summary` of every run's tasks together, if all runs have the same radius."""
+    if len({r.success_radius for r in results}) != 1:
+        return None
+    return failure_summary(join_outcomes(list(results)))
 
 
 def run_label(row: Mapping) -> str:
@@ -333,4 +369,10 @@ def pooled_markdown(result: Mapping) -> str:
                 f"{pooled['diffs'][m]['runs_excluding_zero']} of {n} against {m}" for m in others
             )
             lines.append(f"\nRuns whose interval lies below 0: {wins}.\n")
+    failures = (result.get("closed_loop") or {}).get("failures")
+    if failures:
+        lines += [
+            "\n## Closed loop: how the failed tasks missed (every run's tasks together)\n",
+            failure_table(failures),
+        ]
     return "\n".join(lines) + "\n"

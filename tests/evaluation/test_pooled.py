@@ -228,6 +228,40 @@ def test_markdown_has_a_row_per_run_and_the_pooled_row(tmp_path):
     assert "PiJEPA - Octo-WM [95%]" in text
 
 
+def test_the_pooled_failures_join_every_runs_tasks_when_the_runs_give_the_radius(tmp_path):
+    folders = [write_run(tmp_path / f"s{s}", seed=s) for s in range(2)]
+    assert "failures" not in pool_runs([load_run(f) for f in folders])["closed_loop"]
+    results = {}
+    for s, folder in enumerate(folders):
+        results[s] = closed_results(16, seed=s)
+        for r in results[s].values():
+            r.closest_distance = torch.linspace(0.1, 1.6, 16) + 0.01 * s
+            r.closest_heading_deg = torch.full((16,), 10.0 * (s + 1))
+        write_closed_loop_cases(folder / CLOSED_LOOP_CASES, results[s])
+        radius = {"success_radius": 0.3}
+        (folder / "summary.json").write_text(
+            json.dumps({"closed_loop_failures": {"Octo": radius, "PiJEPA": radius}})
+        )
+    runs = [load_run(f) for f in folders]
+    assert runs[0].closed_loop["Octo"].success_radius == 0.3
+    failures = pool_runs(runs)["closed_loop"]["failures"]
+    for method in ("Octo", "PiJEPA"):
+        failed = [~results[s][method].success for s in range(2)]
+        closest = torch.cat([torch.linspace(0.1, 1.6, 16) + 0.01 * s for s in range(2)])
+        closest = closest[torch.cat(failed)]
+        assert failures[method]["failed"] == int(sum(f.sum() for f in failed))
+        assert failures[method]["far"] == int((closest > 1.0).sum())
+        assert failures[method]["reached_radius"] == int((closest <= 0.3).sum())
+    text = pooled_markdown(pool_runs(runs))
+    assert "how the failed tasks missed" in text and "| PiJEPA |" in text
+    # runs with different radii are not counted together
+    (folders[1] / "summary.json").write_text(
+        json.dumps({"closed_loop_failures": {"Octo": {"success_radius": 0.5}}})
+    )
+    failures = pool_runs([load_run(f) for f in folders])["closed_loop"].get("failures", {})
+    assert failures.get("Octo") is None
+
+
 def test_pool_command_writes_the_report_and_refuses_bad_input(tmp_path, capsys):
     runs = [str(write_run(tmp_path / f"s{s}", seed=s)) for s in range(2)]
     out = tmp_path / "pooled"
