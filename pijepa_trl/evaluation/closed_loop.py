@@ -321,8 +321,8 @@ def failure_summary(result: ClosedLoopResult) -> dict[str, float] | None:
         "near": count((closest > success_radius) & (closest <= NEAR_MISS_M)),
         "mid": count((closest > NEAR_MISS_M) & (closest <= FAR_MISS_M)),
         "far": count(closest > FAR_MISS_M),
-        "closest_median": float(closest.float().quantile(0.5)) if n else float("nan"),
-        "heading_median_deg": float(heading.float().quantile(0.5)) if n else float("nan"),
+        "closest_median": float(closest.float().quantile(0.5)) if n else None,
+        "heading_median_deg": float(heading.float().quantile(0.5)) if n else None,
         "success_radius": float(success_radius),
     }
 

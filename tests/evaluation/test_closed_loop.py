@@ -186,5 +186,9 @@ def test_failure_bands_follow_the_radius_and_skip_results_without_them():
     s = failure_summary(r)
     assert (s["reached_radius"], s["near"]) == (2, 0)
     assert "| m | 3 | 0.45 | 40 | 2 | 0 | 0 | 1 |" in failure_table({"m": s})
+    r.success = torch.ones(4, dtype=torch.bool)
+    s = failure_summary(r)
+    assert s["failed"] == 0 and s["closest_median"] is None  # JSON-safe: no NaN
+    assert "| m | 0 | | | | | | |" in failure_table({"m": s})
     r.closest_distance = None
     assert failure_summary(r) is None and failure_table({"m": None}) == ""

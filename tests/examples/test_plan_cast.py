@@ -54,6 +54,15 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     assert ours["low"] == pytest.approx(-theirs["high"], abs=1e-6)
     closed = pooled["closed_loop"]["per_run"][0]["diffs"]["Octo"]
     assert closed["success_diff"] == first_summary["closed_loop_paired"]["Octo"]["success_diff"]
+    # how the failed tasks missed: in summary.json, and the same from the per-task file
+    failures = first_summary["closed_loop_failures"]
+    assert set(failures) == set(first_summary["closed_loop"])
+    assert pooled["closed_loop"]["failures"] == failures
+    for method, f in failures.items():
+        rate = first_summary["closed_loop"][method]["success_rate"]
+        tasks = first_summary["closed_loop"][method]["episodes"]
+        assert f["failed"] == round((1 - rate) * tasks)
+        assert f["reached_radius"] + f["near"] + f["mid"] + f["far"] == f["failed"]
     inputs = first_summary["policy_inputs"]  # the policy's loss with its inputs swapped
     assert inputs["windows"] > 0 and inputs["loss_instructions_swapped"] > inputs["loss"] > 0
     quality = first_summary["world_model_quality"]  # the checkpoint's validation rollout
@@ -80,6 +89,7 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     )
     assert "- closed loop only: `keep_previous_plan` True (paper: False)" in results_md
     assert "## Policy settings\n\nOcto's objective (epsilon prediction" in results_md
+    assert "How the failed tasks missed" in results_md
     # Second run: data, features and checkpoints come from the cache.
     stamp = (out / "world_model" / "checkpoint.pt").stat().st_mtime_ns
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
