@@ -38,7 +38,8 @@ class ClosedLoopResult:
     ``closest_distance`` (E,) m is the smallest distance to the goal over the poses the
     task reached, and ``closest_heading_deg`` (E,) the heading error at that pose (None
     when the env writes no poses, or for results read back from before they existed);
-    ``success_radius`` is the env's (m), which :func:`failure_summary` bands them by.
+    ``success_radius`` (m) and ``success_heading_deg`` are the env's success test;
+    :func:`failure_summary` bands the closest approaches by the radius.
     """
 
     success: torch.Tensor
@@ -48,6 +49,7 @@ class ClosedLoopResult:
     closest_distance: torch.Tensor | None = None
     closest_heading_deg: torch.Tensor | None = None
     success_radius: float | None = None
+    success_heading_deg: float | None = None
 
     def by_behaviour(self) -> dict[str, dict[str, float]]:
         """Tasks and success rate per behaviour (empty without behaviours)."""
@@ -163,6 +165,7 @@ def run_closed_loop(
                 )
             outcome = first_episode_outcome(rollout)
             outcome.success_radius = getattr(env.config, "success_radius", None)
+            outcome.success_heading_deg = getattr(env.config, "success_heading_deg", None)
             if len(behaviours) == outcome.success.numel() and None not in behaviours:
                 outcome.behaviour = behaviours
             outcomes.append(outcome)
@@ -188,6 +191,7 @@ def join_outcomes(outcomes: list[ClosedLoopResult]) -> ClosedLoopResult:
         closest_distance=joined("closest_distance"),
         closest_heading_deg=joined("closest_heading_deg"),
         success_radius=outcomes[0].success_radius if outcomes else None,
+        success_heading_deg=outcomes[0].success_heading_deg if outcomes else None,
     )
 
 

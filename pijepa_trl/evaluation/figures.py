@@ -111,6 +111,44 @@ def plot_token_errors(path: str | os.PathLike, tokens: Mapping) -> None:
     plt.close(fig)
 
 
+def plot_closest_approaches(path: str | os.PathLike, results: Mapping[str, object]) -> None:
+    """How the closed loop's tasks missed: one panel per method, each task's closest
+    approach to the goal (m) against its heading error there (deg), successes as dots and
+    failures as crosses, the env's success radius and heading tolerance drawn as lines.
+    ``results``: ``{method: ClosedLoopResult}`` with closest approaches. Written atomically.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n, r in results.items() if r.closest_distance is not None]
+    if not names:
+        raise ValueError("results: expected closest approaches for at least one method, found none")
+    fig, axes = plt.subplots(
+        1, len(names), figsize=(3.6 * len(names), 3.4), sharex=True, sharey=True, squeeze=False
+    )
+    for ax, name in zip(axes[0], names):
+        r = results[name]
+        ok = r.success.numpy()
+        dist, head = r.closest_distance.numpy(), r.closest_heading_deg.numpy()
+        colour = METHOD_COLOURS.get(name, "tab:gray")
+        ax.scatter(dist[ok], head[ok], s=10, color=colour, alpha=0.35, label="succeeded")
+        ax.scatter(dist[~ok], head[~ok], s=22, color=colour, marker="x", label="failed")
+        if r.success_radius is not None:
+            ax.axvline(r.success_radius, color="black", lw=0.8, ls="--")
+        if r.success_heading_deg is not None:
+            ax.axhline(r.success_heading_deg, color="black", lw=0.8, ls="--")
+        ax.set_title(f"{name}: {int((~r.success).sum())} of {len(ok)} failed", fontsize=9)
+        ax.set_xlabel("closest approach to the goal (m)")
+        ax.legend(fontsize=7, loc="best")
+    axes[0][0].set_ylabel("heading error there (deg)")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
 def plot_pooled(path: str | os.PathLike, result: Mapping) -> None:
     """Forest plot: each run's and the pooled difference with its interval, one panel per table."""
     import matplotlib

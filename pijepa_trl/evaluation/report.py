@@ -30,7 +30,11 @@ from pijepa_trl.evaluation.diagnostics import (
     search_rows,
     search_table,
 )
-from pijepa_trl.evaluation.figures import plot_token_errors, plot_trajectories
+from pijepa_trl.evaluation.figures import (
+    plot_closest_approaches,
+    plot_token_errors,
+    plot_trajectories,
+)
 from pijepa_trl.evaluation.open_loop import paired_differences
 from pijepa_trl.evaluation.tables import (
     csv_rows,
@@ -47,6 +51,8 @@ from pijepa_trl.io import atomic_write_json, atomic_write_text
 from pijepa_trl.policy.report import InstructionFollowingRow, write_instruction_following_csv
 
 FIGURE_WINDOWS = 8
+#: The closed loop's closest approaches, task by task (``plot_closest_approaches``).
+MISSES_FIGURE = "closed_loop_misses.png"
 #: The world model's per-token error figure (``plot_token_errors``).
 TOKEN_FIGURE = "world_model_error.png"
 #: The method every other one is compared with, window by window.
@@ -158,10 +164,12 @@ def write_reports(
             md += ["\nSuccess rate per behaviour of the task:\n\n" + table]
         table = failure_table(extra.get("closed_loop_failures", {}))
         if table:
+            plot_closest_approaches(out / MISSES_FIGURE, closed_loop_results)
             md += [
                 "\nHow the failed tasks missed: each one's closest approach to the goal over "
                 "the poses it reached, and its heading error there (a task succeeds within the "
-                "radius and the heading tolerance at once):\n\n" + table
+                f"radius and the heading tolerance at once; every task in `{MISSES_FIGURE}`):"
+                "\n\n" + table
             ]
         write_csv(out / "closed_loop.csv", [{"method": m, **s} for m, s in cl.items()])
     if "instruction_following" in extra:

@@ -61,6 +61,31 @@ def test_expert_succeeds_and_standing_still_fails():
     bands = failed["reached_radius"] + failed["near"] + failed["mid"] + failed["far"]
     assert bands == failed["failed"]
     assert "| still |" in failure_table({"expert": failure_summary(ex), "still": failed})
+    assert st.success_heading_deg == config.success_heading_deg
+
+
+def test_the_closest_approach_figure_is_written_for_results_that_have_them(tmp_path):
+    from pijepa_trl.evaluation.figures import plot_closest_approaches
+
+    def result(closest):
+        return ClosedLoopResult(
+            success=torch.tensor([True, False, False]),
+            final_distance=torch.ones(3),
+            steps=torch.ones(3, dtype=torch.long),
+            closest_distance=closest,
+            closest_heading_deg=None if closest is None else torch.tensor([3.0, 40.0, 5.0]),
+            success_radius=0.3,
+            success_heading_deg=20.0,
+        )
+
+    path = tmp_path / "misses.png"
+    plot_closest_approaches(
+        path, {"Octo": result(torch.tensor([0.1, 0.2, 0.9])), "x": result(None)}
+    )
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="closest approaches for at least one method"):
+        plot_closest_approaches(tmp_path / "none.png", {"x": result(None)})
+    assert not (tmp_path / "none.png").exists()
 
 
 def test_paired_closed_loop_compares_the_same_tasks():

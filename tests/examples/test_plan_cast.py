@@ -35,6 +35,7 @@ def test_plan_cast_smoke_then_cached(tmp_path):
         "closed_loop.csv",
         "open_loop_windows.csv",
         "closed_loop_tasks.csv",
+        "closed_loop_misses.png",
         "summary.json",
     ):
         assert (out / name).is_file(), name
