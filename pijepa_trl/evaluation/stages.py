@@ -174,10 +174,10 @@ def train_policy_stage(config: PlanCastConfig, layout: RunLayout) -> None:
 #: Graph task name of each training (the evaluation units that load a model wait for it).
 TRAINING_TASKS = {WORLD_MODEL: "train world_model", POLICY: "train policy"}
 #: Seconds of each training at its reference size, one torch thread on the 2-core reference
-#: CPU (the default run, 2048 episodes: 1500 steps x 32 windows of the rollout loss at
-#: 200 samples/s, 1500 steps x 64 windows at 440 samples/s; README).
-TRAINING_COST = {WORLD_MODEL: 241.0, POLICY: 218.0}
-_TRAINING_COST_AT = {WORLD_MODEL: 1500 * 32, POLICY: 1500 * 64}
+#: CPU (the default run, 2048 episodes: 2150 steps x 32 windows of the rollout loss at
+#: 300 samples/s with the 2-block predictor, 1500 steps x 64 windows at 440 samples/s; README).
+TRAINING_COST = {WORLD_MODEL: 236.0, POLICY: 218.0}
+_TRAINING_COST_AT = {WORLD_MODEL: 2150 * 32, POLICY: 1500 * 64}
 
 
 def training_cost(kind: str, trainer) -> float:

@@ -24,8 +24,11 @@ class PredictorConfig:
     """d: dimension of each latent token (the encoder's tokens_shape[1])."""
     width: int = 64
     """D: transformer width the tokens are projected to."""
-    depth: int = 3
-    """Number of transformer blocks."""
+    depth: int = 2
+    """Number of transformer blocks. 2 rather than 3: trained for the same time (2150
+    steps against 1500), 2 blocks predict better on the seed-7 tuning store (8-step MSE
+    0.410 / 0.414 of copying against 0.418 / 0.422, two training seeds), and every
+    rollout of the planner costs about a third less (README, "More data")."""
     heads: int = 4
     """Attention heads per block."""
     window: int = 3

@@ -79,10 +79,10 @@ def validation_batch(
 
 
 def _world_model_trainer() -> TrainerConfig:
-    # 1500 steps at lr 4e-3 fit the time 1000 steps took with the one-step term (below);
-    # measured on the seed-7 tuning store (README, "More data for the world model")
+    # lr 4e-3 from a sweep on the seed-7 tuning store (README, "More data for the world
+    # model"); 2150 steps of the 2-block predictor take the time 1500 of the 3-block one did
     return TrainerConfig(
-        steps=1500, batch_size=32, lr=4e-3, ckpt_every=500, exp_name=CHECKPOINT_KIND
+        steps=2150, batch_size=32, lr=4e-3, ckpt_every=500, exp_name=CHECKPOINT_KIND
     )
 
 
