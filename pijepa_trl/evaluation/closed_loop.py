@@ -315,16 +315,12 @@ def failure_summary(result: ClosedLoopResult) -> dict[str, float] | None:
     closest = result.closest_distance[failed]
     heading = result.closest_heading_deg[failed]
     n = int(failed.sum())
-
-    def count(mask: torch.Tensor) -> int:
-        return int(mask.sum())
-
     return {
         "failed": n,
-        "reached_radius": count(closest <= success_radius),
-        "near": count((closest > success_radius) & (closest <= NEAR_MISS_M)),
-        "mid": count((closest > NEAR_MISS_M) & (closest <= FAR_MISS_M)),
-        "far": count(closest > FAR_MISS_M),
+        "reached_radius": int((closest <= success_radius).sum()),
+        "near": int(((closest > success_radius) & (closest <= NEAR_MISS_M)).sum()),
+        "mid": int(((closest > NEAR_MISS_M) & (closest <= FAR_MISS_M)).sum()),
+        "far": int((closest > FAR_MISS_M).sum()),
         "closest_median": float(closest.float().quantile(0.5)) if n else None,
         "heading_median_deg": float(heading.float().quantile(0.5)) if n else None,
         "success_radius": float(success_radius),
