@@ -41,13 +41,10 @@ plans agree within 1e-5 relative (tested).
 
 from __future__ import annotations
 
-import types
-import warnings
-
 import torch
 import torch.nn.functional as F
-from torch._dynamo.exc import BackendCompilerFailed
 
+from pijepa_trl.compiling import CompiledOrEager
 from pijepa_trl.world_model.predictor import (
     _MODS_PER_BLOCK,
     FrameCausalPredictor,
@@ -89,11 +86,19 @@ class CompiledPlanRollout:
             raise ValueError(f"steps_per_graph: expected >= 1, found {steps_per_graph}")
         self.model = model
         self.steps_per_graph = steps_per_graph
-        self._steps = torch.compile(
-            _own_code(self._eager_steps), fullgraph=True, dynamic=False, backend=backend
+        self._steps = CompiledOrEager(
+            self._eager_steps,
+            what="compile_rollout",
+            fallback="planning continues with the eager steps (same results within 1e-5)",
+            fullgraph=True,
+            dynamic=False,
+            backend=backend,
         )
-        self.compiled = True
+
+    @property
+    def compiled(self) -> bool:
         """False once compilation failed (e.g. no C++ compiler): the eager steps run instead."""
+        return self._steps.compiled
 
     # ------------------------------------------------------------ the compiled steps
     def _eager_steps(
@@ -199,43 +204,11 @@ class CompiledPlanRollout:
             for tensor, dim in [(z, 0), (chunk, 0), (goal, 0)] + [(x, 2) for x in past]:
                 torch._dynamo.mark_dynamic(tensor, dim)
             past_mask = latent.new_tensor(mask)
-            z, new, cost = self._run_steps(z, chunk, past, past_mask, goal)
+            z, new, cost = self._steps(z, chunk, past, past_mask, goal)
             past, mask = (past + new)[len(new) :], (mask + [0.0] * len(new))[len(new) :]
             costs.append(cost)
             t += k
         return torch.cat(costs, dim=1)[:B] if scored else z[:B]
-
-    def _run_steps(self, *args):
-        """The compiled steps; if compiling fails, a warning and the same steps eagerly."""
-        if self.compiled:
-            try:
-                return self._steps(*args)
-            except BackendCompilerFailed as err:  # inductor's errors, e.g. no C++ compiler
-                reason = str(err).strip().splitlines()[0]
-                warnings.warn(
-                    f"compile_rollout: torch.compile failed ({reason}); planning continues "
-                    "with the eager steps (same results within 1e-5)",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-                self.compiled = False
-                self._steps = self._eager_steps
-        return self._steps(*args)
-
-
-def _own_code(method):
-    """``method`` bound to a copy of its function with a code object of its own.
-
-    Dynamo keeps compiled graphs, and counts recompilations against its limit (8), per
-    code object. Without a copy every rollout instance (one per predictor, per number
-    of steps per graph) would share the one of ``_eager_steps``, so a process with a few
-    world models would hit the limit and fail (``fullgraph=True``).
-    """
-    f = method.__func__
-    copy = types.FunctionType(
-        f.__code__.replace(), f.__globals__, f.__name__, f.__defaults__, f.__closure__
-    )
-    return types.MethodType(copy, method.__self__)
 
 
 def _attention_in_parts(

@@ -9,6 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
 from pijepa_trl import keys
+from pijepa_trl.compiling import CompiledOrEager
 from pijepa_trl.world_model.predictor import FrameCausalPredictor
 
 
@@ -78,6 +79,11 @@ class WorldModelLoss(LossModule):
     ``rollout_mse`` (K_roll,) per-step errors and ``copy_mse`` (K_roll,) of the
     copy-the-last-context-frame baseline.
 
+    With ``compile=True`` the terms' arithmetic, forward and backward, runs
+    through ``torch.compile(backend=backend)`` (the input checks stay eager, and
+    a failed compilation warns and trains on eagerly); see
+    ``WorldModelTrainingConfig.compile`` for what it buys.
+
     Example:
         >>> from pijepa_trl.world_model import PredictorConfig, FrameCausalPredictor
         >>> pred = FrameCausalPredictor(config=PredictorConfig(num_tokens=2, token_dim=4, width=8, depth=1, heads=2, window=2, action_hidden=8))
@@ -97,7 +103,14 @@ class WorldModelLoss(LossModule):
 
     default_keys = _AcceptedKeys
 
-    def __init__(self, *, predictor: FrameCausalPredictor, config: WorldModelLossConfig) -> None:
+    def __init__(
+        self,
+        *,
+        predictor: FrameCausalPredictor,
+        config: WorldModelLossConfig,
+        compile: bool = False,
+        backend: str = "inductor",
+    ) -> None:
         super().__init__()
         if not isinstance(config, WorldModelLossConfig):
             raise TypeError(
@@ -105,6 +118,18 @@ class WorldModelLoss(LossModule):
             )
         self.predictor = predictor
         self.config = config
+        # The input checks stay eager (a finiteness check branches on data); the
+        # arithmetic, forward and backward, goes through torch.compile when asked.
+        self._terms = (
+            CompiledOrEager(
+                self._loss_terms,
+                what="compile",
+                fallback="the world model trains with the eager loss",
+                backend=backend,
+            )
+            if compile
+            else self._loss_terms
+        )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -164,11 +189,15 @@ class WorldModelLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Loss terms of one batch of windows (see the class docstring)."""
-        cfg = self.config
         z, a = self._read(tensordict)
         self.predictor._check(
             z[:, 1:], a, lat_name=self.tensor_keys.latent, act_name=self.tensor_keys.action
         )
+        return TensorDict(self._terms(z, a), [])
+
+    def _loss_terms(self, z: torch.Tensor, a: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The loss terms of checked windows z (B, T, n, d), a (B, T-1, A)."""
+        cfg = self.config
         c, K = cfg.context, cfg.rollout_steps
         out = {}
         T = z.shape[1]
@@ -184,4 +213,4 @@ class WorldModelLoss(LossModule):
             out["rollout_mse"] = per_step.detach()
         copy = z[:, c - 1 : c].expand(-1, K, -1, -1)  # (B, K, n, d)
         out["copy_mse"] = (copy - z[:, c : c + K]).pow(2).mean(dim=(0, 2, 3)).detach()
-        return TensorDict(out, [])
+        return out

@@ -108,6 +108,14 @@ class WorldModelTrainingConfig:
     """Validation during and after training."""
     trainer: TrainerConfig = field(default_factory=_world_model_trainer)
     """Optimisation (steps, batch size, learning rate...)."""
+    compile: bool = False
+    """Run the loss's forward and backward through ``torch.compile`` (the input checks
+    stay eager; without a working compiler, a warning and the eager loss). The main
+    job's recipe on seed 0's data, one thread of the 2-core Xeon: 232 s eager, 158 s
+    with inductor's disk cache warm (steps of 64-70 ms against 95-106 ms), 252-258 s
+    cold (about 100 s of compiling); the model the same to 6 digits (8-step MSE
+    0.0802213 against 0.0802213). Off by default: a first run pays the compile, so
+    it pays off from about 3500 steps, or from the second run on one machine."""
 
     def __post_init__(self) -> None:
         if self.loss.context != self.predictor.window:
@@ -157,7 +165,7 @@ def train_world_model(
     predictor = FrameCausalPredictor(config=predictor_config)
     mean, std = train.latent_stats()
     predictor.set_latent_stats(mean, std)
-    loss = WorldModelLoss(predictor=predictor, config=loss_config)
+    loss = WorldModelLoss(predictor=predictor, config=loss_config, compile=config.compile)
 
     val_batch = validation_batch(
         store, features, normalizer, context=loss_config.context, config=eval_config

@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 import torch
@@ -13,6 +9,7 @@ import torch
 from pijepa_trl.cli import main as pijepa_main
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders import FeatureCache, encode_store, load_encoder
+from tests.torchrun import run_torchrun
 
 ENC_OPTS = {"grid": (2, 2), "dim": 8, "image_size": (32, 32), "channels": (8,)}
 
@@ -161,21 +158,9 @@ def test_cli(tiny_store, tmp_path, capsys):
 
 def test_torchrun_two_cpu_ranks(tiny_store, tmp_path):
     out = tmp_path / "cache"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
-    cmd += [
-        "-m",
-        "pijepa_trl.cli",
-        "encode",
-        "--data",
-        str(tiny_store),
-        "--out",
-        str(out),
-        "--no-progress",
-    ]
-    cmd += ["--options", '{"grid": [2, 2], "dim": 8}', "--device", "cpu"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
-    assert res.returncode == 0, res.stderr[-3000:]
+    args = ["-m", "pijepa_trl.cli", "encode", "--data", str(tiny_store), "--out", str(out)]
+    args += ["--no-progress", "--options", '{"grid": [2, 2], "dim": 8}', "--device", "cpu"]
+    res = run_torchrun(args, timeout=120)
     assert "5/5 episodes" in res.stdout
     cache = FeatureCache(out, store=EpisodeStore(tiny_store))
     assert cache.complete

@@ -12,6 +12,7 @@ from pijepa_trl.training import (
     load_checkpoint,
     warmup_cosine,
 )
+from tests.torchrun import run_torchrun
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE))
@@ -91,23 +92,7 @@ def test_ddp_two_processes_match_one(tmp_path):
     subprocess.run(
         [sys.executable, script, str(tmp_path / "one"), "6"], check=True, env=env, timeout=120
     )
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "torch.distributed.run",
-            "--nproc_per_node",
-            "2",
-            "--standalone",
-            script,
-            str(tmp_path / "two"),
-            "6",
-        ],
-        check=True,
-        env=env,
-        timeout=180,
-        capture_output=True,
-    )
+    run_torchrun([script, str(tmp_path / "two"), "6"], timeout=180)
     one, two = _params(tmp_path / "one"), _params(tmp_path / "two")
     _assert_same(one, two, atol=1e-6)
     # and the run really trained: parameters moved from their initialisation

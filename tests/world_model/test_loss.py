@@ -129,3 +129,33 @@ def test_rollout_loss_alone_is_the_full_losss_rollout_term(predictor):
     assert len(grads[0]) == len(grads[1]) > 0
     for a, b in zip(*grads):
         torch.testing.assert_close(a, b)
+
+
+def _two_steps(config, *, compile):
+    """Terms of the second of two calls (the second reuses the graph) and the summed grads."""
+    model = make_predictor(seed=3, depth=1)
+    # aot_eager: dynamo and AOTAutograd as inductor gets them, without its C++ build
+    loss = WorldModelLoss(predictor=model, config=config, compile=compile, backend="aot_eager")
+    for seed in (0, 1):
+        out = loss(_window(T=5, seed=seed))
+        (out["loss_one_step"] + out["loss_rollout"]).backward()
+    grads = {k: p.grad for k, p in model.named_parameters()}
+    terms = {k: out[k].detach() for k in ("loss_one_step", "loss_rollout", "rollout_mse")}
+    return loss, terms, grads
+
+
+def test_compiled_loss_matches_the_eager_one_and_keeps_the_checks():
+    """``compile=True``: the same terms and gradients (within float reordering), through
+    the compiled graphs (not the fallback); bad input still raises before any graph."""
+    config = WorldModelLossConfig(context=2, rollout_steps=3, bptt=2, one_step_weight=1.0)
+    _, eager_terms, eager_grads = _two_steps(config, compile=False)
+    loss, terms, grads = _two_steps(config, compile=True)
+    assert loss._terms.compiled
+    for k, v in terms.items():
+        torch.testing.assert_close(v, eager_terms[k], rtol=1e-5, atol=1e-6)
+    for k, g in grads.items():
+        torch.testing.assert_close(g, eager_grads[k], rtol=1e-4, atol=1e-6)
+    bad = _window(T=5)
+    bad["latent"][0, 2, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        loss(bad)

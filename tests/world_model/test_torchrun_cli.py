@@ -8,9 +8,7 @@ an uninterrupted single-process run does.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 
 import pytest
 import torch
@@ -18,6 +16,7 @@ import torch
 from pijepa_trl.cli import main as cli_main
 from pijepa_trl.training import CHECKPOINT_NAME, load_checkpoint
 from pijepa_trl.world_model import PredictorConfig, load_world_model
+from tests.torchrun import run_torchrun
 
 pytest.importorskip(
     "torch.distributed.run", reason="torchrun (torch.distributed.run) is not importable"
@@ -56,12 +55,7 @@ def _train_args(data, cache, out, *extra) -> list[str]:
 
 
 def _torchrun(args: list[str]) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
-    cmd += ["-m", "pijepa_trl", *args]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
-    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
-    return res
+    return run_torchrun(["-m", "pijepa_trl", *args])
 
 
 def _summaries(stdout: str) -> list[dict]:
