@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from pijepa_trl.configuration import check_reuse, to_dict, write_config
+from pijepa_trl.configuration import RUNTIME, check_reuse, to_dict, write_config
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.windows import eval_windows, fit_action_normalizer
 from pijepa_trl.encoders.cache import FeatureCache
@@ -108,14 +108,15 @@ class WorldModelTrainingConfig:
     """Validation during and after training."""
     trainer: TrainerConfig = field(default_factory=_world_model_trainer)
     """Optimisation (steps, batch size, learning rate...)."""
-    compile: bool = False
+    compile: bool = field(default=False, metadata=RUNTIME)
     """Run the loss's forward and backward through ``torch.compile`` (the input checks
     stay eager; without a working compiler, a warning and the eager loss). The main
     job's recipe on seed 0's data, one thread of the 2-core Xeon: 232 s eager, 158 s
     with inductor's disk cache warm (steps of 64-70 ms against 95-106 ms), 252-258 s
     cold (about 100 s of compiling); the model the same to 6 digits (8-step MSE
     0.0802213 against 0.0802213). Off by default: a first run pays the compile, so
-    it pays off from about 3500 steps, or from the second run on one machine."""
+    it pays off from about 3500 steps, or from the second run on one machine. A
+    run setting like the device: a run trained one way resumes or is reused the other."""
 
     def __post_init__(self) -> None:
         if self.loss.context != self.predictor.window:

@@ -173,3 +173,14 @@ def test_cli_train_wm_and_resume(tiny_data, tmp_path, capsys):
     resumed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert resumed["step"] == 6
     assert resumed["rollout_mse_final"] == pytest.approx(full["rollout_mse_final"], rel=1e-5)
+
+
+def test_compile_is_a_run_setting_not_a_result_setting(tmp_path):
+    """A run trained eagerly is reused by the same settings with ``compile`` on."""
+    from pijepa_trl.configuration import check_reuse, write_config
+    from pijepa_trl.world_model.train import CHECKPOINT_KIND, WorldModelTrainingConfig
+
+    write_config(tmp_path, {CHECKPOINT_KIND: WorldModelTrainingConfig()})
+    assert check_reuse(
+        tmp_path, {CHECKPOINT_KIND: WorldModelTrainingConfig(compile=True)}, what="t"
+    )
