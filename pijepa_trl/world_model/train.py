@@ -114,8 +114,8 @@ class WorldModelTrainingConfig:
     job's recipe on seed 0's data, one thread of the 2-core Xeon: 232 s eager, 158 s
     with inductor's disk cache warm (steps of 64-70 ms against 95-106 ms), 252-258 s
     cold (about 100 s of compiling); the model the same to 6 digits (8-step MSE
-    0.0802213 against 0.0802213). Off by default: a first run pays the compile, so
-    it pays off from about 3500 steps, or from the second run on one machine. A
+    0.08022134 against 0.08022126). Off by default: a first run pays the compile, so
+    it pays off from about 2700 steps, or from the second run on one machine. A
     run setting like the device: a run trained one way resumes or is reused the other."""
 
     def __post_init__(self) -> None:
