@@ -1,8 +1,9 @@
 """End to end: NavWorld data -> feature cache -> ``train-wm`` under torchrun (2 CPU ranks, gloo).
 
 Checks that the run finishes, that rank 0 alone writes one checkpoint and one
-summary, that the checkpoint loads, and that a resumed 2-rank run lands where
-an uninterrupted single-process run does.
+summary, that the checkpoint loads, and that a resumed 2-rank run (resumed with
+``--compile``: the compiled loss under DDP) lands where an uninterrupted eager
+single-process run does.
 """
 
 from __future__ import annotations
@@ -95,8 +96,9 @@ def test_train_wm_under_torchrun_checkpoints_once_and_resumes(navworld_cache, tm
     assert predictor.predict(z, torch.zeros(1, 2, 4)).shape == (1, n, d)
     at_stop = {k: v.clone() for k, v in predictor.state_dict().items()}
 
-    # 2. Resume on two ranks to the end.
-    second = _torchrun(_train_args(data, cache, out))
+    # 2. Resume on two ranks to the end, with the loss compiled (a run setting: the eager
+    #    run's checkpoint resumes; DDP wraps the loss module whose arithmetic is compiled).
+    second = _torchrun(_train_args(data, cache, out, "--compile"))
     (summary,) = _summaries(second.stdout)
     assert summary["step"] == STEPS
     assert [f for f in _files(out) if f.endswith(".pt")] == [CHECKPOINT_NAME]
@@ -105,7 +107,8 @@ def test_train_wm_under_torchrun_checkpoints_once_and_resumes(navworld_cache, tm
     moved = max((resumed.state_dict()[k] - at_stop[k]).abs().max() for k in at_stop)
     assert moved > 0  # the resumed run trained on
 
-    # 3. An uninterrupted single-process run over the same global batches ends in the same place.
+    # 3. An uninterrupted single-process eager run over the same global batches ends in the
+    #    same place.
     assert cli_main(_train_args(data, cache, tmp_path / "single")) == 0
     single = load_world_model(tmp_path / "single")
     for k, v in single.state_dict().items():
