@@ -20,6 +20,23 @@ METHOD_COLOURS = {
 }
 
 
+def _pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (imported late: only figures need it)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: str | os.PathLike) -> None:
+    """Write ``fig`` to ``path`` as a PNG, atomically, and free it."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    _pyplot().close(fig)
+
+
 def plot_trajectories(
     path: str | os.PathLike,
     gt_poses: torch.Tensor,
@@ -37,10 +54,7 @@ def plot_trajectories(
         titles: one title per window (e.g. the instruction).
         columns: panels per row.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     n = gt_poses.shape[0]
     rows = (n + columns - 1) // columns
@@ -68,9 +82,7 @@ def plot_trajectories(
     fig.supxlabel("lateral (m, left <- -> right)", fontsize=9)
     fig.supylabel("forward (m)", fontsize=9)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_token_errors(path: str | os.PathLike, tokens: Mapping) -> None:
@@ -78,10 +90,7 @@ def plot_token_errors(path: str | os.PathLike, tokens: Mapping) -> None:
     to copying the last frame, per token, as heatmaps over the token grid (bars per
     token when the tokens have no square grid). Written atomically to ``path`` (PNG).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
     from matplotlib.ticker import MaxNLocator
 
     panels = (
@@ -106,9 +115,7 @@ def plot_token_errors(path: str | os.PathLike, tokens: Mapping) -> None:
         ax.set_title(title, fontsize=9)
     fig.suptitle(f"Validation rollouts, step {tokens['step']}", fontsize=10)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_closest_approaches(path: str | os.PathLike, results: Mapping[str, object]) -> None:
@@ -117,10 +124,7 @@ def plot_closest_approaches(path: str | os.PathLike, results: Mapping[str, objec
     failures as crosses, the env's success radius and heading tolerance drawn as lines.
     ``results``: ``{method: ClosedLoopResult}`` with closest approaches. Written atomically.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     names = [n for n, r in results.items() if r.closest_distance is not None]
     if not names:
@@ -144,17 +148,12 @@ def plot_closest_approaches(path: str | os.PathLike, results: Mapping[str, objec
         ax.legend(fontsize=7, loc="best")
     axes[0][0].set_ylabel("heading error there (deg)")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_pooled(path: str | os.PathLike, result: Mapping) -> None:
     """Forest plot: each run's and the pooled difference with its interval, one panel per table."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     from pijepa_trl.evaluation.pooled import run_label
 
@@ -190,6 +189,4 @@ def plot_pooled(path: str | os.PathLike, result: Mapping) -> None:
         ax.set_title(title, fontsize=10)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    _save(fig, path)

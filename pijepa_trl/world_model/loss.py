@@ -80,9 +80,9 @@ class WorldModelLoss(LossModule):
     copy-the-last-context-frame baseline.
 
     With ``compile=True`` the terms' arithmetic, forward and backward, runs
-    through ``torch.compile(backend=backend)`` (the input checks stay eager, and
-    a failed compilation warns and trains on eagerly); see
-    ``WorldModelTrainingConfig.compile`` for what it buys.
+    through ``torch.compile(backend=backend)`` (a name or a backend callable). The
+    input checks stay eager, and a failed compilation warns and trains on eagerly;
+    see ``WorldModelTrainingConfig.compile`` for what it buys.
 
     Example:
         >>> from pijepa_trl.world_model import PredictorConfig, FrameCausalPredictor
@@ -109,7 +109,7 @@ class WorldModelLoss(LossModule):
         predictor: FrameCausalPredictor,
         config: WorldModelLossConfig,
         compile: bool = False,
-        backend: str = "inductor",
+        backend="inductor",
     ) -> None:
         super().__init__()
         if not isinstance(config, WorldModelLossConfig):

@@ -112,7 +112,7 @@ class WorldModelTrainingConfig:
     """Run the loss's forward and backward through ``torch.compile`` (the input checks
     stay eager; without a working compiler, a warning and the eager loss). The main
     job's recipe on seed 0's data, one thread of the 2-core Xeon: 232 s eager, 158 s
-    with inductor's disk cache warm (steps of 64-70 ms against 95-106 ms), 252-258 s
+    with inductor's disk cache warm (steps of 64-70 ms against 95-106 ms), 252 s
     cold (about 100 s of compiling); the model the same to 6 digits (8-step MSE
     0.08022134 against 0.08022126). Off by default: a first run pays the compile, so
     it pays off from about 2700 steps, or from the second run on one machine. A

@@ -1,4 +1,3 @@
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +11,7 @@ from pijepa_trl.training import (
     load_checkpoint,
     warmup_cosine,
 )
-from tests.torchrun import run_torchrun
+from tests.torchrun import run_torchrun, single_process_env
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE))
@@ -86,8 +85,7 @@ def test_load_checkpoint_errors(tmp_path):
 
 
 def test_ddp_two_processes_match_one(tmp_path):
-    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
-    env["OMP_NUM_THREADS"] = "1"
+    env = single_process_env()
     script = str(HERE / "_tiny_run.py")
     subprocess.run(
         [sys.executable, script, str(tmp_path / "one"), "6"], check=True, env=env, timeout=120

@@ -1,6 +1,7 @@
 import pytest
 import torch
 from tensordict import TensorDict
+from torch._dynamo.testing import CompileCounterWithBackend
 
 from pijepa_trl.world_model import WorldModelLoss, WorldModelLossConfig
 from tests.world_model.conftest import make_predictor
@@ -131,11 +132,10 @@ def test_rollout_loss_alone_is_the_full_losss_rollout_term(predictor):
         torch.testing.assert_close(a, b)
 
 
-def _two_steps(config, *, compile):
+def _two_steps(config, *, compile, backend="aot_eager"):
     """Terms of the second of two calls (the second reuses the graph) and the summed grads."""
     model = make_predictor(seed=3, depth=1)
-    # aot_eager: dynamo and AOTAutograd as inductor gets them, without its C++ build
-    loss = WorldModelLoss(predictor=model, config=config, compile=compile, backend="aot_eager")
+    loss = WorldModelLoss(predictor=model, config=config, compile=compile, backend=backend)
     for seed in (0, 1):
         out = loss(_window(T=5, seed=seed))
         (out["loss_one_step"] + out["loss_rollout"]).backward()
@@ -149,8 +149,12 @@ def test_compiled_loss_matches_the_eager_one_and_keeps_the_checks():
     the compiled graphs (not the fallback); bad input still raises before any graph."""
     config = WorldModelLossConfig(context=2, rollout_steps=3, bptt=2, one_step_weight=1.0)
     _, eager_terms, eager_grads = _two_steps(config, compile=False)
-    loss, terms, grads = _two_steps(config, compile=True)
+    # aot_eager: dynamo and AOTAutograd as inductor gets them, without its C++ build;
+    # counted, so that a frame dynamo skips (it runs eagerly, with no error) fails here
+    counter = CompileCounterWithBackend("aot_eager")
+    loss, terms, grads = _two_steps(config, compile=True, backend=counter)
     assert loss._terms.compiled
+    assert counter.frame_count == 1 and counter.op_count > 50  # one graph, reused
     for k, v in terms.items():
         torch.testing.assert_close(v, eager_terms[k], rtol=1e-5, atol=1e-6)
     for k, g in grads.items():

@@ -99,6 +99,7 @@ def test_train_wm_under_torchrun_checkpoints_once_and_resumes(navworld_cache, tm
     # 2. Resume on two ranks to the end, with the loss compiled (a run setting: the eager
     #    run's checkpoint resumes; DDP wraps the loss module whose arithmetic is compiled).
     second = _torchrun(_train_args(data, cache, out, "--compile"))
+    assert "torch.compile failed" not in second.stderr  # the graphs ran, not the fallback
     (summary,) = _summaries(second.stdout)
     assert summary["step"] == STEPS
     assert [f for f in _files(out) if f.endswith(".pt")] == [CHECKPOINT_NAME]
