@@ -6,7 +6,7 @@ generator seed (``--tuning-seed``; neither the run's training nor its
 validation worlds), in the open-loop protocol of the main job. Every variant
 is compared with Octo window by window (paired bootstrap). The main job's
 departures from the paper's MPPI settings were chosen with this script; its
-table is in the README.
+table is in docs/results.md.
 
     python examples/tune_planner.py --out runs/plan_cast --windows 128 \\
         --variant paper '{}' --variant wide '{"std_max": 0.5}'

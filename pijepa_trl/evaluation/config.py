@@ -33,7 +33,7 @@ FORMATS = ("navworld", "cast", "gnm", "store")
 ENCODERS = {"navworld": "navworld", "dinov2": "dinov2_vits14", "vjepa2": "vjepa2_vitl"}
 #: The main job's departures from the paper's MPPI settings, chosen on tuning worlds of
 #: another generator seed with ``examples/tune_planner.py`` (never the validation
-#: windows; the measurement is in the README): keep the policy's own samples among the
+#: windows; the measurement is in docs/results.md): keep the policy's own samples among the
 #: candidates (TD-MPC2), let the policy's spread set the search width (sigma clamped to
 #: [0.01, 1] instead of [0.01, 0.05]), and sample only headings the robot can do.
 MAIN_JOB_MPPI = {"keep_prior_samples": True, "std_max": 1.0, "heading_on_circle": True}

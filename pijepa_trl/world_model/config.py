@@ -28,7 +28,7 @@ class PredictorConfig:
     """Number of transformer blocks. 2 rather than 3: trained for the same time (2150
     steps against 1500), 2 blocks predict better on the seed-7 tuning store (8-step MSE
     0.410 / 0.414 of copying against 0.418 / 0.422, two training seeds), and a plan
-    costs about a quarter less (README, "More data for the world model")."""
+    costs about a quarter less (docs/results.md, "More data for the world model")."""
     heads: int = 4
     """Attention heads per block."""
     window: int = 3

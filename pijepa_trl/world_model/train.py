@@ -79,7 +79,7 @@ def validation_batch(
 
 
 def _world_model_trainer() -> TrainerConfig:
-    # lr 4e-3 from a sweep on the seed-7 tuning store (README, "More data for the world
+    # lr 4e-3 from a sweep on the seed-7 tuning store (docs/results.md, "More data for the world
     # model"); 2150 steps of the 2-block predictor take the time 1500 of the 3-block one did
     return TrainerConfig(
         steps=2150, batch_size=32, lr=4e-3, ckpt_every=500, exp_name=CHECKPOINT_KIND
@@ -103,7 +103,7 @@ class WorldModelTrainingConfig:
     The default is the paper's eq. wm_loss alone, the 8-step rollout loss: the extra
     teacher-forced one-step term over every frame of the window costs about 40% of each
     step and did not lower the 8-step error (1000 steps, 2048 episodes, seed-7 tuning
-    store: 0.505 of copying with it, 0.507 without; README, "More data")."""
+    store: 0.505 of copying with it, 0.507 without; docs/results.md, "More data")."""
     eval: WorldModelEvalConfig = field(default_factory=WorldModelEvalConfig)
     """Validation during and after training."""
     trainer: TrainerConfig = field(default_factory=_world_model_trainer)
