@@ -46,8 +46,8 @@ download): generate data, encode it, train the world model and the policy
 (or reuse them from --out when they were trained with the same settings),
 evaluate Octo / MPPI / Octo-WM / PiJEPA open loop (the paper's protocol) and
 closed loop, and write results.md, results.csv, trajectories.png, world_model_error.png,
-closed_loop_misses.png, instruction_following.csv, closed_loop.csv, summary.json and config.json
-into --out.
+closed_loop_misses.png, closed_loop_paths.png, instruction_following.csv, closed_loop.csv,
+summary.json and config.json into --out.
 
   pijepa plan
   pijepa plan --smoke --out /tmp/smoke

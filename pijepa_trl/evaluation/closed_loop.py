@@ -40,6 +40,12 @@ class ClosedLoopResult:
     when the env writes no poses, or for results read back from before they existed);
     ``success_radius`` (m) and ``success_heading_deg`` are the env's success test;
     :func:`failure_summary` bands the closest approaches by the radius.
+
+    For the figure of the paths (:func:`~pijepa_trl.evaluation.figures.plot_closed_loop_paths`),
+    when the env provides them: ``paths`` (E, T + 1, 3) the world poses each task drove
+    through, its start first (NaN after the task ended), ``references`` (E, H + 1, 3) the
+    expert's poses from the start to the goal, and ``world_seeds`` (E,) the NavWorld world
+    of each task (``make_world(seed)``). None for results read back from before they existed.
     """
 
     success: torch.Tensor
@@ -50,6 +56,9 @@ class ClosedLoopResult:
     closest_heading_deg: torch.Tensor | None = None
     success_radius: float | None = None
     success_heading_deg: float | None = None
+    paths: torch.Tensor | None = None
+    references: torch.Tensor | None = None
+    world_seeds: torch.Tensor | None = None
 
     def by_behaviour(self) -> dict[str, dict[str, float]]:
         """Tasks and success rate per behaviour (empty without behaviours)."""
@@ -107,6 +116,12 @@ def first_episode_outcome(rollout) -> ClosedLoopResult:
         yaw = nxt.get(keys.POSE)[rows, closest, 2] - nxt.get(keys.GOAL_POSE)[rows, closest, 2]
         result.closest_distance = own[rows, closest]
         result.closest_heading_deg = torch.rad2deg(wrap_angle(yaw).abs()).float()
+        root = rollout.keys()
+        if keys.POSE in root:
+            start = rollout.get(keys.POSE)[:, :1]  # (B, 1, 3) before the first action
+            driven = nxt.get(keys.POSE).float()  # (B, T, 3)
+            driven = driven.masked_fill((steps > first[:, None])[..., None], float("nan"))
+            result.paths = torch.cat((start.float(), driven), dim=1)  # (B, T + 1, 3)
     return result
 
 
@@ -159,7 +174,8 @@ def run_closed_loop(
                 generator.manual_seed(seed * 1000 + r)
             with torch.no_grad():
                 start = env.reset()  # what rollout's own reset would draw; the tasks are known
-                behaviours = [getattr(t, "behaviour", None) for t in getattr(env, "tasks", ())]
+                tasks = list(getattr(env, "tasks", ()))
+                behaviours = [getattr(t, "behaviour", None) for t in tasks]
                 rollout = env.rollout(
                     max_steps, policy, auto_reset=False, tensordict=start, break_when_any_done=False
                 )
@@ -168,6 +184,13 @@ def run_closed_loop(
             outcome.success_heading_deg = getattr(env.config, "success_heading_deg", None)
             if len(behaviours) == outcome.success.numel() and None not in behaviours:
                 outcome.behaviour = behaviours
+            if len(tasks) == outcome.success.numel() and all(
+                hasattr(t, "reference") and hasattr(t, "world") for t in tasks
+            ):
+                outcome.references = torch.stack(
+                    [torch.as_tensor(t.reference, dtype=torch.float32) for t in tasks]
+                )
+                outcome.world_seeds = torch.tensor([int(t.world.seed) for t in tasks])
             outcomes.append(outcome)
             bar.update()
         results[name] = join_outcomes(outcomes)
@@ -190,6 +213,9 @@ def join_outcomes(outcomes: list[ClosedLoopResult]) -> ClosedLoopResult:
         behaviour=None if None in behaviours else [b for bs in behaviours for b in bs],
         closest_distance=joined("closest_distance"),
         closest_heading_deg=joined("closest_heading_deg"),
+        paths=joined("paths"),
+        references=joined("references"),
+        world_seeds=joined("world_seeds"),
         success_radius=outcomes[0].success_radius if outcomes else None,
         success_heading_deg=outcomes[0].success_heading_deg if outcomes else None,
     )

@@ -151,6 +151,114 @@ def plot_closest_approaches(path: str | os.PathLike, results: Mapping[str, objec
     _save(fig, path)
 
 
+def has_paths(results: Mapping[str, object]) -> bool:
+    """Whether every result of ``results`` (``{method: ClosedLoopResult}``) holds what
+    :func:`plot_closed_loop_paths` draws, and some task failed."""
+    return (
+        bool(results)
+        and all(
+            r.paths is not None and r.references is not None and r.world_seeds is not None
+            for r in results.values()
+        )
+        and not all(bool(r.success.all()) for r in results.values())
+    )
+
+
+def closed_loop_figure_tasks(results: Mapping[str, object], focus: str, panels: int) -> list[int]:
+    """The tasks :func:`plot_closed_loop_paths` draws: those ``focus`` failed, then those
+    another method failed and ``focus`` did not, in task order, at most ``panels``."""
+    failed = {name: (~r.success).nonzero().flatten().tolist() for name, r in results.items()}
+    others = sorted({t for name, ts in failed.items() if name != focus for t in ts})
+    mine = failed.get(focus, [])
+    return (mine + [t for t in others if t not in mine])[:panels]
+
+
+def plot_closed_loop_paths(
+    path: str | os.PathLike,
+    results: Mapping[str, object],
+    *,
+    focus: str = "PiJEPA",
+    panels: int = 8,
+    columns: int = 4,
+    margin: float = 1.0,
+) -> list[int]:
+    """Where the closed loop's tasks went wrong, seen from above: one panel per task (the
+    tasks ``focus`` failed first, then those another method failed; see
+    :func:`closed_loop_figure_tasks`), the world's walls in grey, the expert's path to the
+    goal in black, each method's driven path in its colour with its heading at each step,
+    the success radius around the goal in red. ``results``: ``{method: ClosedLoopResult}``
+    over the same tasks, with paths, references and world seeds. Written atomically.
+
+    Returns the task indices drawn.
+    """
+    from pijepa_trl.navworld import make_world
+
+    plt = _pyplot()
+    if not has_paths(results):
+        raise ValueError(
+            "results: expected paths, references and world seeds for every method, and a "
+            "failed task"
+        )
+    first = next(iter(results.values()))
+    tasks = closed_loop_figure_tasks(results, focus, panels)
+    rows = (len(tasks) + columns - 1) // columns
+    fig, axes = plt.subplots(rows, columns, figsize=(3.3 * columns, 3.3 * rows), squeeze=False)
+    radius = first.success_radius
+    for ax, task in zip(axes.flat, tasks):
+        reference = first.references[task].numpy()  # (H + 1, 3)
+        drawn = [(name, r.paths[task].numpy()) for name, r in results.items()]
+        points = np.concatenate([reference[:, :2]] + [p[:, :2] for _, p in drawn])
+        points = points[np.isfinite(points).all(-1)]
+        lo, hi = points.min(0) - margin, points.max(0) + margin
+        grid = make_world(int(first.world_seeds[task])).grid  # (rows, cols): 1 m cells
+        ax.imshow(
+            grid > 0,
+            cmap="Greys",
+            vmin=0,
+            vmax=2,
+            origin="lower",
+            extent=(0, grid.shape[1], 0, grid.shape[0]),
+            interpolation="nearest",
+        )
+        ax.plot(*reference[:, :2].T, color="black", marker=".", lw=1.2, label="expert")
+        for name, poses in drawn:
+            colour = METHOD_COLOURS.get(name, "tab:gray")
+            ok = bool(results[name].success[task])
+            ax.plot(
+                *poses[:, :2].T,
+                color=colour,
+                marker=".",
+                ms=3,
+                lw=1.2,
+                label=f"{name} ({'reached' if ok else 'failed'})",
+            )
+            ax.quiver(
+                *poses[:, :2].T,
+                np.cos(poses[:, 2]),
+                np.sin(poses[:, 2]),
+                color=colour,
+                angles="xy",
+                scale_units="xy",
+                scale=6,
+                width=0.006,
+            )
+        if radius is not None:
+            ax.add_patch(plt.Circle(reference[-1, :2], radius, fill=False, color="tab:red"))
+        behaviour = first.behaviour[task] if first.behaviour else ""
+        ax.set_title(f"task {task}: {behaviour}", fontsize=8)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal")
+        ax.tick_params(labelsize=6)
+        ax.legend(fontsize=6, loc="best")
+    for ax in list(axes.flat)[len(tasks) :]:
+        ax.axis("off")
+    fig.suptitle("Closed loop, seen from above (m): failed tasks", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+    return tasks
+
+
 def plot_pooled(path: str | os.PathLike, result: Mapping) -> None:
     """Forest plot: each run's and the pooled difference with its interval, one panel per table."""
     plt = _pyplot()

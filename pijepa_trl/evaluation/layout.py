@@ -8,7 +8,8 @@
     out/policy/                   checkpoint.pt, normalizer.json, config.json, logs/
     out/evaluation/               one result per evaluation unit, with its fingerprint
     out/results.md, results.csv, trajectories.png, world_model_error.png,
-    out/closed_loop_misses.png, instruction_following.csv, closed_loop.csv, summary.json
+    out/closed_loop_misses.png, closed_loop_paths.png, instruction_following.csv,
+    out/closed_loop.csv, summary.json
 
 ``pijepa evaluate`` uses the same object with the store, checkpoints and
 feature caches pointing elsewhere (see :meth:`RunLayout.for_checkpoints`).

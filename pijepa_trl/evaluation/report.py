@@ -31,6 +31,8 @@ from pijepa_trl.evaluation.diagnostics import (
     search_table,
 )
 from pijepa_trl.evaluation.figures import (
+    has_paths,
+    plot_closed_loop_paths,
     plot_closest_approaches,
     plot_token_errors,
     plot_trajectories,
@@ -53,6 +55,8 @@ from pijepa_trl.policy.report import InstructionFollowingRow, write_instruction_
 FIGURE_WINDOWS = 8
 #: The closed loop's closest approaches, task by task (``plot_closest_approaches``).
 MISSES_FIGURE = "closed_loop_misses.png"
+#: The failed closed-loop tasks' paths from above (``plot_closed_loop_paths``).
+PATHS_FIGURE = "closed_loop_paths.png"
 #: The world model's per-token error figure (``plot_token_errors``).
 TOKEN_FIGURE = "world_model_error.png"
 #: The method every other one is compared with, window by window.
@@ -171,6 +175,14 @@ def write_reports(
                 f"radius and the heading tolerance at once; every task in `{MISSES_FIGURE}`):"
                 "\n\n" + table
             ]
+            if has_paths(closed_loop_results):
+                drawn = plot_closed_loop_paths(
+                    out / PATHS_FIGURE, closed_loop_results, focus=PAIRED_REFERENCE
+                )
+                md += [
+                    f"\nThe paths of tasks {', '.join(map(str, drawn))} (numbered as in "
+                    f"`closed_loop_tasks.csv`), seen from above: `{PATHS_FIGURE}`.\n"
+                ]
         write_csv(out / "closed_loop.csv", [{"method": m, **s} for m, s in cl.items()])
     if "instruction_following" in extra:
         inst = _instruction_rows(extra["instruction_following"])

@@ -217,3 +217,51 @@ def test_failure_bands_follow_the_radius_and_skip_results_without_them():
     assert "| m | 0 | | | | | | |" in failure_table({"m": s})
     r.closest_distance = None
     assert failure_summary(r) is None and failure_table({"m": None}) == ""
+
+
+def test_paths_start_at_the_start_follow_the_poses_and_end_with_the_task(tmp_path):
+    """Each task's path: its start pose, then a pose per step up to its first done (NaN after);
+    the expert's reference from the start; the world it ran in. The figure draws the failed
+    tasks of the focus first, then the others', and needs what it draws."""
+    from pijepa_trl.evaluation.figures import (
+        closed_loop_figure_tasks,
+        has_paths,
+        plot_closed_loop_paths,
+    )
+    from pijepa_trl.navworld import make_world
+
+    norm = BoundsNormalizer(
+        low=torch.tensor([-0.05, -0.05, -0.35, 0.9]), high=torch.tensor([0.3, 0.05, 0.35, 1.0])
+    )
+    config = NavWorldEnvConfig(resolution=32, max_steps=10, world_pool=2)
+    env = NavWorldEnv(normalizer=norm, batch_size=3, config=config, seed=0)
+    results = run_closed_loop(
+        env, {"expert": env.expert_policy(), "still": Still(norm)}, rounds=2, progress=False
+    )
+    for r in results.values():
+        assert r.paths.shape == (6, config.max_steps + 1, 3)
+        assert r.references.shape == (6, config.horizon + 1, 3)
+        ended = torch.arange(config.max_steps + 1)[None] > r.steps[:, None]  # (6, T + 1)
+        assert bool(r.paths[ended].isnan().all()) and not bool(r.paths[~ended].isnan().any())
+        # the start is the reference's first pose; the last pose is where the task ended
+        assert torch.allclose(r.paths[:, 0], r.references[:, 0], atol=1e-5)
+        last = r.paths[torch.arange(6), r.steps]  # (6, 3)
+        goal = r.references[:, -1]
+        assert torch.allclose((last[:, :2] - goal[:, :2]).norm(dim=-1), r.final_distance, atol=1e-4)
+        for seed, path in zip(r.world_seeds.tolist(), r.paths, strict=True):
+            world = make_world(seed)
+            assert bool(world.is_free(path[0, :2].double().numpy()[None], 0.0)[0])
+    still = results["still"]
+    # the focus's failures first (the expert's, if any), then the others' in task order
+    failed = (~still.success).nonzero().flatten().tolist()
+    order = closed_loop_figure_tasks(results, "expert", 8)
+    mine = (~results["expert"].success).nonzero().flatten().tolist()
+    assert order == (mine + [t for t in failed if t not in mine])[:8]
+    assert has_paths(results)
+    drawn = plot_closed_loop_paths(tmp_path / "paths.png", results, focus="expert", panels=2)
+    assert drawn == order[:2] and (tmp_path / "paths.png").stat().st_size > 1000
+    still.paths = None
+    assert not has_paths(results)
+    with pytest.raises(ValueError, match="paths"):
+        plot_closed_loop_paths(tmp_path / "none.png", results)
+    assert not (tmp_path / "none.png").exists()

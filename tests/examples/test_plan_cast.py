@@ -78,6 +78,10 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     results_md = (out / "results.md").read_text()
     assert "## The world model on validation windows" in results_md
     assert "## Where in the frame the world model errs (step 8)" in results_md
+    # the failed closed-loop tasks' paths from above, when any task failed
+    if any(f["failed"] for f in failures.values()):
+        assert (out / "closed_loop_paths.png").is_file()
+        assert "seen from above: `closed_loop_paths.png`" in results_md
     assert "## What the policy acts on (validation windows)" in results_md
     assert (
         "| Behaviour | n | Accuracy | Straight ahead | n, straight fails | Accuracy there |"
