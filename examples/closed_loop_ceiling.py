@@ -14,7 +14,10 @@ each with the paper's terminal cost (the H-th step only) and with ``"min"``
 (the best of the H steps, ``JEPAWorldModelEnv(plan_cost="min")``), for every
 ``--samples`` N_pi. Octo (the policy alone) is the reference row; ``--pijepa``
 adds PiJEPA itself per N_pi (the run's closed-loop MPPI settings and plan cost;
-``--compile-rollout`` scores through the compiled rollout). Tasks come
+``--compile-rollout`` scores through the compiled rollout), searching the world
+model's cost or, named after the flag, any of the three scores (``--pijepa
+"true latents"``: PiJEPA's search with a perfect world model). ``--no-octo-wm``
+leaves out the Octo-WM rows. Tasks come
 from the validation worlds of ``--dataset-seed``: by default 7, worlds no
 model of the run trained on and no table of the run reports, so that choices
 made from this table are not made on the validation split.
@@ -112,7 +115,8 @@ def run(
     samples: list[int],
     behaviours: list[str] | None,
     dataset_seed: int,
-    pijepa: bool = False,
+    pijepa: tuple[str, ...] = (),
+    octo_wm: bool = True,
     compile_rollout: bool = False,
     closed_loop_mppi: dict | None = None,
     progress: bool = True,
@@ -143,9 +147,9 @@ def run(
         return TruePoseScore(predictor=predictor, nav_env=nav_env, poses=poses, plan_cost=plan_cost)
 
     rows = [(n, None, None) for n in samples]  # Octo, per N_pi
-    rows += [(n, s, c) for n in samples for s in SOURCES for c in PLAN_COSTS]
+    rows += [(n, s, c) for n in samples for s in SOURCES for c in PLAN_COSTS] if octo_wm else []
     closed_loop_cost = context.setup.budget.closed_loop_plan_cost
-    rows += [(n, "PiJEPA", closed_loop_cost) for n in samples] if pijepa else []
+    rows += [(n, ("PiJEPA", s), closed_loop_cost) for n in samples for s in pijepa]
     table = []
     bar = progress_bar(total=len(rows), desc="closed-loop ceiling", disable=not progress)
     for n_pi, source, plan_cost in rows:
@@ -153,9 +157,13 @@ def run(
         prior = PolicyPrior(policy, normalizer=normalizer)
         if source is None:
             planner = OctoBaseline(prior=prior, horizon=horizon, generator=generator)
-        elif source == "PiJEPA":
-            wm_env = JEPAWorldModelEnv(
-                predictor=predictor, plan_cost=plan_cost, compile_rollout=compile_rollout
+        elif isinstance(source, tuple):  # PiJEPA's search over one of the scores
+            wm_env = (
+                JEPAWorldModelEnv(
+                    predictor=predictor, plan_cost=plan_cost, compile_rollout=compile_rollout
+                )
+                if source[1] == "world model"
+                else score(source[1], plan_cost)
             )
             planner = PolicyPriorMPPIPlanner(
                 wm_env, prior=prior, config=context.closed_loop_mppi, generator=generator
@@ -180,8 +188,12 @@ def run(
         )["method"]
         table.append(
             {
-                "method": {None: "Octo", "PiJEPA": "PiJEPA"}.get(source, "Octo-WM"),
-                "score": "world model" if source == "PiJEPA" else source or "",
+                "method": "Octo"
+                if source is None
+                else "PiJEPA"
+                if isinstance(source, tuple)
+                else "Octo-WM",
+                "score": source[1] if isinstance(source, tuple) else source or "",
                 "plan_cost": plan_cost or "",
                 "samples": n_pi,
                 "success_rate": float(result.success.float().mean()),
@@ -225,7 +237,18 @@ def main(argv: list[str] | None = None) -> int:
         "--behaviours", nargs="*", default=None, choices=BEHAVIOURS, help="task behaviours"
     )
     p.add_argument("--dataset-seed", type=int, default=7, help="generator seed of the worlds")
-    p.add_argument("--pijepa", action="store_true", help="add PiJEPA's own closed loop per N_pi")
+    p.add_argument(
+        "--pijepa",
+        nargs="*",
+        choices=SOURCES,
+        default=None,
+        metavar="SCORE",
+        help="add PiJEPA's own closed loop per N_pi, searching these scores (bare: "
+        "'world model'; also 'true latents', 'true poses')",
+    )
+    p.add_argument(
+        "--no-octo-wm", dest="octo_wm", action="store_false", help="leave out the Octo-WM rows"
+    )
     p.add_argument(
         "--compile-rollout", action="store_true", help="PiJEPA scores through the compiled rollout"
     )
@@ -254,7 +277,8 @@ def main(argv: list[str] | None = None) -> int:
         samples=a.samples,
         behaviours=a.behaviours,
         dataset_seed=a.dataset_seed,
-        pijepa=a.pijepa,
+        pijepa=() if a.pijepa is None else tuple(a.pijepa or ["world model"]),
+        octo_wm=a.octo_wm,
         compile_rollout=a.compile_rollout,
         closed_loop_mppi=a.closed_loop_mppi,
         progress=a.progress,
