@@ -16,8 +16,11 @@ each with the paper's terminal cost (the H-th step only) and with ``"min"``
 adds PiJEPA itself per N_pi (the run's closed-loop MPPI settings and plan cost;
 ``--compile-rollout`` scores through the compiled rollout), searching the world
 model's cost or, named after the flag, any of the three scores (``--pijepa
-"true latents"``: PiJEPA's search with a perfect world model). ``--no-octo-wm``
-leaves out the Octo-WM rows. Tasks come
+"true latents"``: PiJEPA's search with a perfect world model); ``--default-mppi
+SCORE ...`` adds Default MPPI (the same search from a zero-mean Gaussian, no
+policy; the run's Default MPPI settings with the closed loop's overrides) under
+those scores, which tells what the policy's samples add to the search.
+``--no-octo-wm`` leaves out the Octo-WM rows. Tasks come
 from the validation worlds of ``--dataset-seed``: by default 7, worlds no
 model of the run trained on and no table of the run reports, so that choices
 made from this table are not made on the validation split.
@@ -45,7 +48,13 @@ from pijepa_trl.geometry import actions_to_poses, wrap_angle
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.navworld import NavWorldEnv
 from pijepa_trl.navworld.instructions import BEHAVIOURS
-from pijepa_trl.planners import OctoBaseline, OctoWMBaseline, PolicyPrior, PolicyPriorMPPIPlanner
+from pijepa_trl.planners import (
+    GaussianPrior,
+    OctoBaseline,
+    OctoWMBaseline,
+    PolicyPrior,
+    PolicyPriorMPPIPlanner,
+)
 from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
 from pijepa_trl.progress import progress_bar
 from pijepa_trl.world_model import JEPAWorldModelEnv, goal_cost
@@ -116,6 +125,7 @@ def run(
     behaviours: list[str] | None,
     dataset_seed: int,
     pijepa: tuple[str, ...] = (),
+    default_mppi: tuple[str, ...] = (),
     octo_wm: bool = True,
     compile_rollout: bool = False,
     closed_loop_mppi: dict | None = None,
@@ -150,6 +160,7 @@ def run(
     rows += [(n, s, c) for n in samples for s in SOURCES for c in PLAN_COSTS] if octo_wm else []
     closed_loop_cost = context.setup.budget.closed_loop_plan_cost
     rows += [(n, ("PiJEPA", s), closed_loop_cost) for n in samples for s in pijepa]
+    rows += [(samples[0], ("MPPI", s), closed_loop_cost) for s in default_mppi]
     table = []
     bar = progress_bar(total=len(rows), desc="closed-loop ceiling", disable=not progress)
     for n_pi, source, plan_cost in rows:
@@ -157,7 +168,7 @@ def run(
         prior = PolicyPrior(policy, normalizer=normalizer)
         if source is None:
             planner = OctoBaseline(prior=prior, horizon=horizon, generator=generator)
-        elif isinstance(source, tuple):  # PiJEPA's search over one of the scores
+        elif isinstance(source, tuple):  # PiJEPA's or Default MPPI's search over a score
             wm_env = (
                 JEPAWorldModelEnv(
                     predictor=predictor, plan_cost=plan_cost, compile_rollout=compile_rollout
@@ -165,9 +176,18 @@ def run(
                 if source[1] == "world model"
                 else score(source[1], plan_cost)
             )
-            planner = PolicyPriorMPPIPlanner(
-                wm_env, prior=prior, config=context.closed_loop_mppi, generator=generator
-            )
+            if source[0] == "PiJEPA":
+                planner = PolicyPriorMPPIPlanner(
+                    wm_env, prior=prior, config=context.closed_loop_mppi, generator=generator
+                )
+            else:
+                planner = PolicyPriorMPPIPlanner(
+                    wm_env,
+                    prior=GaussianPrior(),
+                    config=context.default_mppi(closed_loop=True),
+                    generator=generator,
+                    normalizer=normalizer,
+                )
         else:
             planner = OctoWMBaseline(
                 score(source, plan_cost), prior=prior, horizon=horizon, generator=generator
@@ -190,7 +210,7 @@ def run(
             {
                 "method": "Octo"
                 if source is None
-                else "PiJEPA"
+                else source[0]
                 if isinstance(source, tuple)
                 else "Octo-WM",
                 "score": source[1] if isinstance(source, tuple) else source or "",
@@ -247,6 +267,14 @@ def main(argv: list[str] | None = None) -> int:
         "'world model'; also 'true latents', 'true poses')",
     )
     p.add_argument(
+        "--default-mppi",
+        nargs="+",
+        choices=SOURCES,
+        default=(),
+        metavar="SCORE",
+        help="add Default MPPI's closed loop (no policy) searching these scores",
+    )
+    p.add_argument(
         "--no-octo-wm", dest="octo_wm", action="store_false", help="leave out the Octo-WM rows"
     )
     p.add_argument(
@@ -278,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
         behaviours=a.behaviours,
         dataset_seed=a.dataset_seed,
         pijepa=() if a.pijepa is None else tuple(a.pijepa or ["world model"]),
+        default_mppi=tuple(a.default_mppi),
         octo_wm=a.octo_wm,
         compile_rollout=a.compile_rollout,
         closed_loop_mppi=a.closed_loop_mppi,

@@ -134,7 +134,8 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     ceiling = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "closed_loop_ceiling.py"), "--out", str(out)]
         + ["--tasks", "16", "--samples", "2", "--behaviours", "forward", "turn_left"]
-        + ["--pijepa", "world model", "true poses", "--no-progress"]
+        + ["--pijepa", "world model", "true poses", "--default-mppi", "true poses"]
+        + ["--no-progress"]
         + ["--closed-loop-mppi", '{"keep_previous_plan": false}'],
         capture_output=True,
         text=True,
@@ -148,8 +149,8 @@ def test_plan_cast_smoke_then_cached(tmp_path):
         (score, cost)
         for score in ("world model", "true latents", "true poses")
         for cost in ("terminal", "min")
-    ] + [("world model", "min"), ("true poses", "min")]
-    assert [r["method"] for r in rows[-2:]] == ["PiJEPA", "PiJEPA"]
+    ] + [("world model", "min"), ("true poses", "min"), ("true poses", "min")]
+    assert [r["method"] for r in rows[-3:]] == ["PiJEPA", "PiJEPA", "MPPI"]
     assert all(0 <= r["success_rate"] <= 1 and r["samples"] == 2 for r in rows)
     assert "| Octo-WM | true poses | min | 2 |" in ceiling.stdout
     # Tuning on worlds of another generator seed: its own seed is refused, a variant is scored.
