@@ -43,18 +43,13 @@ from tensordict import TensorDict
 from pijepa_trl import keys
 from pijepa_trl.evaluation.closed_loop import run_closed_loop
 from pijepa_trl.evaluation.jobs import CLOSED_LOOP_ROUND, EvaluationContext
+from pijepa_trl.evaluation.methods import DEFAULT_MPPI, build_methods
 from pijepa_trl.evaluation.pipeline import PlanCastConfig, setup_of
 from pijepa_trl.geometry import actions_to_poses, wrap_angle
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.navworld import NavWorldEnv
 from pijepa_trl.navworld.instructions import BEHAVIOURS
-from pijepa_trl.planners import (
-    GaussianPrior,
-    OctoBaseline,
-    OctoWMBaseline,
-    PolicyPrior,
-    PolicyPriorMPPIPlanner,
-)
+from pijepa_trl.planners import OctoBaseline, OctoWMBaseline, PolicyPrior
 from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
 from pijepa_trl.progress import progress_bar
 from pijepa_trl.world_model import JEPAWorldModelEnv, goal_cost
@@ -117,6 +112,13 @@ class TruePoseScore(JEPAWorldModelEnv):
         return per_step[..., -1] if self.plan_cost == "terminal" else per_step.min(-1).values
 
 
+def _method_of(source) -> str:
+    """A row's method: None is Octo, a (method, score) pair that method, a score Octo-WM."""
+    if source is None:
+        return "Octo"
+    return source[0] if isinstance(source, tuple) else "Octo-WM"
+
+
 def run(
     out: Path,
     *,
@@ -143,9 +145,11 @@ def run(
     )
     poses = CandidatePoses(normalizer)
 
-    def score(source: str, plan_cost: str) -> JEPAWorldModelEnv:
+    def score(source: str, plan_cost: str, compiled: bool = False) -> JEPAWorldModelEnv:
         if source == "world model":
-            return JEPAWorldModelEnv(predictor=predictor, plan_cost=plan_cost)
+            return JEPAWorldModelEnv(
+                predictor=predictor, plan_cost=plan_cost, compile_rollout=compiled
+            )
         if source == "true latents":
             return TrueLatentScore(
                 predictor=predictor,
@@ -160,7 +164,7 @@ def run(
     rows += [(n, s, c) for n in samples for s in SOURCES for c in PLAN_COSTS] if octo_wm else []
     closed_loop_cost = context.setup.budget.closed_loop_plan_cost
     rows += [(n, ("PiJEPA", s), closed_loop_cost) for n in samples for s in pijepa]
-    rows += [(samples[0], ("MPPI", s), closed_loop_cost) for s in default_mppi]
+    rows += [(samples[0], (DEFAULT_MPPI, s), closed_loop_cost) for s in default_mppi]
     table = []
     bar = progress_bar(total=len(rows), desc="closed-loop ceiling", disable=not progress)
     for n_pi, source, plan_cost in rows:
@@ -168,26 +172,18 @@ def run(
         prior = PolicyPrior(policy, normalizer=normalizer)
         if source is None:
             planner = OctoBaseline(prior=prior, horizon=horizon, generator=generator)
-        elif isinstance(source, tuple):  # PiJEPA's or Default MPPI's search over a score
-            wm_env = (
-                JEPAWorldModelEnv(
-                    predictor=predictor, plan_cost=plan_cost, compile_rollout=compile_rollout
-                )
-                if source[1] == "world model"
-                else score(source[1], plan_cost)
+        elif isinstance(source, tuple):  # (method, score): PiJEPA's or Default MPPI's search
+            method, scored_by = source
+            built, _ = build_methods(  # as the main job builds them, over this score
+                wm_env=score(scored_by, plan_cost, compiled=compile_rollout),
+                policy=policy,
+                wm_normalizer=normalizer,
+                generator=generator,
+                mppi=context.closed_loop_mppi,
+                default_mppi=context.default_mppi(closed_loop=True),
+                names=(method,),
             )
-            if source[0] == "PiJEPA":
-                planner = PolicyPriorMPPIPlanner(
-                    wm_env, prior=prior, config=context.closed_loop_mppi, generator=generator
-                )
-            else:
-                planner = PolicyPriorMPPIPlanner(
-                    wm_env,
-                    prior=GaussianPrior(),
-                    config=context.default_mppi(closed_loop=True),
-                    generator=generator,
-                    normalizer=normalizer,
-                )
+            planner = built[method]
         else:
             planner = OctoWMBaseline(
                 score(source, plan_cost), prior=prior, horizon=horizon, generator=generator
@@ -208,11 +204,7 @@ def run(
         )["method"]
         table.append(
             {
-                "method": "Octo"
-                if source is None
-                else source[0]
-                if isinstance(source, tuple)
-                else "Octo-WM",
+                "method": _method_of(source),
                 "score": source[1] if isinstance(source, tuple) else source or "",
                 "plan_cost": plan_cost or "",
                 "samples": n_pi,

@@ -31,15 +31,26 @@ class Still(TensorDictModuleBase):
         return td
 
 
-def test_expert_succeeds_and_standing_still_fails():
+def _small_env():
+    """A NavWorld env of 3 small tasks at a time (32 px, 10 steps, 2 worlds), its normaliser."""
     norm = BoundsNormalizer(
         low=torch.tensor([-0.05, -0.05, -0.35, 0.9]), high=torch.tensor([0.3, 0.05, 0.35, 1.0])
     )
     config = NavWorldEnvConfig(resolution=32, max_steps=10, world_pool=2)
-    env = NavWorldEnv(normalizer=norm, batch_size=3, config=config, seed=0)
+    return NavWorldEnv(normalizer=norm, batch_size=3, config=config, seed=0), norm
+
+
+def _expert_and_still():
+    """The expert and a robot standing still, on 2 rounds of 3 small NavWorld tasks."""
+    env, norm = _small_env()
     results = run_closed_loop(
         env, {"expert": env.expert_policy(), "still": Still(norm)}, rounds=2, progress=False
     )
+    return env.config, results
+
+
+def test_expert_succeeds_and_standing_still_fails():
+    config, results = _expert_and_still()
     expert, still = results["expert"].summary(), results["still"].summary()
     assert expert["episodes"] == still["episodes"] == 6
     assert expert["success_rate"] >= 5 / 6
@@ -134,11 +145,7 @@ class RoundStarts(TensorDictModuleBase):
 def test_every_round_gives_every_method_the_same_tasks():
     """Sub-envs that finish early are reset inside a rollout; the next round's tasks must
     not depend on when that happened (the env is re-seeded per round)."""
-    norm = BoundsNormalizer(
-        low=torch.tensor([-0.05, -0.05, -0.35, 0.9]), high=torch.tensor([0.3, 0.05, 0.35, 1.0])
-    )
-    config = NavWorldEnvConfig(resolution=32, max_steps=10, world_pool=2)
-    env = NavWorldEnv(normalizer=norm, batch_size=3, config=config, seed=0)
+    env, norm = _small_env()
     expert, still = RoundStarts(env.expert_policy(), 10), RoundStarts(Still(norm), 10)
     results = run_closed_loop(env, {"expert": expert, "still": still}, rounds=3, progress=False)
     # each task's behaviour is recorded, the same for every method
@@ -230,14 +237,7 @@ def test_paths_start_at_the_start_follow_the_poses_and_end_with_the_task(tmp_pat
     )
     from pijepa_trl.navworld import make_world
 
-    norm = BoundsNormalizer(
-        low=torch.tensor([-0.05, -0.05, -0.35, 0.9]), high=torch.tensor([0.3, 0.05, 0.35, 1.0])
-    )
-    config = NavWorldEnvConfig(resolution=32, max_steps=10, world_pool=2)
-    env = NavWorldEnv(normalizer=norm, batch_size=3, config=config, seed=0)
-    results = run_closed_loop(
-        env, {"expert": env.expert_policy(), "still": Still(norm)}, rounds=2, progress=False
-    )
+    config, results = _expert_and_still()
     for r in results.values():
         assert r.paths.shape == (6, config.max_steps + 1, 3)
         assert r.references.shape == (6, config.horizon + 1, 3)
