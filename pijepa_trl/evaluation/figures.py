@@ -151,7 +151,7 @@ def plot_closest_approaches(path: str | os.PathLike, results: Mapping[str, objec
     _save(fig, path)
 
 
-def has_paths(results: Mapping[str, object]) -> bool:
+def can_draw_paths(results: Mapping[str, object]) -> bool:
     """Whether every result of ``results`` (``{method: ClosedLoopResult}``) holds what
     :func:`plot_closed_loop_paths` draws, and some task failed."""
     return (
@@ -194,7 +194,7 @@ def plot_closed_loop_paths(
     from pijepa_trl.navworld import make_world
 
     plt = _pyplot()
-    if not has_paths(results):
+    if not can_draw_paths(results):
         raise ValueError(
             "results: expected paths, references and world seeds for every method, and a "
             "failed task"

@@ -31,7 +31,7 @@ from pijepa_trl.evaluation.diagnostics import (
     search_table,
 )
 from pijepa_trl.evaluation.figures import (
-    has_paths,
+    can_draw_paths,
     plot_closed_loop_paths,
     plot_closest_approaches,
     plot_token_errors,
@@ -175,7 +175,7 @@ def write_reports(
                 f"radius and the heading tolerance at once; every task in `{MISSES_FIGURE}`):"
                 "\n\n" + table
             ]
-            if has_paths(closed_loop_results):
+            if can_draw_paths(closed_loop_results):
                 drawn = plot_closed_loop_paths(
                     out / PATHS_FIGURE, closed_loop_results, focus=PAIRED_REFERENCE
                 )

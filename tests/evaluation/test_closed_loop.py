@@ -231,8 +231,8 @@ def test_paths_start_at_the_start_follow_the_poses_and_end_with_the_task(tmp_pat
     the expert's reference from the start; the world it ran in. The figure draws the failed
     tasks of the focus first, then the others', and needs what it draws."""
     from pijepa_trl.evaluation.figures import (
+        can_draw_paths,
         closed_loop_figure_tasks,
-        has_paths,
         plot_closed_loop_paths,
     )
     from pijepa_trl.navworld import make_world
@@ -257,11 +257,11 @@ def test_paths_start_at_the_start_follow_the_poses_and_end_with_the_task(tmp_pat
     order = closed_loop_figure_tasks(results, "expert", 8)
     mine = (~results["expert"].success).nonzero().flatten().tolist()
     assert order == (mine + [t for t in failed if t not in mine])[:8]
-    assert has_paths(results)
+    assert can_draw_paths(results)
     drawn = plot_closed_loop_paths(tmp_path / "paths.png", results, focus="expert", panels=2)
     assert drawn == order[:2] and (tmp_path / "paths.png").stat().st_size > 1000
     still.paths = None
-    assert not has_paths(results)
+    assert not can_draw_paths(results)
     with pytest.raises(ValueError, match="paths"):
         plot_closed_loop_paths(tmp_path / "none.png", results)
     assert not (tmp_path / "none.png").exists()
