@@ -12,6 +12,8 @@ Selection = Literal["sample", "mean", "best"]
 SELECTIONS = ("sample", "mean", "best")
 GenericCost = Literal["terminal", "sum"]
 GENERIC_COSTS = ("terminal", "sum")
+ExploreUpdate = Literal["own", "fixed"]
+EXPLORE_UPDATES = ("own", "fixed")
 
 
 @dataclass
@@ -76,6 +78,19 @@ class MPPIConfig:
     ``1 / f**noise_beta`` (:func:`~pijepa_trl.planners.noise.coloured_noise`). 0 is the
     paper's white noise, every step drawn independently; 2 varies slowly over the plan
     (smooth turns and speed changes). Every step keeps the std sigma."""
+    explore_fraction: float = 0.0
+    """The share of the N candidates of every iteration (E = floor(fraction x N), the
+    :attr:`explore_samples`) drawn from a second Gaussian that starts at
+    Default MPPI's distribution (mean 0, std ``std_max``, noise colour ``explore_noise_beta``)
+    rather than around the prior's mean; both compete for the elites. With
+    ``explore_update`` "own" the second Gaussian is refined by the elites of its own
+    candidates (Default MPPI's search inside PiJEPA's, one pool of elites for the update of
+    the first and for the plan), with "fixed" it stays at its start. 0 (the paper): one
+    Gaussian."""
+    explore_noise_beta: float = 2.0
+    """Noise colour of the exploring candidates (Default MPPI's in the main job)."""
+    explore_update: ExploreUpdate = "own"
+    """How the exploring Gaussian moves between iterations: "own" or "fixed"."""
     eps: float = 1e-8
     """Added to every denominator."""
 
@@ -110,5 +125,20 @@ class MPPIConfig:
                 f"generic_cost: expected one of {GENERIC_COSTS}, found {self.generic_cost!r}"
             )
         check_noise_beta(self.noise_beta, "noise_beta")
+        check_noise_beta(self.explore_noise_beta, "explore_noise_beta")
+        if not (isinstance(self.explore_fraction, (int, float)) and 0 <= self.explore_fraction < 1):
+            raise ValueError(
+                f"explore_fraction: expected a share 0 <= fraction < 1, "
+                f"found {self.explore_fraction!r}"
+            )
+        if self.explore_update not in EXPLORE_UPDATES:
+            raise ValueError(
+                f"explore_update: expected one of {EXPLORE_UPDATES}, found {self.explore_update!r}"
+            )
         if not self.eps > 0:
             raise ValueError(f"eps: expected > 0, found {self.eps!r}")
+
+    @property
+    def explore_samples(self) -> int:
+        """E: how many of the N candidates of an iteration the exploring Gaussian draws."""
+        return int(self.explore_fraction * self.num_samples)

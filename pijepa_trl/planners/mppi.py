@@ -33,11 +33,15 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
        with ``config.keep_prior_samples``, the prior's own samples (the policy's
        N_pi chunks) are scored once and join the candidates of every iteration,
        and so does, with ``config.keep_previous_plan``, :meth:`previous_plan`;
+       with ``config.explore_fraction`` > 0 a second, exploring Gaussian starts at
+       Default MPPI's (mean 0, std ``std_max``);
     2. J times: :meth:`sample` N candidates ``clamp(mu + sigma * eps, -1, 1)``,
        :meth:`score` them (terminal latent distance to the goal),
        :meth:`elites` (top-K lowest costs and their weights
        ``exp(lambda (c_min - c_k))`` normalised, which cannot overflow), and
-       :meth:`update` (weighted mean and std, std clamped);
+       :meth:`update` (weighted mean and std, std clamped); the exploring Gaussian
+       draws E of the N candidates, they compete for the same elites, and it is
+       refined by the elites of its own E (or stays, ``explore_update="fixed"``);
     3. :meth:`select`: one elite drawn with probability w_k (the paper), or the
        weighted mean, or the best candidate (``config.selection``).
 
@@ -156,14 +160,23 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
             shifted = torch.where(start, fallback, shifted)
         return shifted.clamp(cfg.action_low, cfg.action_high).unsqueeze(-3)
 
-    def sample(self, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
-        """N candidates (*B, N, H, A) = clamp(mu + sigma * eps, low, high), eps ~ N(0, I)
-        (``config.noise_beta`` > 0: unit-variance noise correlated along H)."""
+    def sample(
+        self,
+        mean: torch.Tensor,
+        std: torch.Tensor,
+        count: int | None = None,
+        noise_beta: float | None = None,
+    ) -> torch.Tensor:
+        """``count`` (default N) candidates (*B, count, H, A) = clamp(mu + sigma * eps, low,
+        high), eps ~ N(0, I) (``noise_beta``, default ``config.noise_beta``, > 0:
+        unit-variance noise correlated along H)."""
         cfg = self.config
+        count = cfg.num_samples if count is None else count
+        beta = cfg.noise_beta if noise_beta is None else noise_beta
         batch = mean.shape[:-2]
-        shape = (*batch, cfg.num_samples, *mean.shape[-2:])  # (*B, N, H, A)
+        shape = (*batch, count, *mean.shape[-2:])  # (*B, count, H, A)
         noise = coloured_noise(
-            shape, cfg.noise_beta, generator=self.generator, dtype=mean.dtype, device=mean.device
+            shape, beta, generator=self.generator, dtype=mean.dtype, device=mean.device
         )
         candidates = mean.unsqueeze(-3) + std.unsqueeze(-3) * noise
         candidates = candidates.clamp(cfg.action_low, cfg.action_high)
@@ -185,10 +198,12 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
 
         ``w_k = exp(lambda (c_min - c_k)) / (sum_k' exp(lambda (c_min - c_k')) + eps)``:
         every exponent is <= 0 and the best elite's is 0, so nothing overflows
-        and the denominator is >= 1. Elites with infinite cost get weight 0.
+        and the denominator is >= 1. Elites with infinite cost get weight 0. Fewer than K
+        candidates (the exploring ones, ``config.explore_samples``) are all elites.
         """
         cfg = self.config
-        elite_costs, index = costs.topk(cfg.num_elites, dim=-1, largest=False, sorted=True)
+        k = min(cfg.num_elites, costs.shape[-1])
+        elite_costs, index = costs.topk(k, dim=-1, largest=False, sorted=True)
         gather = index[..., None, None].expand(*index.shape, *candidates.shape[-2:])
         elite_actions = candidates.gather(-3, gather)  # (*B, K, H, A)
         best = elite_costs[..., :1]  # (*B, 1) c_min
@@ -250,9 +265,18 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
         if self.config.keep_previous_plan:
             previous = self.previous_plan(td, prior.mean)
             kept = previous if kept is None else torch.cat((kept, previous), dim=-3)
+        explore = self.config.explore_samples  # E of the N from the exploring Gaussian
+        if explore:
+            explore_mean = torch.zeros_like(mean)
+            explore_std = torch.full_like(std, self.config.std_max)
         all_costs = []
         for _ in range(self.config.iterations):
-            samples = self.sample(mean, std)  # (*B, N, H, A)
+            samples = self.sample(mean, std, self.config.num_samples - explore)  # (*B, N-E, H, A)
+            if explore:
+                explored = self.sample(
+                    explore_mean, explore_std, explore, self.config.explore_noise_beta
+                )  # (*B, E, H, A)
+                samples = torch.cat((samples, explored), dim=-3)
             candidates = samples if kept is None else torch.cat((kept, samples), dim=-3)
             if kept_costs is None:  # every candidate is new; the kept ones join the first
                 costs = self.score(state, candidates)  # rollout instead of one of their own
@@ -262,6 +286,9 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
             all_costs.append(costs)
             elite_actions, elite_costs, weights = self.elites(candidates, costs)
             mean, std = self.update(elite_actions, weights)
+            if explore and self.config.explore_update == "own":
+                own = self.elites(explored, costs[..., -explore:])
+                explore_mean, explore_std = self.update(own[0], own[2])
         plan, cost = self.select(state, elite_actions, elite_costs, weights, mean)
         write_plan_outputs(
             td,

@@ -331,3 +331,59 @@ def test_heading_on_circle_keeps_candidates_on_the_unit_circle():
     assert torch.allclose(radius[inside], torch.ones_like(radius[inside]), atol=1e-4)
     with pytest.raises(ValueError, match="normaliser"):
         PolicyPriorMPPIPlanner(env, config=cfg)
+
+
+class _FarPrior(GaussianPrior):
+    """A confident prior far from the optimum: mean 0.9, std 0 (clamped to std_min)."""
+
+    def forward(self, td, *, horizon, action_dim, dtype, generator=None):
+        from pijepa_trl.planners.prior_base import PriorOutput
+
+        mean = torch.full((*td.batch_size, horizon, action_dim), 0.9, dtype=dtype)
+        return PriorOutput(mean=mean, std=torch.zeros_like(mean))
+
+
+def test_exploring_gaussian_finds_what_a_confident_prior_misses(fast_env):
+    """E of the N candidates start from Default MPPI's zero-mean Gaussian: where the prior sits
+    far from the optimum (near zero actions here) they compete for the elites and win."""
+    td = make_state(fast_env, (6,), goal_scale=0.02)
+    zero = fast_env.candidate_costs(td, torch.zeros(6, 1, 8, 2))[:, 0]
+    plans = {}
+    for explore in (0, 16):
+        cfg = MPPIConfig(explore_fraction=explore / 32, selection="best", std_max=0.2)
+        assert cfg.explore_samples == explore
+        planner = PolicyPriorMPPIPlanner(fast_env, prior=_FarPrior(), config=cfg, generator=gen())
+        plans[explore] = planner(td.clone())
+    stuck, explored = plans[0][keys.PLAN_COST], plans[16][keys.PLAN_COST]
+    assert (stuck > 4 * zero).all()  # the prior's Gaussian never leaves 0.9
+    assert (explored < stuck).all() and (explored < 2 * zero).all()
+    # the same number of candidates per iteration: E of the N, not beside them
+    assert plans[16][keys.PLAN_COSTS].shape == plans[0][keys.PLAN_COSTS].shape == (6, 4, 32)
+
+
+@pytest.mark.parametrize("update", ["own", "fixed"])
+def test_exploring_gaussian_refines_on_its_own_elites_or_stays(fast_env, update):
+    """ "own": the exploring candidates (the last E) close in on their own elites, whatever the
+    prior's Gaussian does; "fixed": they are drawn from the same zero-mean Gaussian every
+    iteration."""
+    td = make_state(fast_env, (32,), goal_scale=0.3)
+    cfg = MPPIConfig(explore_fraction=0.25, explore_update=update, std_max=0.5, iterations=6)
+    planner = PolicyPriorMPPIPlanner(fast_env, prior=_FarPrior(), config=cfg, generator=gen())
+    explored = planner(td)[keys.PLAN_COSTS][..., -8:].mean((0, 2))  # (J,) mean cost
+    if update == "own":
+        assert explored[-1] < 0.5 * explored[0]
+    else:
+        assert 0.7 < explored[-1] / explored[0] < 1.3
+
+
+def test_exploring_gaussian_is_seeded_and_checked(fast_env):
+    td = make_state(fast_env, (2,))
+    cfg = MPPIConfig(explore_fraction=0.125)
+    a = PolicyPriorMPPIPlanner(fast_env, config=cfg, generator=gen(3))(td.clone())
+    b = PolicyPriorMPPIPlanner(fast_env, config=cfg, generator=gen(3))(td.clone())
+    assert torch.equal(a[keys.PLAN], b[keys.PLAN])
+    for bad in ({"explore_fraction": 1.0}, {"explore_fraction": -0.1}, {"explore_update": "x"}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            MPPIConfig(**bad)
+    with pytest.raises(ValueError, match="explore_noise_beta"):
+        MPPIConfig(explore_noise_beta=-1.0)
