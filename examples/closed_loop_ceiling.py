@@ -210,6 +210,7 @@ def run(
                 "samples": n_pi,
                 "success_rate": float(result.success.float().mean()),
                 "by_behaviour": {b: r["success_rate"] for b, r in result.by_behaviour().items()},
+                "success": result.success.int().tolist(),  # task by task, for paired tests
             }
         )
         bar.update()

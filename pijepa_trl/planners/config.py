@@ -86,7 +86,9 @@ class MPPIConfig:
     ``explore_update`` "own" the second Gaussian is refined by the elites of its own
     candidates (Default MPPI's search inside PiJEPA's, one pool of elites for the update of
     the first and for the plan), with "fixed" it stays at its start. 0 (the paper): one
-    Gaussian."""
+    Gaussian. In NavWorld's closed loop half of the candidates from it followed walls more
+    often and lost turns the policy alone solves (docs/results.md, "What limits planning",
+    item 5), so the main job leaves it at 0."""
     explore_noise_beta: float = 2.0
     """Noise colour of the exploring candidates (Default MPPI's in the main job)."""
     explore_update: ExploreUpdate = "own"

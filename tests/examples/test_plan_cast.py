@@ -152,6 +152,9 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     ] + [("world model", "min"), ("true poses", "min"), ("true poses", "min")]
     assert [r["method"] for r in rows[-3:]] == ["PiJEPA", "PiJEPA", "MPPI"]
     assert all(0 <= r["success_rate"] <= 1 and r["samples"] == 2 for r in rows)
+    assert all(
+        len(r["success"]) == 16 and sum(r["success"]) / 16 == r["success_rate"] for r in rows
+    )
     assert "| Octo-WM | true poses | min | 2 |" in ceiling.stdout
     # Tuning on worlds of another generator seed: its own seed is refused, a variant is scored.
     tune = [sys.executable, str(ROOT / "examples" / "tune_planner.py"), "--out", str(out)]
