@@ -47,7 +47,7 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
 
     Diagnostics go under ``("planner", ...)`` in the input TensorDict:
     ``keys.PLAN`` (*B, H, *S), ``keys.PLAN_MEAN``, ``keys.PLAN_STD``,
-    ``keys.PLAN_COSTS`` (*B, J, N) (M + N with M kept candidates, first), ``keys.PLAN_COST`` (*B,),
+    ``keys.PLAN_COSTS`` (*B, J, N) (M + N with M kept candidates, first; the E exploring ones last), ``keys.PLAN_COST`` (*B,),
     ``keys.PRIOR_MEAN`` and ``keys.PRIOR_STD`` (*B, H, *S).
 
     ``td`` may be an observation rather than an env state: when it lacks some of
@@ -287,8 +287,8 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
             elite_actions, elite_costs, weights = self.elites(candidates, costs)
             mean, std = self.update(elite_actions, weights)
             if explore and self.config.explore_update == "own":
-                own = self.elites(explored, costs[..., -explore:])
-                explore_mean, explore_std = self.update(own[0], own[2])
+                own_elites, _, own_weights = self.elites(explored, costs[..., -explore:])
+                explore_mean, explore_std = self.update(own_elites, own_weights)
         plan, cost = self.select(state, elite_actions, elite_costs, weights, mean)
         write_plan_outputs(
             td,
