@@ -47,7 +47,8 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
 
     Diagnostics go under ``("planner", ...)`` in the input TensorDict:
     ``keys.PLAN`` (*B, H, *S), ``keys.PLAN_MEAN``, ``keys.PLAN_STD``,
-    ``keys.PLAN_COSTS`` (*B, J, N) (M + N with M kept candidates, first; the E exploring ones last), ``keys.PLAN_COST`` (*B,),
+    ``keys.PLAN_COSTS`` (*B, J, N) (M + N with M kept candidates, first; the E
+    exploring ones last), ``keys.PLAN_COST`` (*B,),
     ``keys.PRIOR_MEAN`` and ``keys.PRIOR_STD`` (*B, H, *S).
 
     ``td`` may be an observation rather than an env state: when it lacks some of
