@@ -112,11 +112,12 @@ class TruePoseScore(JEPAWorldModelEnv):
         return per_step[..., -1] if self.plan_cost == "terminal" else per_step.min(-1).values
 
 
-def _method_of(source) -> str:
-    """A row's method: None is Octo, a (method, score) pair that method, a score Octo-WM."""
+def _method_and_score(source) -> tuple[str, str]:
+    """A row's method and score: None is Octo (no score), a (method, score) pair that
+    method's search, a bare score Octo-WM's pick."""
     if source is None:
-        return "Octo"
-    return source[0] if isinstance(source, tuple) else "Octo-WM"
+        return "Octo", ""
+    return source if isinstance(source, tuple) else ("Octo-WM", source)
 
 
 def run(
@@ -168,12 +169,16 @@ def run(
     table = []
     bar = progress_bar(total=len(rows), desc="closed-loop ceiling", disable=not progress)
     for n_pi, source, plan_cost in rows:
+        method, scored_by = _method_and_score(source)
         policy.num_samples = n_pi
         prior = PolicyPrior(policy, normalizer=normalizer)
-        if source is None:
+        if method == "Octo":
             planner = OctoBaseline(prior=prior, horizon=horizon, generator=generator)
-        elif isinstance(source, tuple):  # (method, score): PiJEPA's or Default MPPI's search
-            method, scored_by = source
+        elif method == "Octo-WM":
+            planner = OctoWMBaseline(
+                score(scored_by, plan_cost), prior=prior, horizon=horizon, generator=generator
+            )
+        else:  # PiJEPA's or Default MPPI's search, over this score
             built, _ = build_methods(  # as the main job builds them, over this score
                 wm_env=score(scored_by, plan_cost, compiled=compile_rollout),
                 policy=policy,
@@ -184,10 +189,6 @@ def run(
                 names=(method,),
             )
             planner = built[method]
-        else:
-            planner = OctoWMBaseline(
-                score(source, plan_cost), prior=prior, horizon=horizon, generator=generator
-            )
         module = ClosedLoopPlanner(
             planner=planner,
             encoder=context.wm_encoder,
@@ -204,8 +205,8 @@ def run(
         )["method"]
         table.append(
             {
-                "method": _method_of(source),
-                "score": source[1] if isinstance(source, tuple) else source or "",
+                "method": method,
+                "score": scored_by,
                 "plan_cost": plan_cost or "",
                 "samples": n_pi,
                 "success_rate": float(result.success.float().mean()),
