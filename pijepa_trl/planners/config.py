@@ -89,6 +89,16 @@ class MPPIConfig:
     Gaussian. In NavWorld's closed loop half of the candidates from it followed walls more
     often and lost turns the policy alone solves (docs/results.md, "What limits planning",
     item 5), so the main job leaves it at 0."""
+    explore_min_sample_std: float = 0.0
+    """Explore only where the prior is unsure: a row draws the exploring candidates when its
+    prior's own samples (the policy's N_pi chunks, ``PriorOutput.samples``) spread by at
+    least this much (their population std, averaged over the plan's H x A entries, in
+    normalised action units); the other rows draw those E from the first Gaussian too, so
+    they plan as without exploring. Decided once per plan, from the prior alone (no
+    instruction, no cost). 0: every row explores. Needs a prior with at least two samples.
+    On NavWorld's tuning worlds the policy's samples spread by 0.03-0.15 on easy
+    behaviours and 0.13-0.48 on landmarks and walls (docs/results.md, "What limits
+    planning", item 5)."""
     explore_noise_beta: float = 2.0
     """Noise colour of the exploring candidates (Default MPPI's in the main job)."""
     explore_update: ExploreUpdate = "own"
@@ -132,6 +142,14 @@ class MPPIConfig:
             raise ValueError(
                 f"explore_fraction: expected a share 0 <= fraction < 1, "
                 f"found {self.explore_fraction!r}"
+            )
+        if not (
+            isinstance(self.explore_min_sample_std, (int, float))
+            and 0 <= self.explore_min_sample_std < math.inf
+        ):
+            raise ValueError(
+                f"explore_min_sample_std: expected a finite std >= 0, "
+                f"found {self.explore_min_sample_std!r}"
             )
         if self.explore_update not in EXPLORE_UPDATES:
             raise ValueError(

@@ -34,7 +34,8 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
        N_pi chunks) are scored once and join the candidates of every iteration,
        and so does, with ``config.keep_previous_plan``, :meth:`previous_plan`;
        with ``config.explore_fraction`` > 0 a second, exploring Gaussian starts at
-       Default MPPI's (mean 0, std ``std_max``);
+       Default MPPI's (mean 0, std ``std_max``), in every row or in the rows
+       :meth:`exploring_rows` picks;
     2. J times: :meth:`sample` N candidates ``clamp(mu + sigma * eps, -1, 1)``,
        :meth:`score` them (terminal latent distance to the goal),
        :meth:`elites` (top-K lowest costs and their weights
@@ -185,6 +186,23 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
             candidates = self.project(candidates).clamp(cfg.action_low, cfg.action_high)
         return candidates
 
+    def exploring_rows(self, prior: PriorOutput) -> torch.Tensor | None:
+        """(*B,) True for the rows that draw exploring candidates: those whose prior samples
+        spread by at least ``config.explore_min_sample_std`` (population std over the
+        samples, averaged over H x A); None when every row does (a gate of 0)."""
+        gate = self.config.explore_min_sample_std
+        if not gate:
+            return None
+        samples = prior.samples
+        if samples is None or samples.shape[-3] < 2:
+            found = "none" if samples is None else f"{samples.shape[-3]}"
+            raise ValueError(
+                "explore_min_sample_std: expected a prior with at least 2 samples per row "
+                f"(PolicyPrior's N_pi chunks) to measure their spread, found {found}"
+            )
+        spread = samples.std(-3, correction=0).mean((-1, -2))  # (*B,)
+        return spread >= gate
+
     def score(self, td: TensorDictBase, candidates: torch.Tensor) -> torch.Tensor:
         """Costs (*B, N) of candidates (*B, N, H, A); NaN and +inf become +inf."""
         batch = td.batch_size
@@ -270,6 +288,7 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
         if explore:
             explore_mean = torch.zeros_like(mean)
             explore_std = torch.full_like(std, self.config.std_max)
+            exploring = self.exploring_rows(prior)  # (*B,) or None: every row
         all_costs = []
         for _ in range(self.config.iterations):
             samples = self.sample(mean, std, self.config.num_samples - explore)  # (*B, N-E, H, A)
@@ -277,6 +296,9 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
                 explored = self.sample(
                     explore_mean, explore_std, explore, self.config.explore_noise_beta
                 )  # (*B, E, H, A)
+                if exploring is not None:  # the other rows draw these E around the prior too
+                    around_prior = self.sample(mean, std, explore)
+                    explored = torch.where(exploring[..., None, None, None], explored, around_prior)
                 samples = torch.cat((samples, explored), dim=-3)
             candidates = samples if kept is None else torch.cat((kept, samples), dim=-3)
             if kept_costs is None:  # every candidate is new; the kept ones join the first

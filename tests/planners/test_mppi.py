@@ -376,6 +376,66 @@ def test_exploring_gaussian_refines_on_its_own_elites_or_stays(fast_env, update)
         assert 0.7 < explored[-1] / explored[0] < 1.3
 
 
+class _SampledFarPrior(_FarPrior):
+    """_FarPrior with 4 samples per row around its mean: the first half of the rows agree
+    (spread 0), the others disagree (spread 0.5 in every entry)."""
+
+    def forward(self, td, *, horizon, action_dim, dtype, generator=None):
+        from pijepa_trl.planners.prior_base import PriorOutput
+
+        out = super().forward(td, horizon=horizon, action_dim=action_dim, dtype=dtype)
+        rows = td.batch_size[0]
+        offsets = torch.tensor([-0.5, 0.5, -0.5, 0.5], dtype=dtype)[:, None, None]  # (4, 1, 1)
+        unsure = (torch.arange(rows) >= rows // 2).to(dtype)[:, None, None, None]
+        samples = out.mean[:, None] + unsure * offsets  # (B, 4, H, A)
+        return PriorOutput(mean=out.mean, std=out.std, samples=samples)
+
+
+def test_exploring_only_where_the_prior_samples_disagree(fast_env):
+    """With a gate on the samples' spread, the rows whose samples agree plan as without
+    exploring (all N around the prior) and the others explore as without a gate."""
+    td = make_state(fast_env, (6,), goal_scale=0.02)
+    zero = fast_env.candidate_costs(td, torch.zeros(6, 1, 8, 2))[:, 0]
+    base = dict(selection="best", std_max=0.2, explore_fraction=0.5)
+    planner = PolicyPriorMPPIPlanner(
+        fast_env,
+        prior=_SampledFarPrior(),
+        config=MPPIConfig(**base, explore_min_sample_std=0.25),
+        generator=gen(),
+    )
+    out = planner(td.clone())
+    assert torch.equal(planner.exploring_rows(planner.init_distribution(td)), torch.arange(6) >= 3)
+    cost, costs = out[keys.PLAN_COST], out[keys.PLAN_COSTS]  # (6,), (6, J, 32)
+    assert (cost[:3] > 4 * zero[:3]).all()  # sure rows: stuck at the prior, as without exploring
+    assert (cost[3:] < 2 * zero[3:]).all()  # unsure rows: the exploring candidates found it
+    # the sure rows' last E candidates came from the prior's Gaussian: as costly as its others
+    sure = costs[:3]
+    assert (sure[..., 16:].amin(-1) > 4 * zero[:3, None]).all()
+    assert costs.shape == (6, 4, 32)
+    # the unsure rows' samples are clamped to [-1, 1] (0.4 and 1.0: spread 0.3): a gate above
+    # it lets no row explore; a gate of 0 lets every row explore (no mask at all)
+    for gate in (0.31, 0.0):
+        cfg = MPPIConfig(**base, explore_min_sample_std=gate)
+        plan = PolicyPriorMPPIPlanner(
+            fast_env, prior=_SampledFarPrior(), config=cfg, generator=gen()
+        )
+        rows = plan.exploring_rows(plan.init_distribution(td))
+        assert rows is None if gate == 0 else not rows.any()
+
+
+def test_exploring_gate_needs_prior_samples(fast_env):
+    td = make_state(fast_env, (2,))
+    cfg = MPPIConfig(explore_fraction=0.5, explore_min_sample_std=0.1)
+    with pytest.raises(ValueError, match="at least 2 samples per row"):
+        PolicyPriorMPPIPlanner(fast_env, prior=_FarPrior(), config=cfg, generator=gen())(td)
+    # without exploring the gate is never consulted
+    cfg = MPPIConfig(explore_min_sample_std=0.1)
+    PolicyPriorMPPIPlanner(fast_env, prior=_FarPrior(), config=cfg, generator=gen())(td)
+    for bad in (-0.1, float("inf"), float("nan"), "0.1"):
+        with pytest.raises(ValueError, match="explore_min_sample_std"):
+            MPPIConfig(explore_min_sample_std=bad)
+
+
 def test_exploring_gaussian_is_seeded_and_checked(fast_env):
     td = make_state(fast_env, (2,))
     cfg = MPPIConfig(explore_fraction=0.125)
