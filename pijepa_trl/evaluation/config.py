@@ -37,18 +37,31 @@ ENCODERS = {"navworld": "navworld", "dinov2": "dinov2_vits14", "vjepa2": "vjepa2
 #: candidates (TD-MPC2), let the policy's spread set the search width (sigma clamped to
 #: [0.01, 1] instead of [0.01, 0.05]), and sample only headings the robot can do.
 MAIN_JOB_MPPI = {"keep_prior_samples": True, "std_max": 1.0, "heading_on_circle": True}
-#: The closed loop's further departure, chosen on the same tuning worlds (README, "The
-#: main job's departures from the paper"; PiJEPA 0.729 -> 0.771 on 96 failing tasks):
-#: keep the previous control step's plan, one step on, among the candidates (MPC's warm
-#: start, beside the policy's samples).
-MAIN_JOB_CLOSED_LOOP_MPPI = {"keep_previous_plan": True}
+#: The closed loop's further departures, chosen on the same tuning worlds (README, "The
+#: main job's departures from the paper"): keep the previous control step's plan, one step
+#: on, among the candidates (MPC's warm start, beside the policy's samples; PiJEPA 0.729 ->
+#: 0.771 on 96 failing tasks), and where the policy's samples disagree (spread >= 0.15: walls
+#: and landmarks, never the easy behaviours there) draw half of each iteration's candidates
+#: from an exploring Gaussian that starts at Default MPPI's (0.971 -> 0.977 on 384 tasks,
+#: walls 0.60 / 0.71 -> 0.80 / 0.64, every easy behaviour still 1.00).
+MAIN_JOB_CLOSED_LOOP_MPPI = {
+    "keep_previous_plan": True,
+    "explore_fraction": 0.5,
+    "explore_min_sample_std": 0.15,
+}
 #: Default MPPI's own departures, chosen on the same tuning worlds (README, "The main job's
 #: departures from the paper"; ATE XY Final 0.453 -> 0.417 m with the noise, -> 0.396 m with
 #: the plan too, while PiJEPA was 0.205 m with white noise and 0.210 m with coloured): sampling
 #: noise correlated along the plan (iCEM), so that a search with no policy to start from tries
 #: smooth paths rather than jitter, and the plan returned as the weighted mean of 8 elites
-#: rather than one elite drawn from 4, which averages out the noise of a broad search.
-MAIN_JOB_DEFAULT_MPPI = {"noise_beta": 2.0, "selection": "mean", "num_elites": 8}
+#: rather than one elite drawn from 4, which averages out the noise of a broad search. It
+#: does not take the closed loop's exploring Gaussian: its own is that search already.
+MAIN_JOB_DEFAULT_MPPI = {
+    "noise_beta": 2.0,
+    "selection": "mean",
+    "num_elites": 8,
+    "explore_fraction": 0.0,
+}
 
 
 @dataclass

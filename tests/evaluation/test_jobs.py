@@ -334,8 +334,18 @@ def test_closed_loop_mppi_overrides_reach_the_closed_loop_planners_only(tmp_path
 
 def test_the_main_job_keeps_the_previous_plan_in_closed_loop_only():
     budget = Budget()
-    assert budget.closed_loop_mppi == {"keep_previous_plan": True}
+    assert budget.closed_loop_mppi == {
+        "keep_previous_plan": True,
+        "explore_fraction": 0.5,
+        "explore_min_sample_std": 0.15,
+    }
     assert "keep_previous_plan" not in budget.mppi
+    # the exploring Gaussian: PiJEPA's closed loop only, gated on the policy's spread;
+    # Default MPPI, even closed loop, keeps its single broad search
+    closed = budget.mppi_config(closed_loop=True)
+    assert (closed.explore_samples, closed.explore_min_sample_std) == (16, 0.15)
+    assert budget.mppi_config().explore_samples == 0
+    assert budget.mppi_config(closed_loop=True, default_mppi=True).explore_samples == 0
     with pytest.raises(
         ValueError, match=r"closed_loop_mppi: unknown MPPIConfig fields \['keep_prevous_plan'\]"
     ):
@@ -386,7 +396,12 @@ def test_default_mppi_overrides_reach_default_mppi_only(tmp_path):
 
 def test_the_main_jobs_default_mppi_departures_reach_default_mppi_only():
     budget = Budget()
-    assert budget.default_mppi == {"noise_beta": 2.0, "selection": "mean", "num_elites": 8}
+    assert budget.default_mppi == {
+        "noise_beta": 2.0,
+        "selection": "mean",
+        "num_elites": 8,
+        "explore_fraction": 0.0,
+    }
     pijepa, default = budget.mppi_config(), budget.mppi_config(default_mppi=True)
     assert (pijepa.noise_beta, pijepa.selection, pijepa.num_elites) == (0.0, "sample", 4)
     assert (default.noise_beta, default.selection, default.num_elites) == (2.0, "mean", 8)

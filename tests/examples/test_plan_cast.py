@@ -92,7 +92,10 @@ def test_plan_cast_smoke_then_cached(tmp_path):
         "- open and closed loop: `iterations` 2 (paper: 4), `num_samples` 8 (paper: 32)"
         in results_md
     )
-    assert "- closed loop only: `keep_previous_plan` True (paper: False)" in results_md
+    assert (
+        "- closed loop only: `explore_fraction` 0.5 (paper: 0.0), `explore_min_sample_std` 0.15 "
+        "(paper: 0.0), `keep_previous_plan` True (paper: False)" in results_md
+    )
     assert "## Policy settings\n\nOcto's objective (epsilon prediction" in results_md
     assert "How the failed tasks missed" in results_md
     # Second run: data, features and checkpoints come from the cache.
