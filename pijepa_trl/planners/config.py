@@ -88,7 +88,8 @@ class MPPIConfig:
     the first and for the plan), with "fixed" it stays at its start. 0 (the paper): one
     Gaussian. In NavWorld's closed loop half of the candidates from it followed walls more
     often and lost turns the policy alone solves (docs/results.md, "What limits planning",
-    item 5), so the main job leaves it at 0."""
+    item 5), so the main job's closed loop uses it only where the policy's samples disagree
+    (``explore_min_sample_std``)."""
     explore_min_sample_std: float = 0.0
     """Explore only where the prior is unsure: a row draws the exploring candidates when its
     prior's own samples (the policy's N_pi chunks, ``PriorOutput.samples``) spread by at
