@@ -41,6 +41,7 @@ PLAN_COSTS = (PLANNER, "costs")  # (..., J, N) cost of every candidate
 PLAN_COST = (PLANNER, "cost")  # (...,) cost of the selected plan
 PRIOR_MEAN = (PLANNER, "prior_mean")  # (..., H, A) initial sampling mean (from the prior)
 PRIOR_STD = (PLANNER, "prior_std")  # (..., H, A) initial sampling std, after clamping
+PLAN_EXPLORED = (PLANNER, "explored")  # (...,) bool: the plan drew exploring candidates
 
 # torchrl's InitTracker flag: True on the first step of an episode
 IS_INIT = "is_init"

@@ -10,7 +10,8 @@ afterwards (:mod:`pijepa_trl.evaluation.pooled`) without re-running anything:
   :data:`pijepa_trl.metrics.ERROR_KEYS`;
 * ``closed_loop_tasks.csv``: one row per method x task of the closed loop,
   with the task's behaviour, success (0/1), final distance (m), steps, and its
-  closest approach to the goal (m) with the heading error there (deg).
+  closest approach to the goal (m) with the heading error there (deg), and for a
+  method that explores the share of its steps that did (blank otherwise).
 
 Floats are written with 9 significant digits, enough to read float32 back exactly;
 the readers return float32, so statistics on what they read equal the run's own.
@@ -34,7 +35,7 @@ CLOSED_LOOP_CASES = "closed_loop_tasks.csv"
 OPEN_LOOP_COLUMNS = ("method", "window", "seed", "behaviour", *ERROR_KEYS)
 CLOSED_LOOP_COLUMNS = ("method", "task", "behaviour", "success", "final_distance", "steps")
 #: Written by this version, read when present (files of earlier runs lack them).
-CLOSED_LOOP_OPTIONAL = ("closest_distance", "closest_heading_deg")
+CLOSED_LOOP_OPTIONAL = ("closest_distance", "closest_heading_deg", "explored_share")
 
 
 def _exact(x: float) -> str:

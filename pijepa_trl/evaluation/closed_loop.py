@@ -46,6 +46,9 @@ class ClosedLoopResult:
     through, its start first (NaN after the task ended), ``references`` (E, H + 1, 3) the
     expert's poses from the start to the goal, and ``world_seeds`` (E,) the NavWorld world
     of each task (``make_world(seed)``). None for results read back from before they existed.
+
+    ``explored_share`` (E,): the share of each task's steps whose plan drew exploring
+    candidates (``keys.PLAN_EXPLORED``; None for methods that do not explore).
     """
 
     success: torch.Tensor
@@ -59,9 +62,11 @@ class ClosedLoopResult:
     paths: torch.Tensor | None = None
     references: torch.Tensor | None = None
     world_seeds: torch.Tensor | None = None
+    explored_share: torch.Tensor | None = None
 
     def by_behaviour(self) -> dict[str, dict[str, float]]:
-        """Tasks and success rate per behaviour (empty without behaviours)."""
+        """Tasks and success rate per behaviour (empty without behaviours), and the mean
+        share of steps that explored when the method explores."""
         out = {}
         for name in sorted(set(self.behaviour or ())):
             mask = torch.tensor([b == name for b in self.behaviour])
@@ -69,6 +74,8 @@ class ClosedLoopResult:
                 "tasks": int(mask.sum()),
                 "success_rate": float(self.success[mask].float().mean()),
             }
+            if self.explored_share is not None:
+                out[name]["explored_share"] = float(self.explored_share[mask].mean())
         return out
 
     def summary(self, *, generator: torch.Generator | None = None) -> dict[str, float]:
@@ -84,6 +91,11 @@ class ClosedLoopResult:
             "final_distance_high": dist_hi,
             "mean_steps": float(self.steps.float().mean()),
             "episodes": int(self.success.numel()),
+            **(
+                {}
+                if self.explored_share is None
+                else {"explored_share": float(self.explored_share.mean())}
+            ),
         }
 
 
@@ -106,12 +118,17 @@ def first_episode_outcome(rollout) -> ClosedLoopResult:
     result = ClosedLoopResult(
         success=success.bool(), final_distance=distances[rows, first].float(), steps=first + 1
     )
+    # the task's own steps only: those after its first done belong to a re-drawn task
+    steps = torch.arange(done.shape[1])
+    own_steps = steps <= first[:, None]  # (B, T)
+    explored = rollout.get(keys.PLAN_EXPLORED, None)
+    if explored is not None:
+        explored = explored.reshape(done.shape).float()  # (B, T)
+        result.explored_share = (explored * own_steps).sum(-1) / own_steps.sum(-1)
     nxt = rollout.get(keys.NEXT)
     present = nxt.keys()  # a TensorDict has no `in` of its own
     if keys.POSE in present and keys.GOAL_POSE in present:
-        # the task's own steps only: those after its first done belong to a re-drawn task
-        steps = torch.arange(done.shape[1])
-        own = torch.where(steps <= first[:, None], distances.float(), torch.inf)  # (B, T)
+        own = torch.where(own_steps, distances.float(), torch.inf)  # (B, T)
         closest = own.argmin(-1)  # (B,)
         yaw = nxt.get(keys.POSE)[rows, closest, 2] - nxt.get(keys.GOAL_POSE)[rows, closest, 2]
         result.closest_distance = own[rows, closest]
@@ -120,7 +137,7 @@ def first_episode_outcome(rollout) -> ClosedLoopResult:
         if keys.POSE in root:
             start = rollout.get(keys.POSE)[:, :1]  # (B, 1, 3) before the first action
             driven = nxt.get(keys.POSE).float()  # (B, T, 3)
-            driven = driven.masked_fill((steps > first[:, None])[..., None], float("nan"))
+            driven = driven.masked_fill(~own_steps[..., None], float("nan"))
             result.paths = torch.cat((start.float(), driven), dim=1)  # (B, T + 1, 3)
     return result
 
@@ -216,13 +233,15 @@ def join_outcomes(outcomes: list[ClosedLoopResult]) -> ClosedLoopResult:
         paths=joined("paths"),
         references=joined("references"),
         world_seeds=joined("world_seeds"),
+        explored_share=joined("explored_share"),
         success_radius=outcomes[0].success_radius if outcomes else None,
         success_heading_deg=outcomes[0].success_heading_deg if outcomes else None,
     )
 
 
 def closed_loop_behaviour_table(by_behaviour: Mapping[str, Mapping[str, Mapping]]) -> str:
-    """Markdown: success rate per behaviour (rows) and method (columns), on the same tasks.
+    """Markdown: success rate per behaviour (rows) and method (columns), on the same tasks,
+    then for each method that explores the share of its steps that did.
 
     ``by_behaviour``: ``{method: ClosedLoopResult.by_behaviour()}``.
     """
@@ -231,13 +250,18 @@ def closed_loop_behaviour_table(by_behaviour: Mapping[str, Mapping[str, Mapping]
         return ""
     names = list(with_behaviour)
     first = with_behaviour[names[0]]
+    explorers = [
+        n for n in names if any("explored_share" in row for row in with_behaviour[n].values())
+    ]
+    columns = [(n, "success_rate") for n in names] + [(n, "explored_share") for n in explorers]
+    headers = names + [f"{n}: steps exploring" for n in explorers]
     lines = [
-        "| Behaviour | tasks | " + " | ".join(names) + " |",
-        "|---|---|" + "---|" * len(names),
+        "| Behaviour | tasks | " + " | ".join(headers) + " |",
+        "|---|---|" + "---|" * len(headers),
     ]
     for behaviour, row in first.items():
-        rates = [with_behaviour[n].get(behaviour, {}).get("success_rate") for n in names]
-        cells = " | ".join("" if r is None else f"{r:.2f}" for r in rates)
+        values = [with_behaviour[n].get(behaviour, {}).get(key) for n, key in columns]
+        cells = " | ".join("" if v is None else f"{v:.2f}" for v in values)
         lines.append(f"| {behaviour} | {row['tasks']} | {cells} |")
     return "\n".join(lines) + "\n"
 

@@ -165,7 +165,14 @@ def write_reports(
             ]
         table = closed_loop_behaviour_table(extra.get("closed_loop_by_behaviour", {}))
         if table:
-            md += ["\nSuccess rate per behaviour of the task:\n\n" + table]
+            explores = "steps exploring" in table.splitlines()[0]
+            note = (
+                " (and, for a planner with an exploring Gaussian, the share of its steps whose "
+                "plan drew from it: where the policy's samples disagree)"
+                if explores
+                else ""
+            )
+            md += [f"\nSuccess rate per behaviour of the task{note}:\n\n" + table]
         table = failure_table(extra.get("closed_loop_failures", {}))
         if table:
             plot_closest_approaches(out / MISSES_FIGURE, closed_loop_results)

@@ -98,11 +98,14 @@ def csv_rows(
 
 
 def write_csv(path: str | os.PathLike, rows: Sequence[Mapping[str, object]]) -> None:
-    """Write dict rows (same keys) to ``path`` as CSV, atomically."""
+    """Write dict rows to ``path`` as CSV, atomically: the columns are every row's keys in
+    the order first seen, blank in the rows without them (e.g. a diagnostic only some
+    methods have)."""
     if not rows:
         raise ValueError("write_csv: expected at least one row, found none")
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    columns = list(dict.fromkeys(k for row in rows for k in row))
+    writer = csv.DictWriter(buf, fieldnames=columns, restval="")
     writer.writeheader()
     for row in rows:
         writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})

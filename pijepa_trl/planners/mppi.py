@@ -50,7 +50,8 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
     ``keys.PLAN`` (*B, H, *S), ``keys.PLAN_MEAN``, ``keys.PLAN_STD``,
     ``keys.PLAN_COSTS`` (*B, J, N) (M + N with M kept candidates, first; the E
     exploring ones last), ``keys.PLAN_COST`` (*B,),
-    ``keys.PRIOR_MEAN`` and ``keys.PRIOR_STD`` (*B, H, *S).
+    ``keys.PRIOR_MEAN`` and ``keys.PRIOR_STD`` (*B, H, *S), and with an exploring
+    Gaussian ``keys.PLAN_EXPLORED`` (*B,): the rows that drew from it.
 
     ``td`` may be an observation rather than an env state: when it lacks some of
     the env's state keys (e.g. ``JEPAWorldModelEnv``'s KV cache), the state is
@@ -324,4 +325,7 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
             prior_mean=prior.mean,
             prior_std=prior.std,
         )
+        if explore:
+            rows = torch.ones(batch, dtype=torch.bool, device=mean.device)
+            td.set(keys.PLAN_EXPLORED, rows if exploring is None else exploring)
         return plan.select(-2, 0).reshape(*batch, *self.action_shape)

@@ -10,6 +10,7 @@ from pijepa_trl.evaluation.closed_loop import (
     failure_summary,
     failure_table,
     first_episode_outcome,
+    join_outcomes,
     run_closed_loop,
 )
 from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig
@@ -166,7 +167,7 @@ def test_every_round_gives_every_method_the_same_tasks():
         torch.testing.assert_close(a, b)
 
 
-def _rollout(distances, yaw, goal_yaw, done):
+def _rollout(distances, yaw, goal_yaw, done, explored=None):
     """A (B, T) rollout TensorDict with what first_episode_outcome reads."""
     from tensordict import TensorDict
 
@@ -185,7 +186,10 @@ def _rollout(distances, yaw, goal_yaw, done):
         },
         [B, T],
     )
-    return TensorDict({keys.NEXT: nxt}, [B, T])
+    root = TensorDict({keys.NEXT: nxt}, [B, T])
+    if explored is not None:
+        root.set(keys.PLAN_EXPLORED, explored)
+    return root
 
 
 def test_the_closest_approach_counts_only_the_first_tasks_steps():
@@ -200,6 +204,36 @@ def test_the_closest_approach_counts_only_the_first_tasks_steps():
     expected = torch.rad2deg(torch.tensor([0.3, 2 * torch.pi - 6.0]))
     assert torch.allclose(out.closest_heading_deg, expected, atol=1e-4)
     assert out.final_distance.tolist() == [0.800000011920929, 0.6000000238418579]
+
+
+def test_the_share_of_exploring_steps_counts_only_the_first_tasks_steps():
+    distances = torch.ones(2, 5)
+    done = torch.tensor([[False, False, True, False, True], [False, False, False, False, True]])
+    explored = torch.tensor([[True, False, False, True, True], [True, True, False, True, False]])
+    zeros = torch.zeros(2, 5)
+    out = first_episode_outcome(_rollout(distances, zeros, zeros, done, explored))
+    # env 0: 1 of its 3 own steps (the re-drawn task's 2 exploring steps do not count)
+    assert torch.allclose(out.explored_share, torch.tensor([1 / 3, 3 / 5]))
+    assert first_episode_outcome(_rollout(distances, zeros, zeros, done)).explored_share is None
+    out.behaviour = ["follow_wall_left", "forward"]
+    rows = out.by_behaviour()
+    assert rows["forward"]["explored_share"] == pytest.approx(0.6)
+    assert out.summary()["explored_share"] == pytest.approx((1 / 3 + 3 / 5) / 2)
+    octo = ClosedLoopResult(
+        success=out.success,
+        final_distance=out.final_distance,
+        steps=out.steps,
+        behaviour=out.behaviour,
+    )
+    assert "explored_share" not in octo.summary()
+    table = closed_loop_behaviour_table({"Octo": octo.by_behaviour(), "PiJEPA": rows})
+    assert (
+        table.splitlines()[0] == "| Behaviour | tasks | Octo | PiJEPA | PiJEPA: steps exploring |"
+    )
+    assert "| forward | 1 | 0.00 | 0.00 | 0.60 |" in table
+    joined = join_outcomes([out, out])
+    assert joined.explored_share.tolist() == out.explored_share.tolist() * 2
+    assert join_outcomes([out, octo]).explored_share is None
 
 
 def test_failure_bands_follow_the_radius_and_skip_results_without_them():

@@ -78,6 +78,8 @@ def test_closed_loop_cases_round_trip_exactly(tmp_path):
     for r in results.values():
         r.closest_distance = torch.rand(9, generator=g)
         r.closest_heading_deg = 180 * torch.rand(9, generator=g)
+    explorer = next(iter(results.values()))  # one method explores, the other does not
+    explorer.explored_share = torch.rand(9, generator=g)
     write_closed_loop_cases(tmp_path / CLOSED_LOOP_CASES, results)
     back = read_closed_loop_cases(tmp_path / CLOSED_LOOP_CASES)
     for method, r in results.items():
@@ -87,6 +89,10 @@ def test_closed_loop_cases_round_trip_exactly(tmp_path):
         assert back[method].behaviour == r.behaviour
         assert torch.equal(back[method].closest_distance, r.closest_distance)
         assert torch.equal(back[method].closest_heading_deg, r.closest_heading_deg)
+        if r is explorer:
+            assert torch.equal(back[method].explored_share, r.explored_share)
+        else:
+            assert back[method].explored_share is None
 
 
 def test_closed_loop_cases_without_closest_approaches_read_back_without_them(tmp_path):

@@ -359,6 +359,9 @@ def test_exploring_gaussian_finds_what_a_confident_prior_misses(fast_env):
     assert (explored < stuck).all() and (explored < 2 * zero).all()
     # the same number of candidates per iteration: E of the N, not beside them
     assert plans[16][keys.PLAN_COSTS].shape == plans[0][keys.PLAN_COSTS].shape == (6, 4, 32)
+    # without a gate every row explores; without exploring there is no such diagnostic
+    assert plans[16][keys.PLAN_EXPLORED].tolist() == [True] * 6
+    assert keys.PLAN_EXPLORED not in plans[0].keys(include_nested=True)
 
 
 @pytest.mark.parametrize("update", ["own", "fixed"])
@@ -405,6 +408,7 @@ def test_exploring_only_where_the_prior_samples_disagree(fast_env):
     )
     out = planner(td.clone())
     assert torch.equal(planner.exploring_rows(planner.init_distribution(td)), torch.arange(6) >= 3)
+    assert torch.equal(out[keys.PLAN_EXPLORED], torch.arange(6) >= 3)  # the diagnostic says so
     cost, costs = out[keys.PLAN_COST], out[keys.PLAN_COSTS]  # (6,), (6, J, 32)
     assert (cost[:3] > 4 * zero[:3]).all()  # sure rows: stuck at the prior, as without exploring
     assert (cost[3:] < 2 * zero[3:]).all()  # unsure rows: the exploring candidates found it
