@@ -240,6 +240,26 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def check_exploring_gate(a: argparse.Namespace, budget) -> None:
+    """Raise ValueError where a row's planner would gate its exploring candidates on the
+    spread of prior samples it does not have (PiJEPA with N_pi = 1, Default MPPI)."""
+    if a.closed_loop_mppi is not None:
+        budget = dataclasses.replace(budget, closed_loop_mppi=a.closed_loop_mppi)
+    closed = budget.mppi_config(closed_loop=True)
+    gate = closed.explore_min_sample_std if closed.explore_samples else 0.0
+    if a.pijepa is not None and gate and min(a.samples) < 2:
+        raise ValueError(
+            f"--samples: PiJEPA's closed loop explores where its N_pi samples disagree "
+            f"(explore_min_sample_std {gate}), which needs N_pi >= 2, found {min(a.samples)}"
+        )
+    default = budget.mppi_config(closed_loop=True, default_mppi=True)
+    if a.default_mppi and default.explore_samples and default.explore_min_sample_std:
+        raise ValueError(
+            "--default-mppi: Default MPPI has no policy samples to gate exploring on; expected "
+            "the run's default_mppi to set explore_fraction 0"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -292,6 +312,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--closed-loop-mppi: expected a JSON object, found {a.closed_loop_mppi!r}")
     if not (out / "summary.json").is_file():
         p.error(f"{out} holds no finished run: run examples/plan_cast.py --out {out} first")
+    try:
+        check_exploring_gate(a, PlanCastConfig.from_run(out).budget)
+    except ValueError as err:
+        p.error(str(err))
     torch.set_num_threads(a.threads)
     result = run(
         out,

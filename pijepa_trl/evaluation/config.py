@@ -170,7 +170,19 @@ class Budget:
                 raise ValueError(
                     f"{name}: unknown MPPIConfig fields {unknown}; expected some of {sorted(fields)}"
                 )
-        self.mppi_config(closed_loop=True, default_mppi=True)  # checks the values
+        default_closed = self.mppi_config(closed_loop=True, default_mppi=True)  # checks values
+        if (
+            "MPPI" in self.closed_loop_methods
+            and default_closed.explore_samples
+            and default_closed.explore_min_sample_std
+        ):
+            raise ValueError(
+                "default_mppi: Default MPPI, driven closed loop, would gate its exploring "
+                "candidates on the spread of prior samples it does not have "
+                f"(explore_min_sample_std {default_closed.explore_min_sample_std} from "
+                "closed_loop_mppi); expected explore_fraction 0 or explore_min_sample_std 0 "
+                "in default_mppi"
+            )
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")
         self.seeds = tuple(int(s) for s in self.seeds)

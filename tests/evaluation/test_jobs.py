@@ -346,6 +346,11 @@ def test_the_main_job_keeps_the_previous_plan_in_closed_loop_only():
     assert (closed.explore_samples, closed.explore_min_sample_std) == (16, 0.15)
     assert budget.mppi_config().explore_samples == 0
     assert budget.mppi_config(closed_loop=True, default_mppi=True).explore_samples == 0
+    # Default MPPI has no samples to gate on: refused before any work when it would
+    Budget(closed_loop_methods=("Octo", "MPPI"))  # the default keeps it out of the search
+    with pytest.raises(ValueError, match="default_mppi: Default MPPI, driven closed loop"):
+        Budget(closed_loop_methods=("Octo", "MPPI"), default_mppi={})
+    Budget(default_mppi={})  # not driven closed loop: nothing to refuse
     with pytest.raises(
         ValueError, match=r"closed_loop_mppi: unknown MPPIConfig fields \['keep_prevous_plan'\]"
     ):

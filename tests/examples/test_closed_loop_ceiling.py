@@ -52,3 +52,29 @@ def test_true_pose_score_is_the_success_test_at_the_last_or_the_best_step():
     # standing still is 3 steps short at every step
     assert math.isclose(float(costs["min"][1]), 3 * step / radius, rel_tol=1e-4)
     assert math.isclose(float(costs["terminal"][1]), float(costs["min"][1]), rel_tol=1e-6)
+
+
+def test_rows_that_cannot_gate_their_exploring_candidates_are_refused_up_front():
+    """PiJEPA with one policy sample, or Default MPPI (no samples), under a gated exploring
+    search: refused before any task runs."""
+    import argparse
+
+    import pytest
+
+    from pijepa_trl.evaluation.config import Budget
+
+    check = _example().check_exploring_gate
+
+    def args(**kw):
+        base = dict(closed_loop_mppi=None, pijepa=[], samples=[4], default_mppi=())
+        return argparse.Namespace(**{**base, **kw})
+
+    gated = Budget()  # the main job's closed loop gates; its Default MPPI does not explore
+    check(args(), gated)
+    check(args(default_mppi=("world model",)), gated)
+    with pytest.raises(ValueError, match="needs N_pi >= 2, found 1"):
+        check(args(samples=[1, 4]), gated)
+    check(args(samples=[1], pijepa=None), gated)  # no PiJEPA row: N_pi 1 is fine
+    check(args(samples=[1], closed_loop_mppi={"keep_previous_plan": True}), gated)  # no gate
+    with pytest.raises(ValueError, match="--default-mppi: Default MPPI has no policy samples"):
+        check(args(default_mppi=("world model",)), Budget(default_mppi={}))
