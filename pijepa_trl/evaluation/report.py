@@ -163,12 +163,15 @@ def write_reports(
                 "each method, paired 95% bootstrap interval:\n\n"
                 + paired_closed_loop_table(extra["closed_loop_paired"], PAIRED_REFERENCE)
             ]
-        table = closed_loop_behaviour_table(extra.get("closed_loop_by_behaviour", {}))
+        by_behaviour = extra.get("closed_loop_by_behaviour", {})
+        table = closed_loop_behaviour_table(by_behaviour)
         if table:
-            explores = "steps exploring" in table.splitlines()[0]
+            explores = any(
+                "explored_share" in row for rows in by_behaviour.values() for row in rows.values()
+            )
             note = (
                 " (and, for a planner with an exploring Gaussian, the share of its steps whose "
-                "plan drew from it: where the policy's samples disagree)"
+                "plan drew from it)"
                 if explores
                 else ""
             )

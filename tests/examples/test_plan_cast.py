@@ -98,6 +98,13 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     )
     assert "## Policy settings\n\nOcto's objective (epsilon prediction" in results_md
     assert "How the failed tasks missed" in results_md
+    # the gated exploring search of PiJEPA's closed loop says where it explored
+    assert "| Behaviour | tasks | Octo | MPPI | Octo-WM | PiJEPA | PiJEPA: steps exploring |" in (
+        results_md
+    )
+    summary = json.loads((out / "summary.json").read_text())
+    assert 0 <= summary["closed_loop"]["PiJEPA"]["explored_share"] <= 1
+    assert "explored_share" not in summary["closed_loop"]["Octo"]
     # Second run: data, features and checkpoints come from the cache.
     stamp = (out / "world_model" / "checkpoint.pt").stat().st_mtime_ns
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
