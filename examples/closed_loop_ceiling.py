@@ -246,14 +246,13 @@ def check_exploring_gate(a: argparse.Namespace, budget) -> None:
     if a.closed_loop_mppi is not None:
         budget = dataclasses.replace(budget, closed_loop_mppi=a.closed_loop_mppi)
     closed = budget.mppi_config(closed_loop=True)
-    gate = closed.explore_min_sample_std if closed.explore_samples else 0.0
-    if a.pijepa is not None and gate and min(a.samples) < 2:
+    if a.pijepa is not None and closed.gates_exploring and min(a.samples) < 2:
         raise ValueError(
             f"--samples: PiJEPA's closed loop explores where its N_pi samples disagree "
-            f"(explore_min_sample_std {gate}), which needs N_pi >= 2, found {min(a.samples)}"
+            f"(explore_min_sample_std {closed.explore_min_sample_std}), which needs N_pi >= 2, "
+            f"found {min(a.samples)}"
         )
-    default = budget.mppi_config(closed_loop=True, default_mppi=True)
-    if a.default_mppi and default.explore_samples and default.explore_min_sample_std:
+    if a.default_mppi and budget.mppi_config(closed_loop=True, default_mppi=True).gates_exploring:
         raise ValueError(
             "--default-mppi: Default MPPI has no policy samples to gate exploring on; expected "
             "the run's default_mppi to set explore_fraction 0"

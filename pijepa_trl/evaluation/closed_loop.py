@@ -239,6 +239,14 @@ def join_outcomes(outcomes: list[ClosedLoopResult]) -> ClosedLoopResult:
     )
 
 
+def exploring_methods(by_behaviour: Mapping[str, Mapping[str, Mapping]]) -> list[str]:
+    """The methods of ``{method: ClosedLoopResult.by_behaviour()}`` that report an
+    exploring share."""
+    return [
+        n for n, rows in by_behaviour.items() if any("explored_share" in r for r in rows.values())
+    ]
+
+
 def closed_loop_behaviour_table(by_behaviour: Mapping[str, Mapping[str, Mapping]]) -> str:
     """Markdown: success rate per behaviour (rows) and method (columns), on the same tasks,
     then for each method that explores the share of its steps that did.
@@ -250,9 +258,7 @@ def closed_loop_behaviour_table(by_behaviour: Mapping[str, Mapping[str, Mapping]
         return ""
     names = list(with_behaviour)
     first = with_behaviour[names[0]]
-    explorers = [
-        n for n in names if any("explored_share" in row for row in with_behaviour[n].values())
-    ]
+    explorers = exploring_methods(with_behaviour)
     columns = [(n, "success_rate") for n in names] + [(n, "explored_share") for n in explorers]
     headers = names + [f"{n}: steps exploring" for n in explorers]
     lines = [

@@ -132,6 +132,19 @@ class Budget:
         }
         return MPPIConfig(**merged)
 
+    def check_default_mppi_closed_loop(self) -> None:
+        """Raise ValueError if Default MPPI, driven closed loop, would gate exploring
+        candidates on the spread of prior samples it does not have."""
+        config = self.mppi_config(closed_loop=True, default_mppi=True)
+        if config.gates_exploring:
+            raise ValueError(
+                "default_mppi: Default MPPI, driven closed loop, would gate its exploring "
+                "candidates on the spread of prior samples it does not have "
+                f"(explore_min_sample_std {config.explore_min_sample_std} from "
+                "closed_loop_mppi); expected explore_fraction 0 or explore_min_sample_std 0 "
+                "in default_mppi"
+            )
+
     def __post_init__(self) -> None:
         for name in (
             "episodes",
@@ -170,19 +183,9 @@ class Budget:
                 raise ValueError(
                     f"{name}: unknown MPPIConfig fields {unknown}; expected some of {sorted(fields)}"
                 )
-        default_closed = self.mppi_config(closed_loop=True, default_mppi=True)  # checks values
-        if (
-            "MPPI" in self.closed_loop_methods
-            and default_closed.explore_samples
-            and default_closed.explore_min_sample_std
-        ):
-            raise ValueError(
-                "default_mppi: Default MPPI, driven closed loop, would gate its exploring "
-                "candidates on the spread of prior samples it does not have "
-                f"(explore_min_sample_std {default_closed.explore_min_sample_std} from "
-                "closed_loop_mppi); expected explore_fraction 0 or explore_min_sample_std 0 "
-                "in default_mppi"
-            )
+        self.mppi_config(closed_loop=True, default_mppi=True)  # checks the values
+        if "MPPI" in self.closed_loop_methods:
+            self.check_default_mppi_closed_loop()
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")
         self.seeds = tuple(int(s) for s in self.seeds)

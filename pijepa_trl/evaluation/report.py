@@ -20,6 +20,7 @@ from pijepa_trl.evaluation.closed_loop import (
     ClosedLoopResult,
     closed_loop_behaviour_table,
     closed_loop_table,
+    exploring_methods,
     failure_table,
     paired_closed_loop_table,
 )
@@ -166,13 +167,10 @@ def write_reports(
         by_behaviour = extra.get("closed_loop_by_behaviour", {})
         table = closed_loop_behaviour_table(by_behaviour)
         if table:
-            explores = any(
-                "explored_share" in row for rows in by_behaviour.values() for row in rows.values()
-            )
             note = (
                 " (and, for a planner with an exploring Gaussian, the share of its steps whose "
                 "plan drew from it)"
-                if explores
+                if exploring_methods(by_behaviour)
                 else ""
             )
             md += [f"\nSuccess rate per behaviour of the task{note}:\n\n" + table]

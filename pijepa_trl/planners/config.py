@@ -163,3 +163,9 @@ class MPPIConfig:
     def explore_samples(self) -> int:
         """E: how many of the N candidates of an iteration the exploring Gaussian draws."""
         return int(self.explore_fraction * self.num_samples)
+
+    @property
+    def gates_exploring(self) -> bool:
+        """Whether some candidates explore and only where the prior's samples disagree (the
+        planner then needs a prior with at least two samples per row)."""
+        return bool(self.explore_samples and self.explore_min_sample_std)

@@ -191,8 +191,7 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
         """(*B,) True for the rows that draw exploring candidates: those whose prior samples
         spread by at least ``config.explore_min_sample_std`` (population std over the
         samples, averaged over H x A); None when every row does (a gate of 0)."""
-        gate = self.config.explore_min_sample_std
-        if not gate:
+        if not self.config.gates_exploring:
             return None
         samples = prior.samples
         if samples is None or samples.shape[-3] < 2:
@@ -202,7 +201,7 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
                 f"(PolicyPrior's N_pi chunks) to measure their spread, found {found}"
             )
         spread = samples.std(-3, correction=0).mean((-1, -2))  # (*B,)
-        return spread >= gate
+        return spread >= self.config.explore_min_sample_std
 
     def score(self, td: TensorDictBase, candidates: torch.Tensor) -> torch.Tensor:
         """Costs (*B, N) of candidates (*B, N, H, A); NaN and +inf become +inf."""
