@@ -43,11 +43,15 @@ MAIN_JOB_MPPI = {"keep_prior_samples": True, "std_max": 1.0, "heading_on_circle"
 #: 0.771 on 96 failing tasks), and where the policy's samples disagree (spread >= 0.15: walls
 #: and landmarks, never the easy behaviours there) draw half of each iteration's candidates
 #: from an exploring Gaussian that starts at Default MPPI's (0.971 -> 0.977 on 384 tasks,
-#: walls 0.60 / 0.71 -> 0.80 / 0.64, every easy behaviour still 1.00).
+#: walls 0.60 / 0.71 -> 0.80 / 0.64, every easy behaviour still 1.00); and execute the
+#: lowest-cost candidate instead of drawing one of the K elites, which at the paper's
+#: temperature are drawn uniformly (w_k 0.25-0.26 each in 512 closed-loop plans; 0.977 ->
+#: 0.982 on the 384 tasks, 0.631 -> 0.663 on 160 wall tasks).
 MAIN_JOB_CLOSED_LOOP_MPPI = {
     "keep_previous_plan": True,
     "explore_fraction": 0.5,
     "explore_min_sample_std": 0.15,
+    "selection": "best",
 }
 #: Default MPPI's own departures, chosen on the same tuning worlds (README, "The main job's
 #: departures from the paper"; ATE XY Final 0.453 -> 0.417 m with the noise, -> 0.396 m with

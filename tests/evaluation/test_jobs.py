@@ -338,8 +338,10 @@ def test_the_main_job_keeps_the_previous_plan_in_closed_loop_only():
         "keep_previous_plan": True,
         "explore_fraction": 0.5,
         "explore_min_sample_std": 0.15,
+        "selection": "best",
     }
     assert "keep_previous_plan" not in budget.mppi
+    assert budget.mppi_config().selection == "sample"  # the open loop draws, as the paper
     # the exploring Gaussian: PiJEPA's closed loop only, gated on the policy's spread;
     # Default MPPI, even closed loop, keeps its single broad search
     closed = budget.mppi_config(closed_loop=True)
@@ -410,8 +412,10 @@ def test_the_main_jobs_default_mppi_departures_reach_default_mppi_only():
     pijepa, default = budget.mppi_config(), budget.mppi_config(default_mppi=True)
     assert (pijepa.noise_beta, pijepa.selection, pijepa.num_elites) == (0.0, "sample", 4)
     assert (default.noise_beta, default.selection, default.num_elites) == (2.0, "mean", 8)
-    closed = budget.mppi_config(closed_loop=True)
-    assert (closed.noise_beta, closed.selection, closed.num_elites) == (0.0, "sample", 4)
+    closed = budget.mppi_config(closed_loop=True)  # PiJEPA's closed loop takes the best
+    assert (closed.noise_beta, closed.selection, closed.num_elites) == (0.0, "best", 4)
+    closed_default = budget.mppi_config(closed_loop=True, default_mppi=True)
+    assert closed_default.selection == "mean"  # Default MPPI's own choice wins over it
     assert budget.mppi_config(default_mppi=True).std_max == budget.mppi_config().std_max
     with pytest.raises(ValueError, match=r"default_mppi: unknown MPPIConfig fields \['beta'\]"):
         Budget(default_mppi={"beta": 2.0})

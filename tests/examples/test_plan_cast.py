@@ -94,7 +94,8 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     )
     assert (
         "- closed loop only: `explore_fraction` 0.5 (paper: 0.0), `explore_min_sample_std` 0.15 "
-        "(paper: 0.0), `keep_previous_plan` True (paper: False)" in results_md
+        "(paper: 0.0), `keep_previous_plan` True (paper: False), `selection` best (paper: sample)"
+        in results_md
     )
     assert "## Policy settings\n\nOcto's objective (epsilon prediction" in results_md
     assert "How the failed tasks missed" in results_md
