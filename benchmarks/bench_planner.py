@@ -239,15 +239,25 @@ def build(args: argparse.Namespace):
     return env, policy, wm_norm, (n, d, text_dim, text_tokens)
 
 
+#: Mean squared goal distance per token of the benchmark's goals: the order of the main
+#: job's plan costs (``summary.json``'s planner_search, 5-12). A goal drawn independently of
+#: the context would cost about 2 d (128 at d = 64); torchrl's ``MPPIPlanner`` weighs its
+#: elites by exp(lambda * reward) without subtracting the best, so there its weights
+#: underflow to denormals or to 0 and some of its plans come out NaN.
+GOAL_COST = 5.0
+
+
 def observation(batch: int, dims, w: int, device: torch.device, seed: int = 0) -> TensorDict:
+    """Random latent context, actions and instruction; the goal a small offset from the last frame."""
     n, d, text_dim, text_tokens = dims
     g = torch.Generator().manual_seed(seed)
     ctx = torch.randn(batch, w, n, d, generator=g)
+    goal_offset = torch.randn(batch, n, d, generator=g) * (GOAL_COST / d) ** 0.5
     return TensorDict(
         {
             keys.LATENT_CONTEXT: ctx,
             keys.ACTION_CONTEXT: torch.rand(batch, w, 4, generator=g) * 2 - 1,
-            keys.GOAL_LATENT: torch.randn(batch, n, d, generator=g),
+            keys.GOAL_LATENT: ctx[:, -1] + goal_offset,
             keys.LATENT: ctx[:, -1],
             keys.INSTRUCTION_TOKENS: torch.randn(batch, text_tokens, text_dim, generator=g),
         },

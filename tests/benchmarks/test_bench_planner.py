@@ -121,3 +121,48 @@ def test_bad_compile_steps_is_a_one_line_error(steps, message):
     )
     assert proc.returncode == 2
     assert message in proc.stderr
+
+
+def test_benchmark_goals_keep_torchrls_weights_in_range():
+    """The benchmark's goals cost about ``GOAL_COST`` at the untrained default predictor, so
+    torchrl's planner (elite weights exp(lambda * reward), no max subtracted) plans finite
+    actions; at a goal drawn independently of the context (cost about 2 d) they underflow."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import bench_planner
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    import torch
+    from torchrl.modules import MPPIPlanner
+
+    from pijepa_trl import keys
+    from pijepa_trl.planners import MPPIConfig
+    from pijepa_trl.planners.testing import RolloutAdvantage
+
+    args = argparse.Namespace(
+        device="cpu",
+        tiny=False,
+        latents=None,
+        predictor="default",
+        context=3,
+        candidate_chunk="auto",
+    )
+    env, _, _, dims = bench_planner.build(args)
+    obs = bench_planner.observation(1, dims, env.predictor.config.window, torch.device("cpu"))
+    state = env.reset(obs.select(keys.LATENT_CONTEXT, keys.ACTION_CONTEXT, keys.GOAL_LATENT))
+    cost = (state[keys.GOAL_LATENT] - obs[keys.LATENT]).square().sum(-1).mean()
+    assert 0.5 * bench_planner.GOAL_COST < cost < 2 * bench_planner.GOAL_COST
+    cfg = MPPIConfig()
+    torch.manual_seed(0)
+    theirs = MPPIPlanner(
+        env,
+        RolloutAdvantage(terminal=True),
+        temperature=cfg.temperature,
+        planning_horizon=cfg.horizon,
+        optim_steps=cfg.iterations,
+        num_candidates=cfg.num_samples,
+        top_k=cfg.num_elites,
+    )
+    with torch.no_grad():
+        for _ in range(3):
+            assert torch.isfinite(theirs(state.clone()).get(env.action_key)).all()
