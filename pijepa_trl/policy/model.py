@@ -293,7 +293,9 @@ class OctoPolicy(nn.Module):
         The transformer runs once per observation; the head samples all
         ``num_samples`` chunks of all observations in one batch.
         """
-        with torch.no_grad():
+        # inference mode: less dispatch per op than no_grad (a twentieth of a plan's prior);
+        # the clone on the way out makes the chunks an ordinary tensor again
+        with torch.inference_mode():
             cond = self.embed(latent, instruction_tokens, instruction_mask, history_mask)  # (*B, d)
             batch = cond.shape[:-1]
             chunks = self.head.sample(
@@ -304,7 +306,7 @@ class OctoPolicy(nn.Module):
                 steps=steps,
                 eta=eta,
             )  # (M, N, H, A)
-        return chunks.view(*batch, *chunks.shape[1:])
+        return chunks.clone().view(*batch, *chunks.shape[1:])
 
     def loss(
         self,

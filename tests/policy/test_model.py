@@ -22,6 +22,8 @@ def test_sample_shapes_and_determinism(batch):
     assert a.shape == (*batch, 4, H, 4)
     assert torch.equal(a, b)
     assert a.abs().max() <= 1
+    assert not a.is_inference()  # sampled in inference mode, returned as an ordinary tensor
+    a.add_(0.0)
 
 
 def test_history_policy_and_pooling():

@@ -121,6 +121,31 @@ def test_min_plan_cost_is_the_best_step_of_the_env_rollout(batch, fast):
     assert bool((got <= terminal + 1e-6).all())
 
 
+@pytest.mark.parametrize("plan_cost", ["terminal", "min"])
+def test_inference_rollout_gives_ordinary_tensors_bit_for_bit(plan_cost, monkeypatch):
+    """The eager fast path runs in inference mode; what it returns is an ordinary tensor
+    (callers may write into it), equal bit for bit to the same rollout under no_grad alone."""
+    import contextlib
+
+    import pijepa_trl.world_model.env as env_module
+
+    env = JEPAWorldModelEnv(predictor=make_predictor(window=3, depth=2), plan_cost=plan_cost)
+    state = env.reset(_obs((2,)))
+    actions = torch.rand(2, 5, 4, 4, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    with torch.no_grad():
+        costs = env.candidate_costs(state, actions)
+        latents = env.final_latents(state, actions)
+    for out in (costs, latents):
+        assert not out.is_inference()
+        out.add_(0.0)  # in place, outside inference mode: allowed on an ordinary tensor
+    monkeypatch.setattr(
+        env_module.torch, "inference_mode", lambda mode=True: contextlib.nullcontext()
+    )
+    with torch.no_grad():
+        assert torch.equal(env.candidate_costs(state, actions), costs)
+        assert torch.equal(env.final_latents(state, actions), latents)
+
+
 def test_bad_plan_cost():
     with pytest.raises(ValueError, match="plan_cost: expected one of"):
         JEPAWorldModelEnv(predictor=make_predictor(window=3, depth=2), plan_cost="sum")
