@@ -125,7 +125,9 @@ def interleaved_times(
 
 
 #: The matmul ops a plan's floor replays (what FlopCounterMode counts, less convolutions).
-_MATMULS = ("mm", "addmm", "bmm", "baddbmm")
+#: Under inference mode (the eager planning rollout) ``linear`` and ``matmul`` reach a
+#: dispatch mode whole, not as the ``addmm`` and ``bmm`` they become under ``no_grad``.
+_MATMULS = ("mm", "addmm", "bmm", "baddbmm", "linear", "matmul")
 
 
 class MatmulRecorder(TorchDispatchMode):
@@ -152,6 +154,8 @@ def matmul_replay(calls: list[tuple]) -> Callable[[], None]:
         "addmm": torch.addmm,
         "bmm": torch.bmm,
         "baddbmm": torch.baddbmm,
+        "linear": torch.nn.functional.linear,
+        "matmul": torch.matmul,
     }
     prepared = [
         (ops[name], [torch.randn(s, dtype=dtype, device=device) for s in shapes])
