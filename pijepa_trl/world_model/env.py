@@ -72,9 +72,10 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         fast_rollout: score candidates with the predictor's inference rollout
             (:meth:`FrameCausalPredictor.final_prediction`: ring-buffer KV cache,
             modulation of all steps at once; default) whenever no gradient is
-            needed; False always runs the per-step autograd rollout
-            (:meth:`FrameCausalPredictor.iter_rollout`). Costs agree within 1e-5
-            (relative) and plans within 1e-5 (tested).
+            needed, in ``torch.inference_mode`` (less dispatch per op; the costs and
+            latents it returns are ordinary tensors); False always runs the per-step
+            autograd rollout (:meth:`FrameCausalPredictor.iter_rollout`). Costs agree
+            within 1e-5 (relative) and plans within 1e-5 (tested).
         compile_rollout: run that inference rollout through ``torch.compile``'d graphs
             (:class:`~pijepa_trl.world_model.compiled_rollout.CompiledPlanRollout`), costs
             within 1e-5 relative of the eager rollout (tested). True (or 1): one-step
@@ -364,7 +365,8 @@ class JEPAWorldModelEnv(ModelBasedEnvBase):
         ``actions`` are normalised local-frame actions. One batched KV-cached
         rollout; equal to minus the last reward of ``env.rollout`` with the same
         actions ("terminal"), or to minus the largest of its H rewards ("min").
-        Runs in the caller's grad mode (planners call it under no_grad).
+        Runs in the caller's grad mode (planners call it under no_grad); the eager
+        inference rollout itself runs in inference mode.
         """
         if self.plan_cost == "min":
             return self.step_costs(state, actions).min(-1).values  # (*B, N)
