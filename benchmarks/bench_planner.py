@@ -243,6 +243,20 @@ def build(args: argparse.Namespace):
     return env, policy, wm_norm, (n, d, text_dim, text_tokens)
 
 
+def torchrl_planner(env: JEPAWorldModelEnv, cfg: MPPIConfig) -> MPPIPlanner:
+    """torchrl's ``MPPIPlanner`` over ``env`` with the paper's J, N, K, H and lambda of ``cfg``,
+    scored by the terminal reward (the paper's cost)."""
+    return MPPIPlanner(
+        env,
+        RolloutAdvantage(terminal=True),
+        temperature=cfg.temperature,
+        planning_horizon=cfg.horizon,
+        optim_steps=cfg.iterations,
+        num_candidates=cfg.num_samples,
+        top_k=cfg.num_elites,
+    )
+
+
 #: Mean squared goal distance per token of the benchmark's goals: the order of the main
 #: job's plan costs (``summary.json``'s planner_search, 5-12). A goal drawn independently of
 #: the context would cost about 2 d (128 at d = 64); torchrl's ``MPPIPlanner`` weighs its
@@ -317,15 +331,7 @@ def run(args: argparse.Namespace) -> dict:
     # the same planner scoring through the per-step autograd rollout (the path before the
     # inference rollout): what the fast path gains, same seed, same plans
     ours_autograd = our_planner(fast_rollout=False)
-    theirs = MPPIPlanner(
-        env,
-        RolloutAdvantage(terminal=True),
-        temperature=cfg.temperature,
-        planning_horizon=H,
-        optim_steps=J,
-        num_candidates=N,
-        top_k=cfg.num_elites,
-    )
+    theirs = torchrl_planner(env, cfg)
     # compute floor: J x H batched predictor steps on N candidates, cache prefilled outside
     pc = env.predictor.config
     last = state1[keys.LATENT_CONTEXT][:, -1].expand(N, pc.num_tokens, pc.token_dim).contiguous()

@@ -293,7 +293,7 @@ class OctoPolicy(nn.Module):
         The transformer runs once per observation; the head samples all
         ``num_samples`` chunks of all observations in one batch.
         """
-        # inference mode: less dispatch per op than no_grad (7% of a plan's prior, measured);
+        # inference mode: less dispatch per op than no_grad (4-6% of a plan's prior, measured);
         # the clone on the way out makes the chunks an ordinary tensor again
         with torch.inference_mode():
             cond = self.embed(latent, instruction_tokens, instruction_mask, history_mask)  # (*B, d)

@@ -133,11 +133,9 @@ def test_benchmark_goals_keep_torchrls_weights_in_range():
     finally:
         sys.path.remove(str(ROOT / "benchmarks"))
     import torch
-    from torchrl.modules import MPPIPlanner
 
     from pijepa_trl import keys
     from pijepa_trl.planners import MPPIConfig
-    from pijepa_trl.planners.testing import RolloutAdvantage
 
     args = argparse.Namespace(
         device="cpu",
@@ -153,16 +151,12 @@ def test_benchmark_goals_keep_torchrls_weights_in_range():
     cost = (state[keys.GOAL_LATENT] - obs[keys.LATENT]).square().sum(-1).mean()
     assert 0.5 * bench_planner.GOAL_COST < cost < 2 * bench_planner.GOAL_COST
     cfg = MPPIConfig()
+    # the goal drawn independently of the context, as before: torchrl's weights underflow there
+    independent = torch.randn(dims[0], dims[1], generator=torch.Generator().manual_seed(0))
+    far = (independent - obs[keys.LATENT][0]).square().sum(-1).mean()
+    assert torch.exp(-cfg.temperature * far.float()) < torch.finfo(torch.float32).tiny
     torch.manual_seed(0)
-    theirs = MPPIPlanner(
-        env,
-        RolloutAdvantage(terminal=True),
-        temperature=cfg.temperature,
-        planning_horizon=cfg.horizon,
-        optim_steps=cfg.iterations,
-        num_candidates=cfg.num_samples,
-        top_k=cfg.num_elites,
-    )
+    theirs = bench_planner.torchrl_planner(env, cfg)
     with torch.no_grad():
         for _ in range(3):
             assert torch.isfinite(theirs(state.clone()).get(env.action_key)).all()
