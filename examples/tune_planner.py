@@ -35,7 +35,7 @@ from pijepa_trl.evaluation.pipeline import layout_of
 from pijepa_trl.evaluation.stages import load_models
 from pijepa_trl.evaluation.windows import instructed_eval_windows
 from pijepa_trl.io import atomic_write_json
-from pijepa_trl.navworld import generate_dataset
+from pijepa_trl.navworld import generate_dataset, generator_config_of
 from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.world_model import JEPAWorldModelEnv
 
@@ -55,10 +55,18 @@ DEFAULT_VARIANTS = {
 }
 
 
-def tuning_store(out: Path, *, seed: int, episodes: int, progress: bool) -> Path:
-    """NavWorld episodes of generator seed ``seed`` under ``out/tuning/seed-<seed>/data``."""
+def tuning_store(
+    out: Path, *, seed: int, episodes: int, progress: bool, like: Path | None = None
+) -> Path:
+    """NavWorld episodes of generator seed ``seed`` under ``out/tuning/seed-<seed>/data``,
+    generated like the store ``like`` (its camera, worlds and expert) when that is a
+    NavWorld store: a run on a wide camera is tuned on frames of that camera."""
     root = out / "tuning" / f"seed-{seed}" / "data"
-    generate_dataset(root, episodes=episodes, seed=seed, progress=progress)
+    options = {}
+    made_like = generator_config_of(like) if like is not None else None
+    if made_like is not None:
+        options = {k: v for k, v in made_like.to_dict().items() if k not in ("episodes", "seed")}
+    generate_dataset(root, episodes=episodes, seed=seed, progress=progress, **options)
     return root
 
 
@@ -75,7 +83,9 @@ def run(
 ) -> dict:
     config = PlanCastConfig.from_run(out)
     layout = layout_of(config)
-    store_root = tuning_store(out, seed=seed, episodes=episodes, progress=progress)
+    store_root = tuning_store(
+        out, seed=seed, episodes=episodes, progress=progress, like=layout.store
+    )
     spec = FeatureCache(layout.features(config.encoder_name)).encoder
     encoder = load_encoder(spec["name"], spec.get("weights"), **spec.get("options", {}))
     features_dir = store_root.parent / "features" / config.encoder_name

@@ -12,6 +12,7 @@ from pijepa_trl.navworld.generator import (
     DEFAULT_EPISODES,
     GeneratorConfig,
     generate_dataset,
+    generator_config_of,
     world_seed,
 )
 from pijepa_trl.navworld.instructions import BEHAVIOURS, paraphrases, parse_instruction
@@ -48,6 +49,7 @@ __all__ = [
     "feasible_segments",
     "follows_instruction",
     "generate_dataset",
+    "generator_config_of",
     "make_world",
     "renderer_of",
     "world_of",

@@ -282,6 +282,21 @@ def _jobs(out: Path, config: GeneratorConfig) -> list[tuple]:
     return jobs
 
 
+def generator_config_of(store: str | os.PathLike) -> GeneratorConfig | None:
+    """The :class:`GeneratorConfig` a NavWorld store was generated with (None: not generated).
+
+    What a tool needs to render more worlds like a run's own: the same camera
+    (resolution, field of view, supersampling), worlds and expert, under another seed.
+    """
+    meta = Path(store) / _META_FILE
+    if not meta.exists():
+        return None
+    found = json.loads(meta.read_text()).get("config")
+    if not isinstance(found, dict):
+        raise ValueError(f"{meta}: expected a 'config' object, found {found!r}")
+    return GeneratorConfig(**{"supersample": 1, **found})
+
+
 def _check_existing(out: Path, config: GeneratorConfig) -> None:
     meta = out / _META_FILE
     if meta.exists():

@@ -11,6 +11,7 @@ import pytest
 
 from pijepa_trl.evaluation.pooled import load_run, pool_runs
 from pijepa_trl.metrics import ERROR_KEYS
+from pijepa_trl.navworld import generator_config_of
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -183,6 +184,12 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     assert tuned.returncode == 0, tuned.stderr[-3000:]
     result = json.loads((out / "tuning" / "seed-7" / "tuning.json").read_text())
     assert {"Octo", "Octo-WM", "PiJEPA [keep]", "MPPI [keep]"} <= set(result["ate_xy_final"])
+    # the tuning worlds are rendered like the run's own (camera, worlds, expert)
+    tuned_like = generator_config_of(out / "tuning" / "seed-7" / "data").to_dict()
+    run_like = generator_config_of(out / "data").to_dict()
+    for made in (tuned_like, run_like):
+        del made["episodes"], made["seed"]
+    assert tuned_like == run_like
     assert (
         result["minus_octo"]["PiJEPA [keep]"]["low"]
         <= result["minus_octo"]["PiJEPA [keep]"]["high"]

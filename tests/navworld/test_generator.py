@@ -5,7 +5,12 @@ import numpy as np
 import pytest
 
 from pijepa_trl.data.episodes import EpisodeStore
-from pijepa_trl.navworld import follows_instruction, generate_dataset
+from pijepa_trl.navworld import (
+    GeneratorConfig,
+    follows_instruction,
+    generate_dataset,
+    generator_config_of,
+)
 
 KEYS = ("behaviour", "group", "counterfactual", "world_seed", "metres_per_step", "landmark")
 
@@ -94,6 +99,16 @@ def test_different_seed_differs(small, tmp_path):
     a = EpisodeStore(small[0])
     b = EpisodeStore(tmp_path)
     assert not np.array_equal(np.asarray(a.pose(0)), np.asarray(b.pose(0)))
+
+
+def test_generator_config_of_reads_what_made_the_store(small, tmp_path):
+    made = generator_config_of(small[0]).to_dict()
+    expected = GeneratorConfig(episodes=14, seed=3, resolution=32).to_dict()
+    assert json.dumps(made, sort_keys=True) == json.dumps(expected, sort_keys=True)
+    wide = tmp_path / "wide"
+    generate_dataset(wide, episodes=2, seed=1, resolution=32, fov_deg=120.0, progress=False)
+    assert generator_config_of(wide).fov_deg == 120.0
+    assert generator_config_of(tmp_path) is None  # no NavWorld store there
 
 
 def test_other_config_in_same_folder_is_refused(small):
