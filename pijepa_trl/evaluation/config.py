@@ -21,6 +21,7 @@ from pijepa_trl.encoders import available_encoders
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.evaluation.pooled import check_pool_settings
+from pijepa_trl.navworld import ExpertConfig, RendererConfig
 from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.policy.train import PolicyTrainingConfig
 from pijepa_trl.training import TrainerConfig
@@ -197,6 +198,30 @@ class Budget:
 
 
 @dataclass
+class NavWorldCamera:
+    """The robot's camera when the main job generates NavWorld (``--format navworld``)."""
+
+    fov_deg: float = 90.0
+    """Horizontal field of view (degrees, 20-170). The expert aims at landmarks within the
+    same view, and the closed loop renders its tasks with this camera. The shipped learned
+    encoder was trained on 90-degree frames: retrain it on the run's data for another view
+    (``pijepa train-encoder --data OUT/data``, then ``--weights``)."""
+    supersample: int = 1
+    """Rays per pixel side of the renderer (2: anti-aliased frames, 4 times the rendering)."""
+
+    def __post_init__(self) -> None:
+        RendererConfig(fov_deg=self.fov_deg, supersample=self.supersample)  # validates both
+
+    def generator_options(self) -> dict:
+        """:func:`~pijepa_trl.navworld.generate_dataset` keywords for this camera."""
+        return {
+            "fov_deg": self.fov_deg,
+            "supersample": self.supersample,
+            "expert": ExpertConfig(fov_deg=self.fov_deg),
+        }
+
+
+@dataclass
 class PlanCastConfig:
     """What the main job runs on, how each stage is configured, and where it writes."""
 
@@ -221,6 +246,8 @@ class PlanCastConfig:
     """CAST import options (``image_size`` comes from --image-size)."""
     gnm: GNMConfig = field(default_factory=GNMConfig)
     """GNM import options (``image_size`` comes from --image-size)."""
+    navworld: NavWorldCamera = field(default_factory=NavWorldCamera)
+    """NavWorld's camera, when the job generates the data (the 90-degree default otherwise)."""
     seed: int = 0
     """Seed of data generation, training and evaluation (also the trainers' seed)."""
     device: str = field(default="cpu", metadata=RUNTIME)
@@ -253,6 +280,11 @@ class PlanCastConfig:
             raise ValueError(f"format={self.format!r} needs --data PATH, found no --data")
         if self.data is not None and not Path(self.data).exists():
             raise FileNotFoundError(f"data: expected an existing folder, found {self.data!r}")
+        if self.format != "navworld" and self.navworld != NavWorldCamera():
+            raise ValueError(
+                f"navworld: the camera options apply to generated NavWorld data, found them "
+                f"with format={self.format!r} (a store keeps the camera it was made with)"
+            )
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads: expected none or >= 1, found {self.threads}")
         if self.image_size is not None and self.image_size < 1:

@@ -73,7 +73,11 @@ def prepare_store(config: PlanCastConfig, layout: RunLayout) -> EpisodeStore:
         return EpisodeStore(out)
     if config.format == "navworld":
         summary = generate_dataset(
-            out, episodes=config.budget.episodes, seed=config.seed, progress=config.progress
+            out,
+            episodes=config.budget.episodes,
+            seed=config.seed,
+            progress=config.progress,
+            **config.navworld.generator_options(),
         )
         log(config, f"NavWorld data: {summary['written']} written, {summary['skipped']} cached")
         return EpisodeStore(out)

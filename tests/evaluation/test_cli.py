@@ -24,6 +24,8 @@ ROOT = Path(__file__).resolve().parents[2]
         (["--image-size", "0"], "image_size: expected none or >= 1, found 0"),
         (["--image-size", "-3"], "image_size: expected none or >= 1, found -3"),
         (["--windows", "abc"], "expected int, found 'abc'"),
+        (["--navworld.fov-deg", "200"], "fov_deg: expected in [20, 170] degrees, found 200.0"),
+        (["--navworld.supersample", "0"], "supersample"),
     ],
 )
 def test_plan_rejects_bad_arguments_before_any_work(tmp_path, capsys, flags, expected):
@@ -149,6 +151,49 @@ def test_every_command_checks_its_arguments_first(tiny_store, tmp_path, capsys, 
     err = capsys.readouterr().err
     assert "error:" in err and expected in err and "Traceback" not in err
     assert not (tmp_path / "out" / "checkpoint.pt").exists()
+
+
+def test_plan_on_a_store_without_format_reads_the_store(tiny_store, tmp_path, capsys):
+    """--data alone means an episode store (the format's documented default), on the
+    default and on the smoke base; NavWorld camera flags apply to generated data only."""
+    import argparse
+
+    from pijepa_trl.evaluation.cli import add_plan_arguments, plan_config
+
+    parser = argparse.ArgumentParser()
+    add_plan_arguments(parser)
+    out = ["--out", str(tmp_path / "r")]
+    for smoke in ([], ["--smoke"]):
+        config = plan_config(parser.parse_args([*smoke, "--data", str(tiny_store / "data"), *out]))
+        assert (config.format, config.data) == ("store", str(tiny_store / "data"))
+        assert plan_config(parser.parse_args([*smoke, *out])).format == "navworld"
+    wide = plan_config(parser.parse_args(["--navworld.fov-deg", "120", *out]))
+    assert wide.navworld.generator_options()["expert"].fov_deg == 120.0
+    flags = ["plan", "--data", str(tiny_store / "data"), "--navworld.fov-deg", "120", *out]
+    assert main(flags) == 2
+    assert "camera options apply to generated NavWorld data" in capsys.readouterr().err
+
+
+def test_the_main_jobs_navworld_has_the_camera_asked(tmp_path):
+    import dataclasses
+
+    from pijepa_trl.evaluation.config import NavWorldCamera
+    from pijepa_trl.evaluation.pipeline import layout_of
+    from pijepa_trl.evaluation.stages import prepare_store
+    from pijepa_trl.navworld import generator_config_of, renderer_of
+
+    smoke = PlanCastConfig.smoke(out=str(tmp_path / "r"), progress=False)
+    config = dataclasses.replace(
+        smoke,
+        navworld=NavWorldCamera(fov_deg=120.0),
+        budget=dataclasses.replace(smoke.budget, episodes=3),
+    )
+    store = prepare_store(config, layout_of(config))
+    made = generator_config_of(store.root)
+    assert (made.fov_deg, made.expert.fov_deg, made.supersample) == (120.0, 120.0, 1)
+    assert (
+        renderer_of(store.info(0)["metadata"]).config.fov_deg == 120.0
+    )  # what the closed loop uses
 
 
 def test_debug_prints_the_traceback(tmp_path, capsys):
