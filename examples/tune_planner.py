@@ -62,11 +62,10 @@ def tuning_store(
     generated like the store ``like`` (its camera, worlds and expert) when that is a
     NavWorld store: a run on a wide camera is tuned on frames of that camera."""
     root = out / "tuning" / f"seed-{seed}" / "data"
-    options = {}
     made_like = generator_config_of(like) if like is not None else None
-    if made_like is not None:
-        options = {k: v for k, v in made_like.to_dict().items() if k not in ("episodes", "seed")}
-    generate_dataset(root, episodes=episodes, seed=seed, progress=progress, **options)
+    options = {} if made_like is None else made_like.to_dict()
+    options.update(episodes=episodes, seed=seed)
+    generate_dataset(root, progress=progress, **options)
     return root
 
 

@@ -81,8 +81,6 @@ def add_plan_arguments(parser: argparse.ArgumentParser) -> None:
 def plan_config(args: argparse.Namespace) -> PlanCastConfig:
     """The config of ``pijepa plan`` from its parsed flags (validated; ``ValueError`` if not)."""
     base = PlanCastConfig.smoke() if getattr(args, "smoke", False) else PlanCastConfig()
-    # the base resolved its format without --data (to navworld); unset, --data decides it
-    base.format = None
     config = from_namespace(PlanCastConfig, args, default=base)
     check_writable(config.out)
     return config

@@ -272,18 +272,19 @@ class PlanCastConfig:
     DERIVED = ("seed", "device", "progress", "out_dir", "exp_name")
 
     def __post_init__(self) -> None:
-        if self.format is None:
-            self.format = "navworld" if self.data is None else "store"
-        if self.format not in FORMATS:
-            raise ValueError(f"format: expected one of {FORMATS}, found {self.format!r}")
-        if self.format != "navworld" and self.data is None:
-            raise ValueError(f"format={self.format!r} needs --data PATH, found no --data")
+        # format stays as given: resolved here it would outlive a later --data (a CLI base
+        # config, dataclasses.replace); data_format resolves it where it is read
+        fmt = self.data_format
+        if fmt not in FORMATS:
+            raise ValueError(f"format: expected one of {FORMATS}, found {fmt!r}")
+        if fmt != "navworld" and self.data is None:
+            raise ValueError(f"format={fmt!r} needs --data PATH, found no --data")
         if self.data is not None and not Path(self.data).exists():
             raise FileNotFoundError(f"data: expected an existing folder, found {self.data!r}")
-        if self.format != "navworld" and self.navworld != NavWorldCamera():
+        if fmt != "navworld" and self.navworld != NavWorldCamera():
             raise ValueError(
                 f"navworld: the camera options apply to generated NavWorld data, found them "
-                f"with format={self.format!r} (a store keeps the camera it was made with)"
+                f"with format={fmt!r} (a store keeps the camera it was made with)"
             )
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads: expected none or >= 1, found {self.threads}")
@@ -341,6 +342,13 @@ class PlanCastConfig:
         return dataclasses.replace(from_dict(cls, saved), out=str(out))
 
     @property
+    def data_format(self) -> str:
+        """:attr:`format`, or where it is None: ``navworld`` without --data, else ``store``."""
+        if self.format is not None:
+            return self.format
+        return "navworld" if self.data is None else "store"
+
+    @property
     def encoder_name(self) -> str:
         return ENCODERS.get(self.encoder, self.encoder)
 
@@ -358,7 +366,7 @@ class PlanCastConfig:
     def import_config(self) -> CastConfig | GNMConfig:
         """The importer's config, with ``image_size`` set from :attr:`image_size`."""
         size = (self.image_size, self.image_size) if self.image_size else None
-        base = self.cast if self.format == "cast" else self.gnm
+        base = self.cast if self.data_format == "cast" else self.gnm
         return dataclasses.replace(base, image_size=size)
 
 

@@ -72,7 +72,9 @@ from pijepa_trl.world_model.train import WorldModelEvalConfig, validation_batch
 
 def layout_of(config: PlanCastConfig) -> RunLayout:
     """The run folder of a main-job config (the store is ``--data`` itself for ``format=store``)."""
-    return RunLayout.for_run(config.out, store=config.data if config.format == "store" else None)
+    return RunLayout.for_run(
+        config.out, store=config.data if config.data_format == "store" else None
+    )
 
 
 def setup_of(config: PlanCastConfig) -> EvaluationSetup:
@@ -98,7 +100,9 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
     store = prepare_store(config, layout)
     # imported frames were resized by the import's policy; the encoders resize the same way
     encoder_options = (
-        {"resize_policy": config.import_config().resize} if config.format in ("cast", "gnm") else {}
+        {"resize_policy": config.import_config().resize}
+        if config.data_format in ("cast", "gnm")
+        else {}
     )
 
     def encoder_with_features(name: str, weights):
@@ -124,7 +128,7 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
         store,
         wm_encoder=wm_encoder,
         policy_encoder=policy_encoder,
-        navworld=config.format == "navworld" or _is_navworld(store),
+        navworld=config.data_format == "navworld" or _is_navworld(store),
         parallel=config.parallel_evaluation,
         progress=config.progress,
         stage_times=stage_times,

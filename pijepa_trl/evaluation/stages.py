@@ -69,9 +69,9 @@ def torch_threads(threads: int | None):
 def prepare_store(config: PlanCastConfig, layout: RunLayout) -> EpisodeStore:
     """The episode store: generated (NavWorld), imported (CAST/GNM) or given."""
     out = layout.store
-    if config.format == "store":
+    if config.data_format == "store":
         return EpisodeStore(out)
-    if config.format == "navworld":
+    if config.data_format == "navworld":
         summary = generate_dataset(
             out,
             episodes=config.budget.episodes,
@@ -81,7 +81,7 @@ def prepare_store(config: PlanCastConfig, layout: RunLayout) -> EpisodeStore:
         )
         log(config, f"NavWorld data: {summary['written']} written, {summary['skipped']} cached")
         return EpisodeStore(out)
-    if config.format == "cast":
+    if config.data_format == "cast":
         report = import_cast(
             config.data, out, config=config.import_config(), progress=config.progress
         )

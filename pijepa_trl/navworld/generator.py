@@ -288,26 +288,28 @@ def generator_config_of(store: str | os.PathLike) -> GeneratorConfig | None:
     What a tool needs to render more worlds like a run's own: the same camera
     (resolution, field of view, supersampling), worlds and expert, under another seed.
     """
-    meta = Path(store) / _META_FILE
+    found = _saved_config(Path(store))
+    return None if found is None else GeneratorConfig(**found)
+
+
+def _saved_config(out: Path) -> dict | None:
+    """The generator config (JSON) ``out``'s metadata holds (None: no NavWorld store there)."""
+    meta = out / _META_FILE
     if not meta.exists():
         return None
     found = json.loads(meta.read_text()).get("config")
     if not isinstance(found, dict):
         raise ValueError(f"{meta}: expected a 'config' object, found {found!r}")
-    return GeneratorConfig(**{"supersample": 1, **found})
+    return {"supersample": 1, **found}  # stores from before the option: one ray per pixel
 
 
 def _check_existing(out: Path, config: GeneratorConfig) -> None:
-    meta = out / _META_FILE
-    if meta.exists():
-        found = json.loads(meta.read_text()).get("config")
-        if isinstance(found, dict):  # stores from before the option: one ray per pixel
-            found = {"supersample": 1, **found}
-        if found != json.loads(json.dumps(config.to_dict())):
-            raise ValueError(
-                f"{out}: holds a NavWorld dataset made with another configuration "
-                f"({found}); use a new --out folder"
-            )
+    found = _saved_config(out)
+    if found is not None and found != json.loads(json.dumps(config.to_dict())):
+        raise ValueError(
+            f"{out}: holds a NavWorld dataset made with another configuration "
+            f"({found}); use a new --out folder"
+        )
 
 
 def generate_dataset(

@@ -165,8 +165,12 @@ def test_plan_on_a_store_without_format_reads_the_store(tiny_store, tmp_path, ca
     out = ["--out", str(tmp_path / "r")]
     for smoke in ([], ["--smoke"]):
         config = plan_config(parser.parse_args([*smoke, "--data", str(tiny_store / "data"), *out]))
-        assert (config.format, config.data) == ("store", str(tiny_store / "data"))
-        assert plan_config(parser.parse_args([*smoke, *out])).format == "navworld"
+        assert (config.data_format, config.data) == ("store", str(tiny_store / "data"))
+        assert plan_config(parser.parse_args([*smoke, *out])).data_format == "navworld"
+    import dataclasses
+
+    given_later = dataclasses.replace(PlanCastConfig(), data=str(tiny_store / "data"))
+    assert given_later.data_format == "store"
     wide = plan_config(parser.parse_args(["--navworld.fov-deg", "120", *out]))
     assert wide.navworld.generator_options()["expert"].fov_deg == 120.0
     flags = ["plan", "--data", str(tiny_store / "data"), "--navworld.fov-deg", "120", *out]
@@ -191,9 +195,8 @@ def test_the_main_jobs_navworld_has_the_camera_asked(tmp_path):
     store = prepare_store(config, layout_of(config))
     made = generator_config_of(store.root)
     assert (made.fov_deg, made.expert.fov_deg, made.supersample) == (120.0, 120.0, 1)
-    assert (
-        renderer_of(store.info(0)["metadata"]).config.fov_deg == 120.0
-    )  # what the closed loop uses
+    # the camera the closed loop renders its tasks with
+    assert renderer_of(store.info(0)["metadata"]).config.fov_deg == 120.0
 
 
 def test_debug_prints_the_traceback(tmp_path, capsys):

@@ -1,8 +1,6 @@
 """The closed-loop ceiling's perfect cost: the env's success test on each candidate's poses."""
 
-import importlib.util
 import math
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -10,18 +8,12 @@ from tensordict import TensorDict
 from pijepa_trl import keys
 from pijepa_trl.navworld import NavWorldEnv
 from pijepa_trl.navworld.env import MAX_STEP, kinematic_action_normalizer
+from tests.examples import load_example
 from tests.world_model.conftest import make_predictor
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def _example():
-    spec = importlib.util.spec_from_file_location(
-        "closed_loop_ceiling", ROOT / "examples" / "closed_loop_ceiling.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_example("closed_loop_ceiling")
 
 
 def test_true_pose_score_is_the_success_test_at_the_last_or_the_best_step():
