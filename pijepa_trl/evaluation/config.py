@@ -23,6 +23,7 @@ from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.evaluation.pooled import check_pool_settings
 from pijepa_trl.navworld import ExpertConfig, RendererConfig
 from pijepa_trl.planners import MPPIConfig
+from pijepa_trl.policy.diffusion import Variance, check_variance
 from pijepa_trl.policy.train import PolicyTrainingConfig
 from pijepa_trl.training import TrainerConfig
 from pijepa_trl.world_model.config import PredictorConfig
@@ -116,6 +117,10 @@ class Budget:
     """Counterfactual starts of the instruction-following report (None: all)."""
     open_loop_batch: int = 64
     """Windows planned per call in open loop (part of the result: the random draws follow it)."""
+    policy_variance: Variance = "beta"
+    """Noise variance of the policy's DDPM sampler (``OctoPolicyModule(variance=...)``):
+    ``"beta"``, Octo's sigma_t^2 = beta_t, or ``"posterior"``, the variance of
+    q(x_{t-1} | x_t, x_0), which leaves less residual noise in each chunk."""
     compile_rollout: bool = False
     """Score world-model candidates through the ``torch.compile``'d rollout
     (``JEPAWorldModelEnv(compile_rollout=True)``): about 1.4x faster per rollout on one
@@ -191,6 +196,7 @@ class Budget:
         self.mppi_config(closed_loop=True, default_mppi=True)  # checks the values
         if "MPPI" in self.closed_loop_methods:
             self.check_default_mppi_closed_loop()
+        check_variance(self.policy_variance, "policy_variance")
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")
         self.seeds = tuple(int(s) for s in self.seeds)

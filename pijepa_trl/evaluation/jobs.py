@@ -415,6 +415,7 @@ def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
         "code": unit_code_digest(unit),
         "world_model": world_model,
         "policy": file_digest(layout.policy_checkpoint) if POLICY in needs else None,
+        "policy_variance": budget.policy_variance if POLICY in needs else None,
         "features": [
             file_digest(layout.features(name) / "cache.json")
             for name in sorted({setup.wm_encoder, setup.policy_encoder})
@@ -568,6 +569,7 @@ class EvaluationContext:
         policy = load_policy(
             self.setup.layout.policy_checkpoint,
             device=self.setup.device,
+            variance=self.setup.budget.policy_variance,
             generator=self.generator,
         )
         if self.setup.cross_encoder and policy.policy.config.history != 1:

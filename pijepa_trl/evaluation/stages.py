@@ -29,6 +29,7 @@ from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.evaluation.graph import Task, run_graph
 from pijepa_trl.evaluation.layout import RunLayout
 from pijepa_trl.navworld import generate_dataset
+from pijepa_trl.policy.diffusion import Variance
 from pijepa_trl.policy.train import CHECKPOINT_KIND as POLICY
 from pijepa_trl.policy.train import load_policy, train_policy
 from pijepa_trl.training.checkpoint import safe_torch_load
@@ -222,11 +223,16 @@ def train_stages(config: PlanCastConfig, layout: RunLayout) -> None:
 # --------------------------------------------------------------------------- loading
 
 
-def load_models(layout: RunLayout, *, device: str, generator: torch.Generator):
-    """(predictor, world-model normaliser, policy module) from the run's checkpoints."""
+def load_models(
+    layout: RunLayout, *, device: str, generator: torch.Generator, variance: Variance = "beta"
+):
+    """(predictor, world-model normaliser, policy module) from the run's checkpoints; the
+    policy samples with the DDPM ``variance`` (``Budget.policy_variance``)."""
     predictor = load_world_model(layout.world_model_checkpoint, map_location=device)
     normalizer = predictor.normalizer
-    policy = load_policy(layout.policy_checkpoint, device=device, generator=generator)
+    policy = load_policy(
+        layout.policy_checkpoint, device=device, variance=variance, generator=generator
+    )
     return predictor, normalizer, policy
 
 

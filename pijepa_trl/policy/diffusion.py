@@ -33,12 +33,27 @@ from torch import nn
 SAMPLERS = ("ddpm", "ddim")
 Prediction = Literal["epsilon", "v"]
 PREDICTIONS: tuple[str, ...] = get_args(Prediction)
+Variance = Literal["beta", "posterior"]
+#: The DDPM sampler's noise variance at step t: ``"beta"``, sigma_t^2 = beta_t (Octo's, the
+#: DDPM paper's Algorithm 2), or ``"posterior"``, sigma_t^2 = beta_t (1 - abar_{t-1}) /
+#: (1 - abar_t), the variance of q(x_{t-1} | x_t, x_0) (Ho et al. 2020 found the two alike
+#: on images). "posterior" adds less noise at every step (at t = 1 of the 20-step cosine
+#: schedule, std 0.08 instead of 0.14), so its chunks gather closer to the modes the network
+#: predicts: a colder sampler, more precise where the data's own spread is below the
+#: schedule's smallest noise (a stop), less diverse elsewhere.
+VARIANCES: tuple[str, ...] = get_args(Variance)
 
 
 def check_prediction(value: str, name: str = "prediction") -> None:
     """Refuse a diffusion parameterisation other than :data:`PREDICTIONS`, naming the field."""
     if value not in PREDICTIONS:
         raise ValueError(f"{name}: expected one of {PREDICTIONS}, found {value!r}")
+
+
+def check_variance(value: str, name: str = "variance") -> None:
+    """Refuse a DDPM sampling variance other than :data:`VARIANCES`, naming the field."""
+    if value not in VARIANCES:
+        raise ValueError(f"{name}: expected one of {VARIANCES}, found {value!r}")
 
 
 @dataclass
@@ -192,7 +207,11 @@ class DiffusionActionHead(nn.Module):
         alphas = 1 - betas
         self.register_buffer("betas", betas, persistent=False)
         self.register_buffer("alphas", alphas, persistent=False)
-        self.register_buffer("alpha_bars", torch.cumprod(alphas, 0), persistent=False)
+        alpha_bars = torch.cumprod(alphas, 0)
+        self.register_buffer("alpha_bars", alpha_bars, persistent=False)
+        posterior = betas.clone()  # (T,); step 0 adds no noise, whichever variance
+        posterior[1:] = betas[1:] * (1 - alpha_bars[:-1]) / (1 - alpha_bars[1:])
+        self.register_buffer("posterior_variances", posterior, persistent=False)
 
     @property
     def chunk_shape(self) -> tuple[int, int]:
@@ -297,6 +316,7 @@ class DiffusionActionHead(nn.Module):
         sampler: str = "ddpm",
         steps: int | None = None,
         eta: float = 0.0,
+        variance: Variance = "beta",
     ) -> torch.Tensor:
         """Draw ``num_samples`` chunks per conditioning vector, all in one batch.
 
@@ -307,12 +327,14 @@ class DiffusionActionHead(nn.Module):
             sampler: ``"ddpm"`` (all T steps) or ``"ddim"`` (``steps`` evenly spaced steps).
             steps: DDIM steps (default T); ignored by DDPM.
             eta: DDIM stochasticity (0 = deterministic given the initial noise).
+            variance: the DDPM sampler's noise variance (:data:`VARIANCES`); ignored by DDIM.
 
         Returns:
             (B, N_pi, H, A) normalised chunks clipped to ``[-max_action, max_action]``.
         """
         if sampler not in SAMPLERS:
             raise ValueError(f"sampler: expected one of {SAMPLERS}, found {sampler!r}")
+        check_variance(variance)
         if num_samples < 1:
             raise ValueError(f"num_samples: expected >= 1, found {num_samples}")
         b = cond.shape[0]
@@ -331,14 +353,15 @@ class DiffusionActionHead(nn.Module):
             noise = randn(
                 (total, *x.shape), generator=generator, device=cond.device, dtype=cond.dtype
             )  # (T, B*N, H*A), drawn at once
-            betas, alphas, abar = (
-                v.to(cond.dtype) for v in (self.betas, self.alphas, self.alpha_bars)
+            sigmas = (self.betas if variance == "beta" else self.posterior_variances).sqrt()
+            betas, alphas, abar, sigmas = (
+                v.to(cond.dtype) for v in (self.betas, self.alphas, self.alpha_bars, sigmas)
             )
             for i, t in enumerate(ts.tolist()):
                 eps = self._eps(x, cond_hidden, time_hidden[i], abar[t])
                 x = (x - betas[t] / (1 - abar[t]).sqrt() * eps) / alphas[t].sqrt()
                 if t > 0:
-                    x = x + betas[t].sqrt() * noise[i]
+                    x = x + sigmas[t] * noise[i]
                 x = x.clamp(-lim, lim)
         else:
             n = total if steps is None else int(steps)

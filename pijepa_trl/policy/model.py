@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pijepa_trl.policy.diffusion import DiffusionActionHead, DiffusionHeadConfig
+from pijepa_trl.policy.diffusion import DiffusionActionHead, DiffusionHeadConfig, Variance
 from pijepa_trl.policy.transformer import BlockCausalTransformer, TransformerConfig
 
 
@@ -286,6 +286,7 @@ class OctoPolicy(nn.Module):
         sampler: str = "ddpm",
         steps: int | None = None,
         eta: float = 0.0,
+        variance: Variance = "beta",
         history_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """N_pi normalised chunks per observation: (*B, N_pi, H, A).
@@ -305,6 +306,7 @@ class OctoPolicy(nn.Module):
                 sampler=sampler,
                 steps=steps,
                 eta=eta,
+                variance=variance,
             )  # (M, N, H, A)
         return chunks.clone().view(*batch, *chunks.shape[1:])
 

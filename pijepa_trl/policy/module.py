@@ -24,6 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from pijepa_trl import keys
 from pijepa_trl.normalization import BoundsNormalizer
+from pijepa_trl.policy.diffusion import Variance, check_variance
 from pijepa_trl.policy.model import OctoPolicy
 
 #: A text encoder maps a list of strings to (tokens (B, L, d_text), mask (B, L) bool).
@@ -126,6 +127,8 @@ class OctoPolicyModule(TensorDictModuleBase):
         num_samples: N_pi chunks per observation.
         sampler: ``"ddpm"`` or ``"ddim"``.
         ddim_steps: DDIM steps (default: the DDPM step count).
+        variance: the DDPM sampler's noise variance, ``"beta"`` (Octo's) or
+            ``"posterior"`` (:data:`~pijepa_trl.policy.diffusion.VARIANCES`).
         generator: default noise source (a call's ``generator=`` overrides it).
 
     Example:
@@ -153,11 +156,13 @@ class OctoPolicyModule(TensorDictModuleBase):
         num_samples: int = 4,
         sampler: str = "ddpm",
         ddim_steps: int | None = None,
+        variance: Variance = "beta",
         generator: torch.Generator | None = None,
     ):
         super().__init__()
         if num_samples < 1:
             raise ValueError(f"num_samples: expected >= 1, found {num_samples}")
+        check_variance(variance)
         cfg = policy.config
         expected = (cfg.horizon, cfg.action_dim) if normalizer.per_step else (cfg.action_dim,)
         if tuple(normalizer.low.shape) != expected:
@@ -173,6 +178,7 @@ class OctoPolicyModule(TensorDictModuleBase):
         self.num_samples = int(num_samples)
         self.sampler = sampler
         self.ddim_steps = ddim_steps
+        self.variance = variance
         self.generator = generator
         self.latent_key = keys.LATENT if cfg.history == 1 else keys.LATENT_CONTEXT
         self.in_keys = [self.latent_key, keys.INSTRUCTION]
@@ -254,6 +260,7 @@ class OctoPolicyModule(TensorDictModuleBase):
             generator=self.generator if generator is None else generator,
             sampler=self.sampler,
             steps=self.ddim_steps,
+            variance=self.variance,
             history_mask=history_mask,
         )  # (*B, N, H, A) in [-1, 1]
         chunks = project_to_circle(self.normalizer.unnormalize(normed))  # (*B, N, H, 4) metric

@@ -27,6 +27,7 @@ from pijepa_trl.policy.diffusion import (
     SAMPLERS,
     DiffusionHeadConfig,
     Prediction,
+    Variance,
     check_prediction,
 )
 from pijepa_trl.policy.loss import DiffusionPolicyLoss
@@ -296,6 +297,7 @@ def load_policy(
     num_samples: int = 4,
     sampler: str = "ddpm",
     ddim_steps: int | None = None,
+    variance: Variance = "beta",
     generator: torch.Generator | None = None,
 ) -> OctoPolicyModule:
     """Rebuild the :class:`OctoPolicyModule` from a ``train-policy`` checkpoint.
@@ -305,7 +307,8 @@ def load_policy(
         text_encoder: a built text encoder; by default rebuilt from the stored spec
             (for T5 the stored folder must still exist).
         device: where the policy runs.
-        num_samples, sampler, ddim_steps, generator: sampling options of the module.
+        num_samples, sampler, ddim_steps, variance, generator: sampling options of the
+            module (:class:`OctoPolicyModule`).
     """
 
     if sampler not in SAMPLERS:
@@ -338,6 +341,7 @@ def load_policy(
         num_samples=num_samples,
         sampler=sampler,
         ddim_steps=ddim_steps,
+        variance=variance,
         generator=generator,
     )
     module.extras = extras

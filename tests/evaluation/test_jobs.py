@@ -121,6 +121,22 @@ def test_closed_loop_plan_cost_changes_only_the_closed_loops_with_a_world_model(
         Budget(closed_loop_plan_cost="sum")
 
 
+def test_policy_variance_changes_only_the_units_that_sample_the_policy(tmp_path):
+    config = _config(tmp_path)
+    units = [
+        ("open_loop", "Octo"),
+        ("open_loop", "MPPI"),
+        ("open_loop", "PiJEPA"),
+        ("instruction_following", "policy"),
+    ]
+    base = {u: unit_fp(config, u) for u in units}
+    config.budget.policy_variance = "posterior"
+    changed = {u for u in units if unit_fp(config, u) != base[u]}
+    assert changed == set(units) - {("open_loop", "MPPI")}
+    with pytest.raises(ValueError, match="policy_variance: expected one of"):
+        Budget(policy_variance="fixed")
+
+
 def test_fingerprint_counts_only_the_models_a_unit_loads(tmp_path):
     """Octo and the report read the policy, MPPI the world model: retraining one keeps the rest."""
     config = _config(tmp_path)

@@ -173,3 +173,50 @@ def test_v_loss_regresses_the_velocity():
 def test_unknown_prediction_is_refused():
     with pytest.raises(ValueError, match="prediction.*'x0'"):
         DiffusionHeadConfig(prediction="x0")
+
+
+def _gaussian_score(head: DiffusionActionHead, std: float) -> DiffusionActionHead:
+    """Make ``head`` predict the exact noise for clean chunks drawn from N(0, std^2) per value."""
+    hidden = head.config.hidden_dim
+
+    def time_hidden(t):
+        return t.to(torch.float32)[..., None].expand(*t.shape, hidden)
+
+    def output(x, cond_hidden, th):
+        ab = head.alpha_bars[th[..., 0].round().long()]
+        return (1 - ab).sqrt() * x / (ab * std**2 + 1 - ab)  # E[eps | x_t]
+
+    head._time_hidden, head._output = time_hidden, output
+    return head
+
+
+def test_posterior_variances_follow_the_schedule():
+    head = _head(steps=20)
+    b, ab = head.betas, head.alpha_bars
+    post = head.posterior_variances
+    torch.testing.assert_close(post[1:], b[1:] * (1 - ab[:-1]) / (1 - ab[1:]))
+    assert (post[1:] < b[1:]).all()
+    # the figure the docstring quotes: std 0.08 instead of 0.14 at t = 1
+    assert round(float(post[1].sqrt()), 2) == 0.08 and round(float(b[1].sqrt()), 2) == 0.14
+
+
+def test_posterior_variance_samples_closer_to_the_mode():
+    # The same noise, the exact score of N(0, 0.2^2) chunks: the posterior variance's chunks
+    # spread less than the beta variance's (a colder sampler), and the default is beta.
+    head = _gaussian_score(_head(steps=20), std=0.2)
+    spread = {}
+    for variance in ("beta", "posterior"):
+        g = torch.Generator().manual_seed(0)
+        chunks = head.sample(torch.zeros(500, 8), num_samples=4, generator=g, variance=variance)
+        spread[variance] = float(chunks.std())
+    default = head.sample(
+        torch.zeros(500, 8), num_samples=4, generator=torch.Generator().manual_seed(0)
+    )
+    assert float(default.std()) == spread["beta"]
+    assert abs(spread["beta"] - 0.2) < 0.02  # about the data's spread
+    assert spread["posterior"] < 0.8 * spread["beta"]
+
+
+def test_unknown_variance_is_refused():
+    with pytest.raises(ValueError, match="variance: expected one of .*found 'fixed'"):
+        _head().sample(torch.zeros(1, 8), variance="fixed")

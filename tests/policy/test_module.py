@@ -55,6 +55,24 @@ def test_module_outputs_metric_chunks(batch):
     assert torch.equal(again[keys.ACTION_CHUNKS], chunks)
 
 
+def test_module_samples_with_its_ddpm_variance():
+    td = TensorDict({keys.LATENT: torch.randn(3, N_TOKENS, D_LATENT)}, [3])
+    td[keys.INSTRUCTION] = "stop"
+    chunks = {}
+    for variance in ("beta", "posterior"):
+        module = OctoPolicyModule(
+            policy=tiny_policy(),
+            normalizer=unit_normalizer(),
+            text_encoder=FakeText(),
+            variance=variance,
+        )
+        out = module(td.clone(), generator=torch.Generator().manual_seed(0))
+        chunks[variance] = out[keys.ACTION_CHUNKS]
+    assert not torch.allclose(chunks["beta"], chunks["posterior"])
+    with pytest.raises(ValueError, match="variance: expected one of"):
+        OctoPolicyModule(policy=tiny_policy(), normalizer=unit_normalizer(), variance="fixed")
+
+
 def test_module_tokens_path_equals_text_path():
     text = FakeText()
     module = OctoPolicyModule(policy=tiny_policy(), normalizer=unit_normalizer(), text_encoder=text)
