@@ -37,6 +37,7 @@ from pijepa_trl.evaluation.windows import instructed_eval_windows
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.navworld import generate_dataset, generator_config_of
 from pijepa_trl.planners import MPPIConfig
+from pijepa_trl.policy.diffusion import VARIANCES
 from pijepa_trl.world_model import JEPAWorldModelEnv
 
 #: Variants scored when no --variant is given: the paper's settings and the main job's candidates.
@@ -79,8 +80,10 @@ def run(
     seeds: list[int],
     planners: tuple[str, ...],
     progress: bool,
+    policy_variance: str | None = None,
 ) -> dict:
     config = PlanCastConfig.from_run(out)
+    variance = policy_variance or config.budget.policy_variance
     layout = layout_of(config)
     store_root = tuning_store(
         out, seed=seed, episodes=episodes, progress=progress, like=layout.store
@@ -90,7 +93,9 @@ def run(
     features_dir = store_root.parent / "features" / config.encoder_name
     features = encode_store(store_root, encoder, features_dir, progress=progress)
     generator = torch.Generator().manual_seed(0)
-    predictor, normalizer, policy = load_models(layout, device="cpu", generator=generator)
+    predictor, normalizer, policy = load_models(
+        layout, device="cpu", generator=generator, variance=variance
+    )
     store = EpisodeStore(store_root)
     horizon = MPPIConfig().horizon
     picked = torch.cat(
@@ -152,6 +157,7 @@ def run(
         "windows": int(len(picked)),
         "seeds": seeds,
         "variants": variants,
+        "policy_variance": variance,
         "ate_xy_final": {m: s["ate_xy_final"]["mean"] for m, s in summary.items()},
         "minus_octo": {m: p["ate_xy_final"] for m, p in paired.items()},
     }
@@ -184,6 +190,12 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="score Default MPPI alone per variant (not PiJEPA)",
     )
+    p.add_argument(
+        "--policy-variance",
+        choices=VARIANCES,
+        default=None,
+        help="the policy's DDPM sampling variance (default: the run's budget.policy_variance)",
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
@@ -213,9 +225,11 @@ def main(argv: list[str] | None = None) -> int:
         seeds=a.seeds,
         planners=planners,
         progress=a.progress,
+        policy_variance=a.policy_variance,
     )
     print(
-        f"tuning worlds: seed {result['tuning_seed']}, {result['windows']} windows x {len(a.seeds)} seeds"
+        f"tuning worlds: seed {result['tuning_seed']}, {result['windows']} windows x "
+        f"{len(a.seeds)} seeds; the policy samples with the {result['policy_variance']!r} variance"
     )
     print("| Method | ATE XY Final (m) | - Octo, paired 95% | windows better than Octo |")
     print("|---|---|---|---|")

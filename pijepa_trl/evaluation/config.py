@@ -117,10 +117,14 @@ class Budget:
     """Counterfactual starts of the instruction-following report (None: all)."""
     open_loop_batch: int = 64
     """Windows planned per call in open loop (part of the result: the random draws follow it)."""
-    policy_variance: Variance = "beta"
+    policy_variance: Variance = "posterior"
     """Noise variance of the policy's DDPM sampler (``OctoPolicyModule(variance=...)``):
     ``"beta"``, Octo's sigma_t^2 = beta_t, or ``"posterior"``, the variance of
-    q(x_{t-1} | x_t, x_0), which leaves less residual noise in each chunk."""
+    q(x_{t-1} | x_t, x_0), a colder sampler (less noise at every step). "posterior" rather
+    than Octo's: on the tuning worlds (seed 7, the seed-0 models) the policy's `stop`
+    chunks follow their instruction 1.00 of the time instead of 0.88 (their positions
+    drifted 6 cm in the median), and every method plans closer (Octo 0.243 -> 0.233 m,
+    Octo-WM 0.217 -> 0.198, PiJEPA 0.189 -> 0.177; README "The main job's departures")."""
     compile_rollout: bool = False
     """Score world-model candidates through the ``torch.compile``'d rollout
     (``JEPAWorldModelEnv(compile_rollout=True)``): about 1.4x faster per rollout on one

@@ -130,7 +130,8 @@ def test_policy_variance_changes_only_the_units_that_sample_the_policy(tmp_path)
         ("instruction_following", "policy"),
     ]
     base = {u: unit_fp(config, u) for u in units}
-    config.budget.policy_variance = "posterior"
+    assert config.budget.policy_variance == "posterior"  # the main job's default
+    config.budget.policy_variance = "beta"
     changed = {u for u in units if unit_fp(config, u) != base[u]}
     assert changed == set(units) - {("open_loop", "MPPI")}
     with pytest.raises(ValueError, match="policy_variance: expected one of"):

@@ -1,5 +1,7 @@
 """The tuning worlds are rendered like the run's own store."""
 
+import pytest
+
 from pijepa_trl.navworld import generate_dataset, generator_config_of
 from tests.examples import load_example
 
@@ -29,3 +31,12 @@ def test_tuning_store_takes_the_runs_camera_under_its_own_seed(tmp_path):
         tmp_path / "cast", seed=7, episodes=2, progress=False, like=tmp_path / "cast" / "data"
     )
     assert generator_config_of(other).fov_deg == 90.0
+
+
+def test_a_bad_policy_variance_is_refused_before_any_work(tmp_path, capsys):
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(SystemExit) as stop:
+        _example().main(["--out", str(tmp_path), "--policy-variance", "fixed"])
+    assert stop.value.code == 2
+    assert "invalid choice: 'fixed'" in capsys.readouterr().err
+    assert not (tmp_path / "tuning").exists()
