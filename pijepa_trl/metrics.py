@@ -109,6 +109,44 @@ def bootstrap_interval(
     return (float(flat.mean()), *percentile_interval(means, confidence))
 
 
+def grouped_bootstrap_interval(
+    values: torch.Tensor,
+    groups: torch.Tensor,
+    *,
+    n_resamples: int = 1000,
+    confidence: float = 0.95,
+    generator: torch.Generator | None = None,
+) -> tuple[float, float, float]:
+    """Mean of ``values`` (N,) and its bootstrap interval, resampling whole ``groups`` (N,).
+
+    For values that are not independent within a group (the paraphrases of one start's
+    instruction, say): each resample draws as many groups as there are, with replacement,
+    and takes the mean over all the values of the groups drawn.
+
+    Example:
+        >>> v, g = torch.tensor([1.0, 1.0, 0.0, 0.0]), torch.tensor([0, 0, 1, 1])
+        >>> mean, low, high = grouped_bootstrap_interval(v, g, generator=torch.Generator().manual_seed(0))
+        >>> mean, low, high
+        (0.5, 0.0, 1.0)
+    """
+    flat = values.detach().reshape(-1).double().cpu()
+    labels = groups.detach().reshape(-1).cpu()
+    if flat.numel() == 0 or flat.numel() != labels.numel():
+        raise ValueError(
+            "grouped_bootstrap_interval: expected as many group labels as values (at least one), "
+            f"found {labels.numel()} labels for {flat.numel()} values"
+        )
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence: expected a value in (0, 1), found {confidence}")
+    _, inverse = torch.unique(labels, return_inverse=True)
+    count = int(inverse.max()) + 1
+    sums = torch.zeros(count, dtype=torch.float64).index_add_(0, inverse, flat)  # (G,)
+    sizes = torch.bincount(inverse, minlength=count).double()  # (G,)
+    idx = torch.randint(0, count, (n_resamples, count), generator=generator)  # (R, G)
+    means = sums[idx].sum(dim=1) / sizes[idx].sum(dim=1)  # (R,)
+    return (float(flat.mean()), *percentile_interval(means, confidence))
+
+
 def percentile_interval(samples: torch.Tensor, confidence: float = 0.95) -> tuple[float, float]:
     """The central ``confidence`` interval of bootstrap ``samples`` (1-D), by percentiles."""
     alpha = (1 - confidence) / 2

@@ -72,13 +72,20 @@ def instruction_following_table(rows: list[dict]) -> str:
     """Markdown table of the policy's instruction following per behaviour, beside driving
     straight ahead from the same starts and the policy's accuracy where that is not enough."""
     lines = [
-        "| Behaviour | n | Accuracy | Straight ahead | n, straight fails | Accuracy there |",
+        "| Behaviour | n (episodes) | Accuracy [95%, by episode] | Straight ahead "
+        "| n, straight fails | Accuracy there |",
         "|---|---|---|---|---|---|",
     ]
     for r in rows:
-        turn_n = r.get("turn_n")
+        turn_n, episodes = r.get("turn_n"), r.get("episodes")
+        interval = (
+            ""
+            if r.get("accuracy_low") is None
+            else f" [{r['accuracy_low']:.2f}, {r['accuracy_high']:.2f}]"
+        )
         lines.append(
-            f"| {r['behaviour']} | {r['n']} | {r['accuracy']:.2f} "
+            f"| {r['behaviour']} | {r['n']}{'' if episodes is None else f' ({episodes})'} "
+            f"| {r['accuracy']:.2f}{interval} "
             f"| {_cell(r.get('straight_accuracy'))} | {'-' if turn_n is None else turn_n} "
             f"| {_cell(r.get('turn_accuracy'))} |"
         )

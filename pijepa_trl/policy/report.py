@@ -44,7 +44,7 @@ from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.windows import eval_windows, window_poses
 from pijepa_trl.geometry import actions_to_poses, relative_poses
 from pijepa_trl.io import atomic_write_text
-from pijepa_trl.metrics import aggregate, trajectory_errors
+from pijepa_trl.metrics import aggregate, grouped_bootstrap_interval, trajectory_errors
 from pijepa_trl.navworld.checker import follows_instruction
 from pijepa_trl.navworld.world import world_of
 from pijepa_trl.policy.data import (
@@ -58,7 +58,17 @@ from pijepa_trl.policy.loss import DiffusionPolicyLoss
 from pijepa_trl.policy.train import mean_forward_step
 
 #: Columns of ``instruction_following.csv``.
-CSV_COLUMNS = ("behaviour", "n", "accuracy", "straight_accuracy", "turn_n", "turn_accuracy")
+CSV_COLUMNS = (
+    "behaviour",
+    "n",
+    "accuracy",
+    "straight_accuracy",
+    "turn_n",
+    "turn_accuracy",
+    "episodes",
+    "accuracy_low",
+    "accuracy_high",
+)
 #: The behaviours that need neither a landmark nor a wall (the >= 85% target).
 ATOMIC_BEHAVIOURS = ("forward", "turn_left", "turn_right", "adjust_left", "adjust_right", "stop")
 
@@ -81,6 +91,14 @@ class InstructionFollowingRow:
     """Cases where driving straight ahead does not follow."""
     turn_accuracy: float | None = None
     """``accuracy`` over those ``turn_n`` cases (None when there are none)."""
+    episodes: int | None = None
+    """Distinct episodes (a start and its instruction) among the ``n`` cases; the cases of
+    one episode are the paraphrases of its instruction."""
+    accuracy_low: float | None = None
+    """Lower end of the 95% bootstrap interval of ``accuracy``, resampling whole episodes (the
+    paraphrases of one instruction from one start are not independent cases)."""
+    accuracy_high: float | None = None
+    """Upper end of that interval."""
 
 
 def counterfactual_starts(store: EpisodeStore, split: str = "val") -> list[int]:
@@ -214,6 +232,7 @@ def instruction_following_report(
     per_sample: dict[str, list[float]] = defaultdict(list)
     per_mean: dict[str, list[float]] = defaultdict(list)
     per_straight: dict[str, list[bool]] = defaultdict(list)
+    per_episode: dict[str, list[int]] = defaultdict(list)  # each case's episode
     for lo in range(0, len(cases), batch_size):
         batch = cases[lo : lo + batch_size]
         windows = torch.tensor([[ep, t] for ep, t, _ in batch], dtype=torch.long)
@@ -233,24 +252,27 @@ def instruction_following_report(
             behaviour = info["metadata"]["behaviour"]
             ok = [bool(checker(info, start.numpy(), p[1:].numpy())) for p in samples]
             per_sample[behaviour].append(float(np.mean(ok)))
+            per_episode[behaviour].append(ep)
             per_mean[behaviour].append(float(checker(info, start.numpy(), mean_poses[1:].numpy())))
             ahead = actions_to_poses(straight, "start", start=start, circle_tol=None)  # (H+1, 3)
             per_straight[behaviour].append(bool(checker(info, start.numpy(), ahead[1:].numpy())))
     groups = sorted(per_sample)
-    rows = [_row(b, per_sample[b], per_mean[b], per_straight[b]) for b in groups]
+    tables = (per_sample, per_mean, per_straight, per_episode)
+    rows = [_row(b, *(d[b] for d in tables)) for b in groups]
     if include_all:
-        rows.append(
-            _row(
-                "all",
-                *([x for b in groups for x in d[b]] for d in (per_sample, per_mean, per_straight)),
-            )
-        )
+        rows.append(_row("all", *([x for b in groups for x in d[b]] for d in tables)))
     return rows
 
 
-def _row(behaviour: str, sample_acc, mean_ok, straight_ok) -> InstructionFollowingRow:
-    """One behaviour's row from its cases' sample accuracies, mean-chunk and straight-ahead checks."""
+def _row(behaviour: str, sample_acc, mean_ok, straight_ok, episodes) -> InstructionFollowingRow:
+    """One behaviour's row from its cases' sample accuracies, mean-chunk and straight-ahead
+    checks and episodes; the interval resamples episodes, with its own fixed seed."""
     turn = [acc for acc, ok in zip(sample_acc, straight_ok) if not ok]
+    _, low, high = grouped_bootstrap_interval(
+        torch.tensor(sample_acc),
+        torch.tensor(episodes),
+        generator=torch.Generator().manual_seed(0),
+    )
     return InstructionFollowingRow(
         behaviour,
         len(sample_acc),
@@ -259,6 +281,9 @@ def _row(behaviour: str, sample_acc, mean_ok, straight_ok) -> InstructionFollowi
         straight_accuracy=float(np.mean(straight_ok)),
         turn_n=len(turn),
         turn_accuracy=float(np.mean(turn)) if turn else None,
+        episodes=len(set(episodes)),
+        accuracy_low=low,
+        accuracy_high=high,
     )
 
 
@@ -369,8 +394,8 @@ def instruction_following_csv(rows: Sequence[InstructionFollowingRow]) -> str:
     Example:
         >>> row = InstructionFollowingRow("stop", 3, 2 / 3, 1.0, straight_accuracy=0.0, turn_n=3, turn_accuracy=2 / 3)
         >>> print(instruction_following_csv([row]), end="")
-        behaviour,n,accuracy,straight_accuracy,turn_n,turn_accuracy
-        stop,3,0.6667,0.0000,3,0.6667
+        behaviour,n,accuracy,straight_accuracy,turn_n,turn_accuracy,episodes,accuracy_low,accuracy_high
+        stop,3,0.6667,0.0000,3,0.6667,,,
     """
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
@@ -379,6 +404,8 @@ def instruction_following_csv(rows: Sequence[InstructionFollowingRow]) -> str:
         writer.writerow(
             [r.behaviour, r.n, _rate(r.accuracy), _rate(r.straight_accuracy)]
             + ["" if r.turn_n is None else r.turn_n, _rate(r.turn_accuracy)]
+            + ["" if r.episodes is None else r.episodes, _rate(r.accuracy_low)]
+            + [_rate(r.accuracy_high)]
         )
     return buf.getvalue()
 

@@ -85,8 +85,8 @@ def test_plan_cast_smoke_then_cached(tmp_path):
         assert "seen from above: `closed_loop_paths.png`" in results_md
     assert "## What the policy acts on (validation windows)" in results_md
     assert (
-        "| Behaviour | n | Accuracy | Straight ahead | n, straight fails | Accuracy there |"
-        in results_md
+        "| Behaviour | n (episodes) | Accuracy [95%, by episode] | Straight ahead "
+        "| n, straight fails | Accuracy there |" in results_md
     )
     # the smoke run's MPPI overrides and the main job's closed-loop departures, named
     assert (

@@ -1,3 +1,4 @@
+import csv
 import dataclasses
 
 import numpy as np
@@ -181,10 +182,26 @@ def test_instruction_following_report_and_csv(trained, data, tmp_path):
     )
     assert all(r.straight_accuracy == 1 and r.turn_n == 0 for r in straight_only)
     assert all(r.turn_accuracy is None for r in straight_only)
+    # each behaviour's 3 val episodes hold 2 paraphrases each; the interval resamples episodes
+    assert by["all"].episodes == 3 and by["all"].n == 6
+    for r in rows:
+        assert r.accuracy_low <= r.accuracy <= r.accuracy_high
+    assert zero[0].accuracy_low == zero[0].accuracy_high == 0
     write_instruction_following_csv(tmp_path / "if.csv", rows + straight_only[:1])
-    lines = (tmp_path / "if.csv").read_text().splitlines()
-    assert lines[0] == "behaviour,n,accuracy,straight_accuracy,turn_n,turn_accuracy"
-    assert len(lines) == len(rows) + 2 and lines[-1].endswith(",0,")  # no turn case: empty cell
+    table = list(csv.reader((tmp_path / "if.csv").open()))
+    assert table[0] == [
+        "behaviour",
+        "n",
+        "accuracy",
+        "straight_accuracy",
+        "turn_n",
+        "turn_accuracy",
+        "episodes",
+        "accuracy_low",
+        "accuracy_high",
+    ]
+    assert len(table) == len(rows) + 2
+    assert table[-1][4:6] == ["0", ""]  # no turn case: an empty cell
     ate = open_loop_ate(module, store, cache, split="val", count=12, seed=0)
     assert ate["policy"]["ate_xy_final"]["n"] == 12
     assert ate["policy"]["ate_xy_final"]["mean"] < ate["straight"]["ate_xy_final"]["mean"]
