@@ -125,6 +125,9 @@ class Budget:
     chunks follow their instruction 1.00 of the time instead of 0.88 (their positions
     drifted 6 cm in the median), and every method plans closer (Octo 0.243 -> 0.233 m,
     Octo-WM 0.217 -> 0.198, PiJEPA 0.189 -> 0.177; README "The main job's departures")."""
+    closed_loop_policy_variance: Variance | None = None
+    """The policy's DDPM variance in the closed loop (every method driven there), when it
+    differs from :attr:`policy_variance` (None: the same)."""
     compile_rollout: bool = False
     """Score world-model candidates through the ``torch.compile``'d rollout
     (``JEPAWorldModelEnv(compile_rollout=True)``): about 1.4x faster per rollout on one
@@ -135,6 +138,12 @@ class Budget:
     ``summary.json``'s unrounded closed-loop distances move in the 4th digit (PiJEPA's
     final distance 0.2312 vs 0.2315: rounding grows over a closed loop's steps). Off by
     default: the README's numbers are the eager rollout's."""
+
+    def sampling_variance(self, *, closed_loop: bool = False) -> Variance:
+        """The policy's DDPM variance in the open loop and the report, or in the closed loop."""
+        if closed_loop and self.closed_loop_policy_variance is not None:
+            return self.closed_loop_policy_variance
+        return self.policy_variance
 
     def mppi_config(self, *, closed_loop: bool = False, default_mppi: bool = False) -> MPPIConfig:
         """The planners' settings: ``mppi`` over the paper's, for the closed loop
@@ -201,6 +210,8 @@ class Budget:
         if "MPPI" in self.closed_loop_methods:
             self.check_default_mppi_closed_loop()
         check_variance(self.policy_variance, "policy_variance")
+        if self.closed_loop_policy_variance is not None:
+            check_variance(self.closed_loop_policy_variance, "closed_loop_policy_variance")
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")
         self.seeds = tuple(int(s) for s in self.seeds)

@@ -415,7 +415,9 @@ def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
         "code": unit_code_digest(unit),
         "world_model": world_model,
         "policy": file_digest(layout.policy_checkpoint) if POLICY in needs else None,
-        "policy_variance": budget.policy_variance if POLICY in needs else None,
+        "policy_variance": (
+            budget.sampling_variance(closed_loop=kind == "closed_loop") if POLICY in needs else None
+        ),
         "features": [
             file_digest(layout.features(name) / "cache.json")
             for name in sorted({setup.wm_encoder, setup.policy_encoder})
@@ -576,6 +578,16 @@ class EvaluationContext:
             raise ValueError("cross-encoder planning needs a policy with history=1")
         return policy
 
+    def policy_sampling(self, *, closed_loop: bool = False) -> torch.nn.Module:
+        """:attr:`policy`, or in the closed loop the same networks sampling with the budget's
+        closed-loop variance when that differs."""
+        variance = self.setup.budget.sampling_variance(closed_loop=closed_loop)
+        if variance == self.policy.variance:
+            return self.policy
+        if variance not in self._policies:
+            self._policies[variance] = self.policy.with_variance(variance)
+        return self._policies[variance]
+
     @property
     def models(self) -> Models:
         """The trained world model, its action normaliser and the policy (both loaded)."""
@@ -613,6 +625,10 @@ class EvaluationContext:
     def _one_method(self) -> dict:
         return {}
 
+    @cached_property
+    def _policies(self) -> dict:
+        return {}
+
     def method(self, name: str, *, plan_cost: PlanCost = "terminal", closed_loop: bool = False):
         """One method, built from the models it needs only (loading them if needed).
 
@@ -633,7 +649,7 @@ class EvaluationContext:
             )
             built, _ = build_methods(
                 wm_env=wm_env,
-                policy=self.policy if POLICY in needs else None,
+                policy=self.policy_sampling(closed_loop=closed_loop) if POLICY in needs else None,
                 wm_normalizer=self.normalizer,
                 generator=self.generator,
                 mppi=self.closed_loop_mppi if closed_loop else self.mppi,

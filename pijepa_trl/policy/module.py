@@ -184,6 +184,21 @@ class OctoPolicyModule(TensorDictModuleBase):
         self.in_keys = [self.latent_key, keys.INSTRUCTION]
         self.out_keys = [keys.ACTION_CHUNKS, keys.ACTION_CHUNK_MEAN]
 
+    def with_variance(self, variance: Variance) -> OctoPolicyModule:
+        """The same networks, normaliser and text encoder, sampling with another DDPM variance."""
+        other = OctoPolicyModule(
+            policy=self.policy,
+            normalizer=self.normalizer,
+            text_encoder=self.text_encoder,
+            num_samples=self.num_samples,
+            sampler=self.sampler,
+            ddim_steps=self.ddim_steps,
+            variance=variance,
+            generator=self.generator,
+        )
+        other.extras = getattr(self, "extras", None)
+        return other
+
     def instruction_tokens(
         self, tensordict: TensorDictBase
     ) -> tuple[torch.Tensor, torch.Tensor | None]:

@@ -138,6 +138,27 @@ def test_policy_variance_changes_only_the_units_that_sample_the_policy(tmp_path)
         Budget(policy_variance="fixed")
 
 
+def test_closed_loop_policy_variance_changes_only_the_closed_loops_with_the_policy(tmp_path):
+    config = _config(tmp_path)
+    units = [
+        ("open_loop", "Octo"),
+        ("open_loop", "PiJEPA"),
+        ("instruction_following", "policy"),
+        ("closed_loop", "Octo"),
+        ("closed_loop", "PiJEPA", 0, 2),
+    ]
+    base = {u: unit_fp(config, u) for u in units}
+    config.budget.closed_loop_policy_variance = config.budget.policy_variance  # the same
+    assert all(unit_fp(config, u) == base[u] for u in units)
+    config.budget.closed_loop_policy_variance = "beta"
+    changed = {u for u in units if unit_fp(config, u) != base[u]}
+    assert changed == {("closed_loop", "Octo"), ("closed_loop", "PiJEPA", 0, 2)}
+    assert config.budget.sampling_variance(closed_loop=True) == "beta"
+    assert config.budget.sampling_variance() == "posterior"
+    with pytest.raises(ValueError, match="closed_loop_policy_variance: expected one of"):
+        Budget(closed_loop_policy_variance="fixed")
+
+
 def test_fingerprint_counts_only_the_models_a_unit_loads(tmp_path):
     """Octo and the report read the policy, MPPI the world model: retraining one keeps the rest."""
     config = _config(tmp_path)

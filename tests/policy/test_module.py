@@ -73,6 +73,28 @@ def test_module_samples_with_its_ddpm_variance():
         OctoPolicyModule(policy=tiny_policy(), normalizer=unit_normalizer(), variance="fixed")
 
 
+def test_with_variance_shares_the_networks_and_samples_like_a_module_built_so():
+    td = TensorDict({keys.LATENT: torch.randn(3, N_TOKENS, D_LATENT)}, [3])
+    td[keys.INSTRUCTION] = "stop"
+    beta = OctoPolicyModule(
+        policy=tiny_policy(), normalizer=unit_normalizer(), text_encoder=FakeText()
+    )
+    beta.extras = {"mean_forward_step": 0.2}
+    posterior = beta.with_variance("posterior")
+    assert posterior.policy is beta.policy and posterior.text_encoder is beta.text_encoder
+    assert (beta.variance, posterior.variance) == ("beta", "posterior")
+    assert posterior.extras == beta.extras
+    built = OctoPolicyModule(
+        policy=tiny_policy(),
+        normalizer=unit_normalizer(),
+        text_encoder=FakeText(),
+        variance="posterior",
+    )
+    a = posterior(td.clone(), generator=torch.Generator().manual_seed(0))[keys.ACTION_CHUNKS]
+    b = built(td.clone(), generator=torch.Generator().manual_seed(0))[keys.ACTION_CHUNKS]
+    assert torch.equal(a, b)
+
+
 def test_module_tokens_path_equals_text_path():
     text = FakeText()
     module = OctoPolicyModule(policy=tiny_policy(), normalizer=unit_normalizer(), text_encoder=text)
