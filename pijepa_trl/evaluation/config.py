@@ -125,9 +125,12 @@ class Budget:
     chunks follow their instruction 1.00 of the time instead of 0.88 (their positions
     drifted 6 cm in the median), and every method plans closer (Octo 0.243 -> 0.233 m,
     Octo-WM 0.217 -> 0.198, PiJEPA 0.189 -> 0.177; README "The main job's departures")."""
-    closed_loop_policy_variance: Variance | None = None
+    closed_loop_policy_variance: Variance | None = "beta"
     """The policy's DDPM variance in the closed loop (every method driven there), when it
-    differs from :attr:`policy_variance` (None: the same)."""
+    differs from :attr:`policy_variance` (None: the same). "beta", Octo's: on 384 closed-loop
+    tasks of the tuning worlds the posterior's gained nothing there (PiJEPA 0.979 against
+    0.982 with Octo's, final distance 0.153 against 0.149 m; Octo 0.948 with either), so the
+    closed loop keeps the paper's sampler."""
     compile_rollout: bool = False
     """Score world-model candidates through the ``torch.compile``'d rollout
     (``JEPAWorldModelEnv(compile_rollout=True)``): about 1.4x faster per rollout on one

@@ -46,6 +46,7 @@ from pijepa_trl.evaluation.tables import (
     paired_table,
     planner_settings,
     policy_settings,
+    sampling_settings,
     world_model_table,
     world_model_token_table,
     write_csv,
@@ -280,10 +281,14 @@ def write_reports(
                 budget.closed_loop_plan_cost,
                 budget.default_mppi,
             )
+            + "\n- "
+            + sampling_settings(
+                budget.sampling_variance(), budget.sampling_variance(closed_loop=True)
+            )
             + "\n\nThe departures were chosen on tuning worlds of another NavWorld generator "
             "seed, never on these validation windows (README, \"The main job's departures "
             "from the paper\"); `--mppi '{}' --closed-loop-mppi '{}' --default-mppi '{}' "
-            "--closed-loop-plan-cost terminal` runs the paper's planner."
+            "--closed-loop-plan-cost terminal --policy-variance beta` runs the paper's planner."
         ]
     policy = getattr(config, "policy", None)
     if hasattr(policy, "diffusion_prediction"):  # a PolicyTrainingConfig

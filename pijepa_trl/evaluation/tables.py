@@ -213,6 +213,30 @@ def policy_settings(diffusion_prediction: str, readout_regression: float) -> str
     return f"{head}, with these departures: {', '.join(changed)}." if changed else f"{head}."
 
 
+def sampling_settings(variance: str, closed_loop_variance: str) -> str:
+    """Markdown: the DDPM variance the policy samples with, open and closed loop, against Octo's.
+
+    Example:
+        >>> sampling_settings("posterior", "beta")
+        "The policy samples with the posterior's DDPM variance in the open loop and the instruction-following report (Octo: beta), with Octo's (beta) in the closed loop."
+    """
+
+    def named(v: str) -> str:
+        return "Octo's (beta)" if v == "beta" else f"the {v}'s DDPM variance"
+
+    if variance == closed_loop_variance:
+        return f"The policy samples with {named(variance)} everywhere" + (
+            "." if variance == "beta" else " (Octo: beta)."
+        )
+    open_part = named(variance) + " in the open loop and the instruction-following report"
+    if variance != "beta":
+        open_part += " (Octo: beta)"
+    closed = named(closed_loop_variance) + (
+        " (Octo: beta)" if closed_loop_variance != "beta" else ""
+    )
+    return f"The policy samples with {open_part}, with {closed} in the closed loop."
+
+
 def planner_settings(
     mppi: Mapping,
     closed_loop_mppi: Mapping,

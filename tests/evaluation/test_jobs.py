@@ -147,14 +147,16 @@ def test_closed_loop_policy_variance_changes_only_the_closed_loops_with_the_poli
         ("closed_loop", "Octo"),
         ("closed_loop", "PiJEPA", 0, 2),
     ]
+    # the main job's defaults: the posterior's variance, Octo's in the closed loop
+    assert config.budget.sampling_variance() == "posterior"
+    assert config.budget.sampling_variance(closed_loop=True) == "beta"
+    config.budget.closed_loop_policy_variance = None  # the open loop's
     base = {u: unit_fp(config, u) for u in units}
     config.budget.closed_loop_policy_variance = config.budget.policy_variance  # the same
     assert all(unit_fp(config, u) == base[u] for u in units)
     config.budget.closed_loop_policy_variance = "beta"
     changed = {u for u in units if unit_fp(config, u) != base[u]}
     assert changed == {("closed_loop", "Octo"), ("closed_loop", "PiJEPA", 0, 2)}
-    assert config.budget.sampling_variance(closed_loop=True) == "beta"
-    assert config.budget.sampling_variance() == "posterior"
     with pytest.raises(ValueError, match="closed_loop_policy_variance: expected one of"):
         Budget(closed_loop_policy_variance="fixed")
 
