@@ -45,7 +45,17 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     assert set(ERROR_KEYS) <= set(rows[0]) and "latency_total_ms" in rows[0]
     with (out / "instruction_following.csv").open() as f:
         header = next(csv.reader(f))
-    assert header == ["behaviour", "n", "accuracy", "straight_accuracy", "turn_n", "turn_accuracy"]
+    assert header == [
+        "behaviour",
+        "n",
+        "accuracy",
+        "straight_accuracy",
+        "turn_n",
+        "turn_accuracy",
+        "episodes",
+        "accuracy_low",
+        "accuracy_high",
+    ]
     assert "ATE XY" in first.stdout
     first_summary = json.loads((out / "summary.json").read_text())
     # the per-case files give back the run's own paired figures (what `pijepa pool` reads)
