@@ -218,23 +218,18 @@ def sampling_settings(variance: str, closed_loop_variance: str) -> str:
 
     Example:
         >>> sampling_settings("posterior", "beta")
-        "The policy samples with the posterior's DDPM variance in the open loop and the instruction-following report (Octo: beta), with Octo's (beta) in the closed loop."
+        "The policy samples with the posterior variance (Octo: beta) in the open loop and the instruction-following report, and with Octo's beta variance in the closed loop."
     """
 
     def named(v: str) -> str:
-        return "Octo's (beta)" if v == "beta" else f"the {v}'s DDPM variance"
+        return "Octo's beta variance" if v == "beta" else f"the {v} variance (Octo: beta)"
 
     if variance == closed_loop_variance:
-        return f"The policy samples with {named(variance)} everywhere" + (
-            "." if variance == "beta" else " (Octo: beta)."
-        )
-    open_part = named(variance) + " in the open loop and the instruction-following report"
-    if variance != "beta":
-        open_part += " (Octo: beta)"
-    closed = named(closed_loop_variance) + (
-        " (Octo: beta)" if closed_loop_variance != "beta" else ""
+        return f"The policy samples with {named(variance)} everywhere."
+    return (
+        f"The policy samples with {named(variance)} in the open loop and the "
+        f"instruction-following report, and with {named(closed_loop_variance)} in the closed loop."
     )
-    return f"The policy samples with {open_part}, with {closed} in the closed loop."
 
 
 def planner_settings(

@@ -12,6 +12,7 @@ import pytest
 from pijepa_trl.evaluation.pooled import load_run, pool_runs
 from pijepa_trl.metrics import ERROR_KEYS
 from pijepa_trl.navworld import generator_config_of
+from pijepa_trl.policy.report import CSV_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -45,17 +46,7 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     assert set(ERROR_KEYS) <= set(rows[0]) and "latency_total_ms" in rows[0]
     with (out / "instruction_following.csv").open() as f:
         header = next(csv.reader(f))
-    assert header == [
-        "behaviour",
-        "n",
-        "accuracy",
-        "straight_accuracy",
-        "turn_n",
-        "turn_accuracy",
-        "episodes",
-        "accuracy_low",
-        "accuracy_high",
-    ]
+    assert header == list(CSV_COLUMNS)  # the columns tests/policy/test_training.py spells out
     assert "ATE XY" in first.stdout
     first_summary = json.loads((out / "summary.json").read_text())
     # the per-case files give back the run's own paired figures (what `pijepa pool` reads)
