@@ -94,7 +94,11 @@ def run(
     features = encode_store(store_root, encoder, features_dir, progress=progress)
     generator = torch.Generator().manual_seed(0)
     predictor, normalizer, policy = load_models(
-        layout, device="cpu", generator=generator, variance=variance
+        layout,
+        device="cpu",
+        generator=generator,
+        variance=variance,
+        guidance=config.budget.policy_guidance,
     )
     store = EpisodeStore(store_root)
     horizon = MPPIConfig().horizon

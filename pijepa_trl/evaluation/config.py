@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -131,6 +132,12 @@ class Budget:
     tasks of the tuning worlds the posterior's gained nothing there (PiJEPA 0.979 against
     0.982 with Octo's, final distance 0.153 against 0.149 m; Octo 0.948 with either), so the
     closed loop keeps the paper's sampler."""
+    policy_guidance: float = 1.0
+    """Classifier-free guidance weight of the policy's sampler wherever it samples
+    (``OctoPolicyModule(guidance=...)``); 1: none, Octo's. Another weight needs a policy
+    trained with instruction dropout (``--policy.instruction-dropout``). Off by default:
+    on the tuning worlds it gained nothing over the frame-reading policy without dropout
+    (docs/results.md, "Classifier-free guidance")."""
     compile_rollout: bool = False
     """Score world-model candidates through the ``torch.compile``'d rollout
     (``JEPAWorldModelEnv(compile_rollout=True)``): about 1.4x faster per rollout on one
@@ -215,6 +222,10 @@ class Budget:
         check_variance(self.policy_variance, "policy_variance")
         if self.closed_loop_policy_variance is not None:
             check_variance(self.closed_loop_policy_variance, "closed_loop_policy_variance")
+        if not (math.isfinite(self.policy_guidance) and self.policy_guidance >= 0):
+            raise ValueError(
+                f"policy_guidance: expected a finite weight >= 0, found {self.policy_guidance!r}"
+            )
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")
         self.seeds = tuple(int(s) for s in self.seeds)
@@ -317,6 +328,14 @@ class PlanCastConfig:
         check_encoder_name("encoder", self.encoder_name)
         check_encoder_name("policy_encoder", self.policy_encoder_name)
         check_device(self.device)
+        dropout = self.policy.instruction_dropout + self.policy.model_overrides.get(
+            "instruction_dropout", 0.0
+        )
+        if self.budget.policy_guidance != 1.0 and dropout <= 0:
+            raise ValueError(
+                f"policy_guidance: a weight of {self.budget.policy_guidance:g} needs a policy "
+                "trained with instruction dropout, found --policy.instruction-dropout 0"
+            )
         # The job's seed, device and progress are its trainers': one source per setting.
         for stage, cfg in (("world_model", self.world_model), ("policy", self.policy)):
             trainer = dataclasses.replace(

@@ -418,6 +418,12 @@ def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
         "policy_variance": (
             budget.sampling_variance(closed_loop=kind == "closed_loop") if POLICY in needs else None
         ),
+        # only a departure from plain sampling enters, so that earlier units stay cached
+        **(
+            {"policy_guidance": budget.policy_guidance}
+            if POLICY in needs and budget.policy_guidance != 1.0
+            else {}
+        ),
         "features": [
             file_digest(layout.features(name) / "cache.json")
             for name in sorted({setup.wm_encoder, setup.policy_encoder})
@@ -572,6 +578,7 @@ class EvaluationContext:
             self.setup.layout.policy_checkpoint,
             device=self.setup.device,
             variance=self.setup.budget.policy_variance,
+            guidance=self.setup.budget.policy_guidance,
             generator=self.generator,
         )
         if self.setup.cross_encoder and policy.policy.config.history != 1:

@@ -283,7 +283,9 @@ def write_reports(
             )
             + "\n- "
             + sampling_settings(
-                budget.sampling_variance(), budget.sampling_variance(closed_loop=True)
+                budget.sampling_variance(),
+                budget.sampling_variance(closed_loop=True),
+                budget.policy_guidance,
             )
             + "\n\nThe departures were chosen on tuning worlds of another NavWorld generator "
             "seed, never on these validation windows (README, \"The main job's departures "

@@ -224,14 +224,24 @@ def train_stages(config: PlanCastConfig, layout: RunLayout) -> None:
 
 
 def load_models(
-    layout: RunLayout, *, device: str, generator: torch.Generator, variance: Variance = "beta"
+    layout: RunLayout,
+    *,
+    device: str,
+    generator: torch.Generator,
+    variance: Variance = "beta",
+    guidance: float = 1.0,
 ):
     """(predictor, world-model normaliser, policy module) from the run's checkpoints; the
-    policy samples with the DDPM ``variance`` (``Budget.policy_variance``)."""
+    policy samples with the DDPM ``variance`` (``Budget.policy_variance``) and the
+    classifier-free ``guidance`` weight (``Budget.policy_guidance``)."""
     predictor = load_world_model(layout.world_model_checkpoint, map_location=device)
     normalizer = predictor.normalizer
     policy = load_policy(
-        layout.policy_checkpoint, device=device, variance=variance, generator=generator
+        layout.policy_checkpoint,
+        device=device,
+        variance=variance,
+        guidance=guidance,
+        generator=generator,
     )
     return predictor, normalizer, policy
 

@@ -213,22 +213,31 @@ def policy_settings(diffusion_prediction: str, readout_regression: float) -> str
     return f"{head}, with these departures: {', '.join(changed)}." if changed else f"{head}."
 
 
-def sampling_settings(variance: str, closed_loop_variance: str) -> str:
-    """Markdown: the DDPM variance the policy samples with, open and closed loop, against Octo's.
+def sampling_settings(variance: str, closed_loop_variance: str, guidance: float = 1.0) -> str:
+    """Markdown: the DDPM variance the policy samples with, open and closed loop, against Octo's,
+    and its classifier-free guidance weight where there is one.
 
     Example:
         >>> sampling_settings("posterior", "beta")
         "The policy samples with the posterior variance (Octo: beta) in the open loop and the instruction-following report, and with Octo's beta variance in the closed loop."
+        >>> sampling_settings("beta", "beta", 2.0)
+        "The policy samples with Octo's beta variance everywhere, with classifier-free guidance of weight 2 (Octo: none)."
     """
+    guided = (
+        f", with classifier-free guidance of weight {guidance:g} (Octo: none)"
+        if guidance != 1.0
+        else ""
+    )
 
     def named(v: str) -> str:
         return "Octo's beta variance" if v == "beta" else f"the {v} variance (Octo: beta)"
 
     if variance == closed_loop_variance:
-        return f"The policy samples with {named(variance)} everywhere."
+        return f"The policy samples with {named(variance)} everywhere{guided}."
     return (
         f"The policy samples with {named(variance)} in the open loop and the "
-        f"instruction-following report, and with {named(closed_loop_variance)} in the closed loop."
+        f"instruction-following report, and with {named(closed_loop_variance)} in the closed "
+        f"loop{guided}."
     )
 
 

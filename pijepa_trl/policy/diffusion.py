@@ -317,6 +317,8 @@ class DiffusionActionHead(nn.Module):
         steps: int | None = None,
         eta: float = 0.0,
         variance: Variance = "beta",
+        uncond: torch.Tensor | None = None,
+        guidance: float = 1.0,
     ) -> torch.Tensor:
         """Draw ``num_samples`` chunks per conditioning vector, all in one batch.
 
@@ -328,6 +330,9 @@ class DiffusionActionHead(nn.Module):
             steps: DDIM steps (default T); ignored by DDPM.
             eta: DDIM stochasticity (0 = deterministic given the initial noise).
             variance: the DDPM sampler's noise variance (:data:`VARIANCES`); ignored by DDIM.
+            uncond: (B, cond_dim) embeddings without the instruction, for classifier-free
+                guidance: every step then predicts eps_u + guidance * (eps - eps_u).
+            guidance: the guidance weight (1 with ``uncond`` None: plain conditional sampling).
 
         Returns:
             (B, N_pi, H, A) normalised chunks clipped to ``[-max_action, max_action]``.
@@ -337,9 +342,26 @@ class DiffusionActionHead(nn.Module):
         check_variance(variance)
         if num_samples < 1:
             raise ValueError(f"num_samples: expected >= 1, found {num_samples}")
+        if (uncond is None) != (guidance == 1.0):
+            raise ValueError(
+                f"guidance: expected uncond with a weight != 1, found weight {guidance} and "
+                f"uncond {'given' if uncond is not None else 'None'}"
+            )
         b = cond.shape[0]
         total = self.config.diffusion_steps
         cond_hidden = self.in_cond(cond).repeat_interleave(num_samples, dim=0)  # (B*N, hidden)
+        if uncond is not None:
+            # one batch of 2 B*N rows per step: conditional first, null instruction second
+            cond_hidden = torch.cat(
+                (cond_hidden, self.in_cond(uncond).repeat_interleave(num_samples, dim=0))
+            )
+
+        def eps_at(x, time_hidden, alpha_bar):
+            if uncond is None:
+                return self._eps(x, cond_hidden, time_hidden, alpha_bar)
+            eps, eps_null = self._eps(x.repeat(2, 1), cond_hidden, time_hidden, alpha_bar).chunk(2)
+            return eps_null + guidance * (eps - eps_null)
+
         x = randn(
             (b * num_samples, self.horizon * self.action_dim),
             generator=generator,
@@ -358,7 +380,7 @@ class DiffusionActionHead(nn.Module):
                 v.to(cond.dtype) for v in (self.betas, self.alphas, self.alpha_bars, sigmas)
             )
             for i, t in enumerate(ts.tolist()):
-                eps = self._eps(x, cond_hidden, time_hidden[i], abar[t])
+                eps = eps_at(x, time_hidden[i], abar[t])
                 x = (x - betas[t] / (1 - abar[t]).sqrt() * eps) / alphas[t].sqrt()
                 if t > 0:
                     x = x + sigmas[t] * noise[i]
@@ -375,7 +397,7 @@ class DiffusionActionHead(nn.Module):
             noise = randn((n, *x.shape), generator=generator, device=cond.device, dtype=cond.dtype)
             for i, t in enumerate(ts.tolist()):
                 a_t = abar[t]
-                eps = self._eps(x, cond_hidden, time_hidden[i], a_t)
+                eps = eps_at(x, time_hidden[i], a_t)
                 a_prev = abar[ts[i + 1]] if i + 1 < n else abar.new_tensor(1.0)
                 x0 = ((x - (1 - a_t).sqrt() * eps) / a_t.sqrt()).clamp(-lim, lim)
                 eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()  # consistent with the clipped x0

@@ -52,6 +52,11 @@ class OctoPolicyConfig:
     readout embedding by a small MLP (MSE), beside the diffusion loss; 0 builds no regressor.
     The epsilon loss barely depends on the observation (README, "What limits planning"):
     this direct target teaches the embedding what of the frames decides the chunk."""
+    instruction_dropout: float = 0.0
+    """Training only: the probability that a window's instruction is replaced by a learned
+    null instruction, so that the policy also learns the chunks of a frame without words:
+    what classifier-free guidance (``OctoPolicy.sample(guidance=...)``) steers away from.
+    0 (Octo's) builds no null instruction."""
 
     def __post_init__(self) -> None:
         if isinstance(self.transformer, dict):
@@ -76,6 +81,11 @@ class OctoPolicyConfig:
         if not self.readout_regression >= 0:
             raise ValueError(
                 f"OctoPolicyConfig.readout_regression: expected >= 0, found {self.readout_regression!r}"
+            )
+        if not 0 <= self.instruction_dropout < 1:
+            raise ValueError(
+                "OctoPolicyConfig.instruction_dropout: expected a probability in [0, 1), "
+                f"found {self.instruction_dropout!r}"
             )
         if self.obs_pool is not None and not 1 <= self.obs_pool <= self.latent_tokens:
             raise ValueError(
@@ -166,6 +176,8 @@ class OctoPolicy(nn.Module):
         self.head = DiffusionActionHead(
             config=config.head, cond_dim=d, horizon=config.horizon, action_dim=config.action_dim
         )
+        if config.instruction_dropout > 0:  # the null instruction's one token
+            self.null_instruction = nn.Parameter(torch.randn(1, 1, d) * 0.02)
         if config.readout_regression > 0:  # training only: sampling never reads it
             h = config.head.hidden_dim
             self.readout_regressor = nn.Sequential(
@@ -239,6 +251,7 @@ class OctoPolicy(nn.Module):
         instruction_tokens: torch.Tensor,
         instruction_mask: torch.Tensor | None = None,
         history_mask: torch.Tensor | None = None,
+        null: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The readout embedding of the last step, the diffusion head's conditioning.
 
@@ -247,6 +260,8 @@ class OctoPolicy(nn.Module):
             instruction_tokens: (*B, L, d_text) (or broadcastable to the latent's batch).
             instruction_mask: (*B, L) bool, True for real tokens.
             history_mask: (*B, w) bool, False for padded history steps.
+            null: (*B,) bool, True where the instruction is replaced by the learned null
+                instruction (a policy built with ``instruction_dropout > 0``).
 
         Returns:
             (*B, d_model) embeddings.
@@ -268,12 +283,33 @@ class OctoPolicy(nn.Module):
             used = int(mask.any(dim=0).nonzero().max()) + 1 if mask.any() else 1
             tokens, mask, text_pos = tokens[:, :used], mask[:, :used], text_pos[:used]
         task = self.text_proj(tokens.to(lat.dtype)) + text_pos  # (M, L', d_model)
+        if null is not None:
+            task, mask = self._null_rows(task, mask, null.expand(batch).reshape(m))
         readout = self.readout.expand(m, -1, -1, -1)  # (M, w, R, d_model)
         step_mask = None
         if history_mask is not None:
             step_mask = history_mask.bool().expand(*batch, cfg.history).reshape(m, cfg.history)
         out = self.transformer(task, obs, readout, mask, step_mask)  # (M, w, R, d_model)
         return out[:, -1].mean(dim=1).view(*batch, -1)  # (*B, d_model)
+
+    def _null_rows(
+        self, task: torch.Tensor, mask: torch.Tensor | None, null: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows ``null`` (M,) of the task tokens (M, L', d_model) become the null instruction:
+        its token first, every other token masked out."""
+        if not hasattr(self, "null_instruction"):
+            raise ValueError(
+                "null instruction: this policy was trained without instruction dropout "
+                "(OctoPolicyConfig.instruction_dropout = 0), so it has none; retrain with "
+                "instruction_dropout > 0 to sample with guidance"
+            )
+        m, length = task.shape[:2]
+        if mask is None:
+            mask = torch.ones(m, length, dtype=torch.bool, device=task.device)
+        first = torch.arange(length, device=task.device) == 0  # (L',)
+        null = null.to(device=task.device, dtype=torch.bool)
+        task = torch.where(null[:, None, None] & first[:, None], self.null_instruction, task)
+        return task, torch.where(null[:, None], first, mask)
 
     def sample(
         self,
@@ -288,19 +324,32 @@ class OctoPolicy(nn.Module):
         eta: float = 0.0,
         variance: Variance = "beta",
         history_mask: torch.Tensor | None = None,
+        guidance: float = 1.0,
     ) -> torch.Tensor:
         """N_pi normalised chunks per observation: (*B, N_pi, H, A).
 
-        The transformer runs once per observation; the head samples all
-        ``num_samples`` chunks of all observations in one batch.
+        The transformer runs once per observation (twice with guidance); the head
+        samples all ``num_samples`` chunks of all observations in one batch.
+        ``guidance`` w != 1 is classifier-free guidance (Ho and Salimans): each
+        denoising step uses eps_null + w (eps - eps_null), where eps_null is the
+        prediction with the null instruction; it needs a policy trained with
+        ``instruction_dropout > 0``.
         """
         # inference mode: less dispatch per op than no_grad (4-6% of a plan's prior, measured);
         # the clone on the way out makes the chunks an ordinary tensor again
         with torch.inference_mode():
             cond = self.embed(latent, instruction_tokens, instruction_mask, history_mask)  # (*B, d)
             batch = cond.shape[:-1]
+            uncond = None
+            if guidance != 1.0:
+                everywhere = torch.ones((), dtype=torch.bool, device=cond.device)
+                uncond = self.embed(
+                    latent, instruction_tokens, instruction_mask, history_mask, null=everywhere
+                ).reshape(-1, cond.shape[-1])  # (M, d)
             chunks = self.head.sample(
                 cond.reshape(-1, cond.shape[-1]),
+                uncond=uncond,
+                guidance=guidance,
                 num_samples=num_samples,
                 generator=generator,
                 sampler=sampler,
@@ -356,7 +405,14 @@ class OctoPolicy(nn.Module):
                 f"actions: expected normalised chunks (..., {expected[0]}, {expected[1]}), "
                 f"found shape {tuple(actions.shape)}"
             )
-        cond = self.embed(latent, instruction_tokens, instruction_mask, history_mask)  # (*B, d)
+        null = None
+        if cfg.instruction_dropout > 0 and self.training:
+            batch = actions.shape[:-2]
+            device = generator.device if generator is not None else actions.device
+            null = torch.rand(batch, generator=generator, device=device) < cfg.instruction_dropout
+        cond = self.embed(
+            latent, instruction_tokens, instruction_mask, history_mask, null=null
+        )  # (*B, d)
         cond = cond.reshape(-1, cond.shape[-1])
         target = actions.reshape(-1, *expected).to(cond.dtype)  # (M, H, A)
         if target.shape[0] != cond.shape[0]:

@@ -31,6 +31,17 @@ from pijepa_trl.policy.model import OctoPolicy
 TextEncoder = Callable[[list[str]], tuple[torch.Tensor, torch.Tensor]]
 
 
+def check_guidance(guidance: float, policy: OctoPolicy) -> None:
+    """A finite guidance weight, and a null instruction to guide with unless it is 1."""
+    if not math.isfinite(guidance) or guidance < 0:
+        raise ValueError(f"guidance: expected a finite weight >= 0, found {guidance!r}")
+    if guidance != 1.0 and policy.config.instruction_dropout <= 0:
+        raise ValueError(
+            f"guidance: a weight of {guidance} needs a policy trained with instruction dropout "
+            "(OctoPolicyConfig.instruction_dropout > 0); this one was trained without"
+        )
+
+
 def flatten_instructions(value, batch_shape: torch.Size | Sequence[int]) -> list[str]:
     """One instruction string per batch element, flattened in row-major order.
 
@@ -129,6 +140,8 @@ class OctoPolicyModule(TensorDictModuleBase):
         ddim_steps: DDIM steps (default: the DDPM step count).
         variance: the DDPM sampler's noise variance, ``"beta"`` (Octo's) or
             ``"posterior"`` (:data:`~pijepa_trl.policy.diffusion.VARIANCES`).
+        guidance: classifier-free guidance weight (1: none, Octo's); other values need a
+            policy trained with ``instruction_dropout > 0`` (:meth:`OctoPolicy.sample`).
         generator: default noise source (a call's ``generator=`` overrides it).
 
     Example:
@@ -157,12 +170,14 @@ class OctoPolicyModule(TensorDictModuleBase):
         sampler: str = "ddpm",
         ddim_steps: int | None = None,
         variance: Variance = "beta",
+        guidance: float = 1.0,
         generator: torch.Generator | None = None,
     ):
         super().__init__()
         if num_samples < 1:
             raise ValueError(f"num_samples: expected >= 1, found {num_samples}")
         check_variance(variance)
+        check_guidance(guidance, policy)
         cfg = policy.config
         expected = (cfg.horizon, cfg.action_dim) if normalizer.per_step else (cfg.action_dim,)
         if tuple(normalizer.low.shape) != expected:
@@ -179,6 +194,7 @@ class OctoPolicyModule(TensorDictModuleBase):
         self.sampler = sampler
         self.ddim_steps = ddim_steps
         self.variance = variance
+        self.guidance = float(guidance)
         self.generator = generator
         self.latent_key = keys.LATENT if cfg.history == 1 else keys.LATENT_CONTEXT
         self.in_keys = [self.latent_key, keys.INSTRUCTION]
@@ -186,6 +202,13 @@ class OctoPolicyModule(TensorDictModuleBase):
 
     def with_variance(self, variance: Variance) -> OctoPolicyModule:
         """The same networks, normaliser and text encoder, sampling with another DDPM variance."""
+        return self.with_sampling(variance=variance)
+
+    def with_sampling(
+        self, *, variance: Variance | None = None, guidance: float | None = None
+    ) -> OctoPolicyModule:
+        """The same networks, normaliser and text encoder, sampling with another DDPM
+        variance and / or guidance weight (None keeps this module's)."""
         other = OctoPolicyModule(
             policy=self.policy,
             normalizer=self.normalizer,
@@ -193,7 +216,8 @@ class OctoPolicyModule(TensorDictModuleBase):
             num_samples=self.num_samples,
             sampler=self.sampler,
             ddim_steps=self.ddim_steps,
-            variance=variance,
+            variance=self.variance if variance is None else variance,
+            guidance=self.guidance if guidance is None else guidance,
             generator=self.generator,
         )
         other.extras = getattr(self, "extras", None)
@@ -277,6 +301,7 @@ class OctoPolicyModule(TensorDictModuleBase):
             steps=self.ddim_steps,
             variance=self.variance,
             history_mask=history_mask,
+            guidance=self.guidance,
         )  # (*B, N, H, A) in [-1, 1]
         chunks = project_to_circle(self.normalizer.unnormalize(normed))  # (*B, N, H, 4) metric
         tensordict.set(keys.ACTION_CHUNKS, chunks)

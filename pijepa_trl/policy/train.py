@@ -85,6 +85,10 @@ class PolicyTrainingConfig:
     readout_regression: float = 0.0
     """Weight of the auxiliary regression of the chunk from the readout embedding
     (:attr:`OctoPolicyConfig.readout_regression`; 0: the paper's diffusion loss alone)."""
+    instruction_dropout: float = 0.0
+    """Probability that a training window's instruction is replaced by a learned null
+    instruction (:attr:`OctoPolicyConfig.instruction_dropout`), which classifier-free
+    guidance at sampling time needs (``load_policy(guidance=...)``); 0: Octo's training."""
     diffusion_prediction: Prediction = "epsilon"
     """What the diffusion head predicts (:attr:`DiffusionHeadConfig.prediction`):
     ``"epsilon"`` (Octo's) or ``"v"``."""
@@ -105,6 +109,11 @@ class PolicyTrainingConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, found {getattr(self, name)}")
         check_prediction(self.diffusion_prediction, "diffusion_prediction")
+        if not 0 <= self.instruction_dropout < 1:
+            raise ValueError(
+                "instruction_dropout: expected a probability in [0, 1), "
+                f"found {self.instruction_dropout!r}"
+            )
         if self.original_weight + self.counterfactual_weight <= 0:
             raise ValueError("original_weight + counterfactual_weight must be > 0")
 
@@ -120,6 +129,7 @@ class PolicyTrainingConfig:
             history=self.history,
             obs_pool=self.obs_pool,
             readout_regression=self.readout_regression,
+            instruction_dropout=self.instruction_dropout,
             head=DiffusionHeadConfig(
                 hidden_dim=256,
                 num_blocks=3,
@@ -298,6 +308,7 @@ def load_policy(
     sampler: str = "ddpm",
     ddim_steps: int | None = None,
     variance: Variance = "beta",
+    guidance: float = 1.0,
     generator: torch.Generator | None = None,
 ) -> OctoPolicyModule:
     """Rebuild the :class:`OctoPolicyModule` from a ``train-policy`` checkpoint.
@@ -307,7 +318,7 @@ def load_policy(
         text_encoder: a built text encoder; by default rebuilt from the stored spec
             (for T5 the stored folder must still exist).
         device: where the policy runs.
-        num_samples, sampler, ddim_steps, variance, generator: sampling options of the
+        num_samples, sampler, ddim_steps, variance, guidance, generator: sampling options of the
             module (:class:`OctoPolicyModule`).
     """
 
@@ -342,6 +353,7 @@ def load_policy(
         sampler=sampler,
         ddim_steps=ddim_steps,
         variance=variance,
+        guidance=guidance,
         generator=generator,
     )
     module.extras = extras

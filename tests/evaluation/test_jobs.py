@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from pijepa_trl.evaluation.config import Budget
+from pijepa_trl.evaluation.config import Budget, PlanCastConfig
 from pijepa_trl.evaluation.jobs import (
     EvaluationContext,
     EvaluationSetup,
@@ -16,6 +16,7 @@ from pijepa_trl.evaluation.layout import RunLayout
 from pijepa_trl.evaluation.methods import build_methods
 from pijepa_trl.evaluation.stages import WorldModelInterface
 from pijepa_trl.planners import MPPIConfig
+from pijepa_trl.policy.train import PolicyTrainingConfig
 
 #: The world model's window and normaliser state (the stand-in checkpoints hold neither).
 INTERFACE = WorldModelInterface(3, {"low": torch.zeros(4), "high": torch.ones(4)})
@@ -159,6 +160,34 @@ def test_closed_loop_policy_variance_changes_only_the_closed_loops_with_the_poli
     assert changed == {("closed_loop", "Octo"), ("closed_loop", "PiJEPA", 0, 2)}
     with pytest.raises(ValueError, match="closed_loop_policy_variance: expected one of"):
         Budget(closed_loop_policy_variance="fixed")
+
+
+def test_policy_guidance_changes_only_the_units_that_sample_the_policy(tmp_path):
+    config = _config(tmp_path)
+    units = [
+        ("open_loop", "Octo"),
+        ("open_loop", "MPPI"),
+        ("instruction_following", "policy"),
+        ("closed_loop", "PiJEPA", 0, 2),
+    ]
+    base = {u: unit_fp(config, u) for u in units}
+    config.budget.policy_guidance = 1.0  # the default, written out: nothing changes
+    assert all(unit_fp(config, u) == base[u] for u in units)
+    config.budget.policy_guidance = 2.0
+    changed = {u for u in units if unit_fp(config, u) != base[u]}
+    assert changed == set(units) - {("open_loop", "MPPI")}
+    with pytest.raises(ValueError, match="policy_guidance: expected a finite weight >= 0"):
+        Budget(policy_guidance=float("nan"))
+
+
+def test_plan_config_refuses_guidance_for_a_policy_without_instruction_dropout(tmp_path):
+    budget = Budget(policy_guidance=2.0)
+    with pytest.raises(ValueError, match="policy_guidance: a weight of 2 needs a policy trained"):
+        PlanCastConfig(out=str(tmp_path), budget=budget)
+    policy = PolicyTrainingConfig(instruction_dropout=0.1)
+    assert (
+        PlanCastConfig(out=str(tmp_path), budget=budget, policy=policy).budget.policy_guidance == 2
+    )
 
 
 def test_fingerprint_counts_only_the_models_a_unit_loads(tmp_path):
