@@ -137,7 +137,7 @@ class Budget:
     (``OctoPolicyModule(guidance=...)``); 1: none, Octo's. Another weight needs a policy
     trained with instruction dropout (``--policy.instruction-dropout``). Off by default:
     on the tuning worlds it gained nothing over the frame-reading policy without dropout
-    (docs/results.md, "Classifier-free guidance")."""
+    (docs/results.md, "Why walls miss, and what did not fix it")."""
     compile_rollout: bool = False
     """Score world-model candidates through the ``torch.compile``'d rollout
     (``JEPAWorldModelEnv(compile_rollout=True)``): about 1.4x faster per rollout on one
