@@ -245,6 +245,19 @@ def test_input_reliance_names_the_inputs_the_policy_acts_on(trained, data):
     assert module.policy.obs_proj.weight.abs().sum() > 0  # the fixture is untouched
 
 
+def test_instruction_dropout_policy_reloads_and_follows_with_guidance(trained, data, tmp_path):
+    module, result, out = _train_small(data, tmp_path, instruction_dropout=0.2)
+    assert module.policy.config.instruction_dropout == 0.2
+    text = load_text_encoder("navworld", length=6, dim=16)
+    guided = load_policy(out, text_encoder=text, guidance=2.0)
+    assert guided.guidance == 2.0 and hasattr(guided.policy, "null_instruction")
+    _assert_follows_left_forward_right(guided, data)
+    with pytest.raises(ValueError, match="needs a policy trained with instruction dropout"):
+        load_policy(trained[2], text_encoder=text, guidance=2.0)
+    with pytest.raises(ValueError, match="instruction_dropout: expected a probability"):
+        PolicyTrainingConfig(instruction_dropout=-0.1)
+
+
 def test_training_with_readout_regression_logs_its_term_and_reloads(data, tmp_path):
     store, cache = data
     cfg = PolicyTrainingConfig(
