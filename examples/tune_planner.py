@@ -22,8 +22,6 @@ from pathlib import Path
 import torch
 
 from pijepa_trl.data.episodes import EpisodeStore
-from pijepa_trl.encoders import load_encoder
-from pijepa_trl.encoders.cache import FeatureCache, encode_store
 from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.evaluation.methods import build_methods
 from pijepa_trl.evaluation.open_loop import (
@@ -33,9 +31,9 @@ from pijepa_trl.evaluation.open_loop import (
 )
 from pijepa_trl.evaluation.pipeline import layout_of
 from pijepa_trl.evaluation.stages import load_models
+from pijepa_trl.evaluation.tuning import tuning_features, tuning_store
 from pijepa_trl.evaluation.windows import instructed_eval_windows
 from pijepa_trl.io import atomic_write_json
-from pijepa_trl.navworld import generate_dataset, generator_config_of
 from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.policy.diffusion import VARIANCES
 from pijepa_trl.world_model import JEPAWorldModelEnv
@@ -56,20 +54,6 @@ DEFAULT_VARIANTS = {
 }
 
 
-def tuning_store(
-    out: Path, *, seed: int, episodes: int, progress: bool, like: Path | None = None
-) -> Path:
-    """NavWorld episodes of generator seed ``seed`` under ``out/tuning/seed-<seed>/data``,
-    generated like the store ``like`` (its camera, worlds and expert) when that is a
-    NavWorld store: a run on a wide camera is tuned on frames of that camera."""
-    root = out / "tuning" / f"seed-{seed}" / "data"
-    made_like = generator_config_of(like) if like is not None else None
-    options = {} if made_like is None else made_like.to_dict()
-    options.update(episodes=episodes, seed=seed)
-    generate_dataset(root, progress=progress, **options)
-    return root
-
-
 def run(
     out: Path,
     variants: dict[str, dict],
@@ -88,10 +72,12 @@ def run(
     store_root = tuning_store(
         out, seed=seed, episodes=episodes, progress=progress, like=layout.store
     )
-    spec = FeatureCache(layout.features(config.encoder_name)).encoder
-    encoder = load_encoder(spec["name"], spec.get("weights"), **spec.get("options", {}))
-    features_dir = store_root.parent / "features" / config.encoder_name
-    features = encode_store(store_root, encoder, features_dir, progress=progress)
+    features = tuning_features(
+        store_root,
+        layout.features(config.encoder_name),
+        progress=progress,
+        name=config.encoder_name,
+    )
     generator = torch.Generator().manual_seed(0)
     predictor, normalizer, policy = load_models(
         layout,

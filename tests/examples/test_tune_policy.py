@@ -1,0 +1,58 @@
+"""examples/tune_policy.py: arguments checked before any work, and its table."""
+
+import json
+
+import pytest
+
+from tests.examples import load_example
+
+
+def _example():
+    return load_example("tune_policy")
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--guidance", "-1"], "--guidance: expected finite weights >= 0"),
+        (["--policy", "no-equals-sign"], "expected NAME=PATH, found 'no-equals-sign'"),
+        (["--episodes", "1"], "--episodes: expected >= 2, found 1"),
+        (["--variance", "fixed"], "invalid choice: 'fixed'"),
+    ],
+)
+def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys, args, message):
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(SystemExit) as stop:
+        _example().main(["--out", str(tmp_path), *args])
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "tuning").exists()
+
+
+def test_a_folder_without_a_run_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        _example().main(["--out", str(tmp_path)])
+    assert stop.value.code == 2
+    assert "expected a finished plan_cast run (config.json)" in capsys.readouterr().err
+
+
+def test_table_has_a_row_per_behaviour_and_a_column_per_variant():
+    def row(behaviour, accuracy):
+        return {
+            "behaviour": behaviour,
+            "accuracy": accuracy,
+            "accuracy_low": accuracy - 0.1,
+            "accuracy_high": min(1.0, accuracy + 0.1),
+            "episodes": 12,
+        }
+
+    results = {
+        "run": [row("follow_wall_left", 0.64), row("stop", 1.0)],
+        "guided, guidance 2": [row("follow_wall_left", 0.83), row("stop", 0.997)],
+    }
+    text = _example().table(results)
+    lines = text.splitlines()
+    assert lines[0] == "| behaviour | episodes | run | guided, guidance 2 |"
+    assert lines[2] == "| follow_wall_left | 12 | 0.640 [0.54, 0.74] | 0.830 [0.73, 0.93] |"
+    assert lines[3] == "| stop | 12 | 1.000 [0.90, 1.00] | 0.997 [0.90, 1.00] |"
+    json.dumps(results)  # what --json writes
