@@ -31,7 +31,13 @@ from pijepa_trl.evaluation.open_loop import (
 )
 from pijepa_trl.evaluation.pipeline import layout_of
 from pijepa_trl.evaluation.stages import load_models
-from pijepa_trl.evaluation.tuning import tuning_features, tuning_store
+from pijepa_trl.evaluation.tuning import (
+    add_tuning_arguments,
+    check_tuning_run,
+    tuning_features,
+    tuning_run_config,
+    tuning_store,
+)
 from pijepa_trl.evaluation.windows import instructed_eval_windows
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.planners import MPPIConfig
@@ -157,11 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--out", default="runs/plan_cast", help="a finished plan_cast.py output folder")
-    p.add_argument(
-        "--tuning-seed", type=int, default=7, help="NavWorld generator seed of the tuning worlds"
-    )
-    p.add_argument("--episodes", type=int, default=256, help="tuning episodes to generate")
+    add_tuning_arguments(p, episodes=256)
     p.add_argument("--windows", type=int, default=128, help="tuning windows")
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument(
@@ -186,22 +188,17 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="the policy's DDPM sampling variance (default: the run's budget.policy_variance)",
     )
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
-    out = Path(a.out)
-    if not (out / "config.json").is_file():
-        p.error(f"{out}: expected a finished plan_cast run (config.json), found none")
-    if a.windows < 1 or a.episodes < 2:
-        p.error(f"--windows >= 1 and --episodes >= 2 expected, found {a.windows}, {a.episodes}")
+    out = check_tuning_run(p, a)
+    if a.windows < 1:
+        p.error(f"--windows: expected >= 1, found {a.windows}")
     try:
         variants = {name: json.loads(text) for name, text in a.variant} if a.variant else None
         for overrides in (variants or {}).values():
             MPPIConfig(**overrides)  # validate before any work
     except (json.JSONDecodeError, TypeError, ValueError) as e:
         p.error(f"--variant: expected NAME and a JSON object of MPPIConfig fields ({e})")
-    if a.tuning_seed == PlanCastConfig.from_run(out).seed:
-        p.error(f"--tuning-seed {a.tuning_seed} is the run's own seed: its worlds are the run's")
+    tuning_run_config(p, a)
     planners = ("PiJEPA", "MPPI") if a.default_mppi else ("PiJEPA",)  # scored per variant
     if a.default_mppi_only:
         planners = ("MPPI",)

@@ -27,9 +27,14 @@ from pathlib import Path
 import torch
 
 from pijepa_trl.data.episodes import EpisodeStore
-from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.evaluation.pipeline import layout_of
-from pijepa_trl.evaluation.tuning import tuning_features, tuning_store
+from pijepa_trl.evaluation.tuning import (
+    add_tuning_arguments,
+    check_tuning_run,
+    tuning_features,
+    tuning_run_config,
+    tuning_store,
+)
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.policy.diffusion import VARIANCES
 from pijepa_trl.policy.module import OctoPolicyModule
@@ -109,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--out", default="runs/plan_cast", help="a finished plan_cast.py output folder")
+    add_tuning_arguments(p, episodes=2048)
     p.add_argument(
         "--policy",
         type=_policy_arg,
@@ -119,10 +124,6 @@ def main(argv: list[str] | None = None) -> int:
         "(repeatable)",
     )
     p.add_argument("--no-run-policy", dest="run_policy", action="store_false")
-    p.add_argument(
-        "--tuning-seed", type=int, default=7, help="NavWorld generator seed of the tuning worlds"
-    )
-    p.add_argument("--episodes", type=int, default=2048, help="tuning episodes to generate")
     p.add_argument("--split", choices=("train", "val"), default="train")
     p.add_argument(
         "--variance",
@@ -140,19 +141,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise")
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
-    out = Path(a.out)
-    if not (out / "config.json").is_file():
-        p.error(f"{out}: expected a finished plan_cast run (config.json), found none")
-    if a.episodes < 2:
-        p.error(f"--episodes: expected >= 2, found {a.episodes}")
+    out = check_tuning_run(p, a)
     if any(not math.isfinite(w) or w < 0 for w in a.guidance):
         p.error(f"--guidance: expected finite weights >= 0, found {a.guidance}")
-    config = PlanCastConfig.from_run(out)
-    if a.tuning_seed == config.seed:
-        p.error(f"--tuning-seed {a.tuning_seed} is the run's own seed: its worlds are the run's")
+    config = tuning_run_config(p, a)
     layout = layout_of(config)
     policies = {"run": layout.policy_checkpoint} if a.run_policy else {}
     policies.update(dict(a.policy or []))

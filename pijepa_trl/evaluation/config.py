@@ -136,7 +136,9 @@ class Budget:
     """Classifier-free guidance weight of the policy's sampler wherever it samples
     (``OctoPolicyModule(guidance=...)``); 1: none, Octo's. Another weight needs a policy
     trained with instruction dropout (``--policy.instruction-dropout``). Off by default:
-    on the tuning worlds it gained nothing over the frame-reading policy without dropout
+    with the frame-reading policy trained 3000 steps, dropout 0.1 and weight 2 followed walls
+    on 0.83 / 0.86 of the tuning starts instead of 0.79 / 0.84, but on seed 0's validation
+    that policy left PiJEPA 9% below Octo and tied with it in the closed loop
     (docs/results.md, "Why walls miss, and what did not fix it")."""
     compile_rollout: bool = False
     """Score world-model candidates through the ``torch.compile``'d rollout
@@ -328,8 +330,9 @@ class PlanCastConfig:
         check_encoder_name("encoder", self.encoder_name)
         check_encoder_name("policy_encoder", self.policy_encoder_name)
         check_device(self.device)
-        dropout = self.policy.instruction_dropout + self.policy.model_overrides.get(
-            "instruction_dropout", 0.0
+        # model_overrides replace the training config's fields (PolicyTrainingConfig.model_config)
+        dropout = self.policy.model_overrides.get(
+            "instruction_dropout", self.policy.instruction_dropout
         )
         if self.budget.policy_guidance != 1.0 and dropout <= 0:
             raise ValueError(

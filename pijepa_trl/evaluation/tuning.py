@@ -9,10 +9,12 @@ and later calls share them.
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache, encode_store
+from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.navworld import generate_dataset, generator_config_of
 
 
@@ -33,12 +35,48 @@ def tuning_store(
 
 
 def tuning_features(
-    store_root: Path, run_features: Path, *, progress: bool, name: str | None = None
+    store_root: Path, run_features: Path, *, name: str, progress: bool
 ) -> FeatureCache:
     """The tuning store encoded with the encoder of a run's feature cache ``run_features``
     (the frozen encoder its models were trained on), cached beside the store under
-    ``features/<name>`` (default: the run cache's folder name)."""
+    ``features/<name>`` (the encoder's registry name)."""
     spec = FeatureCache(run_features).encoder
     encoder = load_encoder(spec["name"], spec.get("weights"), **spec.get("options", {}))
-    features_dir = Path(store_root).parent / "features" / (name or Path(run_features).name)
+    features_dir = Path(store_root).parent / "features" / name
     return encode_store(store_root, encoder, features_dir, progress=progress)
+
+
+def add_tuning_arguments(parser: argparse.ArgumentParser, *, episodes: int) -> None:
+    """The options every tuning script shares: the run, the tuning worlds, threads, progress."""
+    parser.add_argument(
+        "--out", default="runs/plan_cast", help="a finished plan_cast.py output folder"
+    )
+    parser.add_argument(
+        "--tuning-seed", type=int, default=7, help="NavWorld generator seed of the tuning worlds"
+    )
+    parser.add_argument(
+        "--episodes", type=int, default=episodes, help="tuning episodes to generate"
+    )
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--no-progress", dest="progress", action="store_false")
+
+
+def check_tuning_run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Path:
+    """``args.out`` as a path, after the checks that need no run config: a finished run
+    (its ``config.json``) and at least 2 tuning episodes (one per split)."""
+    out = Path(args.out)
+    if not (out / "config.json").is_file():
+        parser.error(f"{out}: expected a finished plan_cast run (config.json), found none")
+    if args.episodes < 2:
+        parser.error(f"--episodes: expected >= 2, found {args.episodes}")
+    return out
+
+
+def tuning_run_config(parser: argparse.ArgumentParser, args: argparse.Namespace) -> PlanCastConfig:
+    """The run's :class:`PlanCastConfig`, refusing tuning worlds that are the run's own."""
+    config = PlanCastConfig.from_run(Path(args.out))
+    if args.tuning_seed == config.seed:
+        parser.error(
+            f"--tuning-seed {args.tuning_seed} is the run's own seed: its worlds are the run's"
+        )
+    return config

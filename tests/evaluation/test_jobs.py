@@ -188,6 +188,14 @@ def test_plan_config_refuses_guidance_for_a_policy_without_instruction_dropout(t
     assert (
         PlanCastConfig(out=str(tmp_path), budget=budget, policy=policy).budget.policy_guidance == 2
     )
+    # the model overrides win over the training config's field, as when the model is built
+    overridden = PolicyTrainingConfig(
+        instruction_dropout=0.1, model_overrides={"instruction_dropout": 0.0}
+    )
+    with pytest.raises(ValueError, match="policy_guidance: a weight of 2 needs a policy trained"):
+        PlanCastConfig(out=str(tmp_path), budget=budget, policy=overridden)
+    only_overrides = PolicyTrainingConfig(model_overrides={"instruction_dropout": 0.2})
+    PlanCastConfig(out=str(tmp_path), budget=budget, policy=only_overrides)
 
 
 def test_fingerprint_counts_only_the_models_a_unit_loads(tmp_path):
