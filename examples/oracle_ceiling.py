@@ -10,7 +10,10 @@ among them) and Octo (the samples' mean).
 
 * world model -> oracle: what world-model error costs each method;
 * oracle -> ground truth: the limit of the encoder's latent distance as a
-  proxy for position, and of the planner's search (sigma clamp, N, J).
+  proxy for position, and of the planner's search (sigma clamp, N, J);
+* how the world model separates the policy's samples: the share of the
+  differences between their true final latents that its predictions leave
+  unexplained, and how often its pick is the true latents' pick.
 
 Final poses come from integrating the actions freely, as the open-loop
 protocol does (no wall collisions).
@@ -39,7 +42,7 @@ from pijepa_trl.metrics import trajectory_errors
 from pijepa_trl.navworld import renderer_of, world_of
 from pijepa_trl.planners import OctoWMBaseline, PolicyPrior, PolicyPriorMPPIPlanner
 from pijepa_trl.progress import progress_bar
-from pijepa_trl.world_model import JEPAWorldModelEnv, goal_cost
+from pijepa_trl.world_model import JEPAWorldModelEnv, candidate_separation, goal_cost
 
 
 class OracleLatentEnv(JEPAWorldModelEnv):
@@ -131,6 +134,7 @@ def run(
         return prior.samples(td, horizon=horizon, generator=g)
 
     rows: dict[str, list[dict]] = {}
+    separation: list[dict[str, float]] = []
     bar = progress_bar(total=len(seeds) * (len(methods) + 1), desc="oracle", disable=not progress)
     for seed in seeds:
         g.manual_seed(seed)  # the policy draws the same samples as Octo-WM below
@@ -140,6 +144,8 @@ def run(
         gt = batch.gt_poses[:, None].expand_as(poses)
         final = (poses[..., -1, :2] - gt[..., -1, :2]).norm(dim=-1)  # (W, N_pi)
         best = final.argmin(-1)[:, None, None, None].expand(-1, 1, *poses.shape[-2:])
+        oracle_env.windows = batch.windows
+        separation.append(_separation(wm_env, oracle_env, batch, samples, poses, chunks))
         for name, picked in (
             ("Octo (mean of samples)", plan_to_poses(samples.mean(1), normalizer)),
             ("best sample by true error", poses.gather(1, best).squeeze(1)),
@@ -164,7 +170,22 @@ def run(
         "mppi": vars(context.mppi),
         "table": table,
         "recovery": recovery(table),
+        "separation": {k: float(np.mean([s[k] for s in separation])) for k in separation[0]},
     }
+
+
+def _separation(wm_env, oracle_env, batch, samples, poses, chunks) -> dict[str, float]:
+    """How the world model separates the policy's samples (:func:`candidate_separation`)."""
+    with torch.no_grad():
+        predicted = torch.cat(
+            [
+                wm_env.final_latents(wm_env.reset(batch.observations[sl].clone()), samples[sl])
+                for sl in chunks
+            ]
+        )  # (W, N_pi, n, d)
+    finals = poses[..., -1, :]  # (W, N_pi, 3) end poses in each window's start frame
+    true = torch.stack([oracle_env.true_latents(row, finals[row]) for row in range(len(finals))])
+    return candidate_separation(predicted, true, batch.observations[keys.GOAL_LATENT])
 
 
 def recovery(table: dict) -> dict[str, float]:
@@ -230,6 +251,16 @@ def main(argv: list[str] | None = None) -> int:
     print("\nShare of the best-of-N_pi gain recovered (ATE XY Final):")
     for name, share in result["recovery"].items():
         print(f"- {name}: {share:.2f}")
+    sep = result["separation"]
+    print(
+        "\nHow the world model separates the policy's samples (their true final latents: the "
+        "frames rendered at their end poses):\n"
+        f"- terminal latent MSE: {sep['terminal_mse']:.4f}\n"
+        f"- share of the samples' differences left unexplained: {sep['unexplained_difference']:.3f}"
+        " (0: exact, 1: one outcome predicted for all)\n"
+        f"- its pick agrees with the true latents' pick: {sep['pick_agreement']:.3f}\n"
+        f"- Spearman of its costs against the true ones: {sep['rank_correlation']:.3f}"
+    )
     atomic_write_json(a.json or out / "oracle.json", result)
     return 0
 

@@ -4,6 +4,7 @@ from pijepa_trl.world_model.config import PredictorConfig
 from pijepa_trl.world_model.data import LatentWindows
 from pijepa_trl.world_model.env import JEPAWorldModelEnv
 from pijepa_trl.world_model.evaluate import (
+    candidate_separation,
     rollout_errors,
     rollout_metrics,
     token_errors,
@@ -19,6 +20,7 @@ from pijepa_trl.world_model.train import (
 )
 
 __all__ = [
+    "candidate_separation",
     "FrameCausalPredictor",
     "goal_cost",
     "JEPAWorldModelEnv",

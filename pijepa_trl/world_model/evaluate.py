@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict
 
 from pijepa_trl import keys
-from pijepa_trl.world_model.predictor import FrameCausalPredictor
+from pijepa_trl.world_model.predictor import FrameCausalPredictor, goal_cost
 
 
 @torch.no_grad()
@@ -114,3 +114,72 @@ def rollout_metrics(errors: dict[str, torch.Tensor]) -> dict[str, float]:
     out["copy_mse_final"] = float(errors["copy"][-1])
     out["final_ratio_to_copy"] = out["rollout_mse_final"] / max(out["copy_mse_final"], 1e-12)
     return out
+
+
+def candidate_separation(
+    predicted: torch.Tensor, true: torch.Tensor, goal: torch.Tensor
+) -> dict[str, float]:
+    """Does a world model separate one start's candidates as their true outcomes do?
+
+    A planner only compares candidates of the same start, so what it needs from
+    the model is the *differences* between their final latents, not the latents
+    themselves: a model can err little on every latent and still predict the
+    same outcome for every candidate.
+
+    Args:
+        predicted: (W, N, n, d) the model's final latents of N candidates of each of W starts.
+        true: (W, N, n, d) their true final latents (e.g. the frames rendered at their end
+            poses, encoded).
+        goal: (W, n, d) each start's goal latent.
+
+    Returns:
+        ``terminal_mse``: mean squared error of the final latents;
+        ``unexplained_difference``: over every pair of candidates of one start, the mean
+        squared error of the predicted difference over the mean square of the true
+        difference (0: the differences are exact; 1: no better than predicting one outcome
+        for all);
+        ``pick_agreement``: share of starts where the lowest predicted goal cost (eq.
+        plan_cost) picks the candidate of lowest true cost (1 / N by chance);
+        ``rank_correlation``: Spearman correlation of predicted against true costs among
+        each start's candidates, averaged over starts.
+
+    Example:
+        >>> true = torch.randn(5, 4, 3, 2, generator=torch.Generator().manual_seed(0))
+        >>> goal = torch.zeros(5, 3, 2)
+        >>> exact = candidate_separation(true, true, goal)
+        >>> exact["unexplained_difference"], exact["pick_agreement"], exact["rank_correlation"]
+        (0.0, 1.0, 1.0)
+        >>> same = candidate_separation(true.mean(1, keepdim=True).expand_as(true), true, goal)
+        >>> round(same["unexplained_difference"], 6)
+        1.0
+    """
+    if predicted.shape != true.shape or predicted.dim() != 4:
+        raise ValueError(
+            f"predicted, true: expected the same (W, N, n, d) shape, found "
+            f"{tuple(predicted.shape)} and {tuple(true.shape)}"
+        )
+    W, N = true.shape[:2]
+    if goal.shape != (W, *true.shape[2:]):
+        raise ValueError(f"goal: expected {(W, *true.shape[2:])}, found {tuple(goal.shape)}")
+    if N < 2:
+        raise ValueError(f"expected at least 2 candidates per start, found {N}")
+    predicted, true, goal = predicted.double(), true.double(), goal.double()
+    i, j = torch.triu_indices(N, N, 1)  # every pair once
+    d_pred = predicted[:, i] - predicted[:, j]  # (W, P, n, d)
+    d_true = true[:, i] - true[:, j]
+    unexplained = (d_pred - d_true).pow(2).mean() / d_true.pow(2).mean().clamp_min(1e-30)
+    cost_pred = goal_cost(predicted, goal[:, None])  # (W, N)
+    cost_true = goal_cost(true, goal[:, None])
+    ranks_pred = cost_pred.argsort(-1).argsort(-1).double()
+    ranks_true = cost_true.argsort(-1).argsort(-1).double()
+    ranks_pred -= ranks_pred.mean(-1, keepdim=True)
+    ranks_true -= ranks_true.mean(-1, keepdim=True)
+    rho = (ranks_pred * ranks_true).sum(-1) / (
+        ranks_pred.pow(2).sum(-1) * ranks_true.pow(2).sum(-1)
+    ).sqrt()
+    return {
+        "terminal_mse": float((predicted - true).pow(2).mean()),
+        "unexplained_difference": float(unexplained),
+        "pick_agreement": float((cost_pred.argmin(-1) == cost_true.argmin(-1)).double().mean()),
+        "rank_correlation": float(rho.mean()),
+    }

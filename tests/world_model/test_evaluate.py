@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from pijepa_trl.world_model import FrameCausalPredictor, PredictorConfig, rollout_errors
-from pijepa_trl.world_model.evaluate import token_errors, token_grid
+from pijepa_trl.world_model.evaluate import candidate_separation, token_errors, token_grid
 
 
 def _batch(B=6, T=7, n=9, d=4, seed=0):
@@ -61,3 +61,47 @@ def test_a_step_outside_the_rollout_is_refused(step):
 
 def test_token_grid_is_the_square_one_or_none():
     assert [token_grid(n) for n in (1, 4, 16, 256, 12)] == [(1, 1), (2, 2), (4, 4), (16, 16), None]
+
+
+def _outcomes(W=40, N=4, n=3, d=5, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(W, N, n, d, generator=g), torch.randn(W, n, d, generator=g)
+
+
+def test_candidate_separation_of_exact_and_of_outcome_blind_predictions():
+    true, goal = _outcomes()
+    exact = candidate_separation(true, true, goal)
+    assert exact["terminal_mse"] == 0.0 and exact["unexplained_difference"] == 0.0
+    assert exact["pick_agreement"] == 1.0 and exact["rank_correlation"] == pytest.approx(1.0)
+    # one outcome for every candidate (what copying the last frame predicts): no difference
+    # is explained, however small the terminal error
+    blind = candidate_separation(true.mean(1, keepdim=True).expand_as(true), true, goal)
+    assert blind["unexplained_difference"] == pytest.approx(1.0)
+    assert blind["terminal_mse"] < exact["terminal_mse"] + true.var().item()
+
+
+def test_candidate_separation_scores_the_differences_not_the_offset():
+    true, goal = _outcomes()
+    # half of every difference, plus an offset shared by the candidates of a start
+    shifted = 0.5 * true + torch.randn(true.shape[0], 1, *true.shape[2:])
+    sep = candidate_separation(shifted, true, goal)
+    assert sep["unexplained_difference"] == pytest.approx(0.25, abs=1e-9)
+    assert sep["terminal_mse"] > 0.5  # the offset makes every latent wrong
+
+
+def test_candidate_separation_sees_a_reversed_ranking():
+    true = torch.arange(4.0).view(1, 4, 1, 1).expand(30, 4, 2, 3).contiguous()
+    goal = torch.zeros(30, 2, 3)
+    reversed_ = true.flip(1)  # the nearest candidate predicted farthest
+    sep = candidate_separation(reversed_, true, goal)
+    assert sep["pick_agreement"] == 0.0 and sep["rank_correlation"] == pytest.approx(-1.0)
+
+
+def test_candidate_separation_refuses_mismatched_shapes():
+    true, goal = _outcomes()
+    with pytest.raises(ValueError, match="same"):
+        candidate_separation(true[:, :3], true, goal)
+    with pytest.raises(ValueError, match="goal"):
+        candidate_separation(true, true, goal[:, :2])
+    with pytest.raises(ValueError, match="at least 2"):
+        candidate_separation(true[:, :1], true[:, :1], goal)
