@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,7 +23,7 @@ from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.evaluation.pooled import check_pool_settings
 from pijepa_trl.navworld import ExpertConfig, RendererConfig
 from pijepa_trl.planners import MPPIConfig
-from pijepa_trl.policy.diffusion import Variance, check_variance
+from pijepa_trl.policy.diffusion import Variance, check_guidance_weight, check_variance
 from pijepa_trl.policy.train import PolicyTrainingConfig
 from pijepa_trl.training import TrainerConfig
 from pijepa_trl.world_model.config import PredictorConfig
@@ -224,10 +223,7 @@ class Budget:
         check_variance(self.policy_variance, "policy_variance")
         if self.closed_loop_policy_variance is not None:
             check_variance(self.closed_loop_policy_variance, "closed_loop_policy_variance")
-        if not (math.isfinite(self.policy_guidance) and self.policy_guidance >= 0):
-            raise ValueError(
-                f"policy_guidance: expected a finite weight >= 0, found {self.policy_guidance!r}"
-            )
+        check_guidance_weight(self.policy_guidance, "policy_guidance")
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")
         self.seeds = tuple(int(s) for s in self.seeds)

@@ -56,6 +56,18 @@ def check_variance(value: str, name: str = "variance") -> None:
         raise ValueError(f"{name}: expected one of {VARIANCES}, found {value!r}")
 
 
+def check_guidance_weight(value: float, name: str = "guidance") -> None:
+    """Refuse a classifier-free guidance weight that is not finite and >= 0, naming the field."""
+    if not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name}: expected a finite weight >= 0, found {value!r}")
+
+
+def check_dropout(value: float, name: str = "instruction_dropout") -> None:
+    """Refuse an instruction-dropout probability outside [0, 1), naming the field."""
+    if not 0 <= value < 1:
+        raise ValueError(f"{name}: expected a probability in [0, 1), found {value!r}")
+
+
 @dataclass
 class DiffusionHeadConfig:
     """Sizes and schedule of the diffusion action head."""

@@ -17,7 +17,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pijepa_trl.policy.diffusion import DiffusionActionHead, DiffusionHeadConfig, Variance
+from pijepa_trl.policy.diffusion import (
+    DiffusionActionHead,
+    DiffusionHeadConfig,
+    Variance,
+    check_dropout,
+)
 from pijepa_trl.policy.transformer import BlockCausalTransformer, TransformerConfig
 
 
@@ -82,11 +87,7 @@ class OctoPolicyConfig:
             raise ValueError(
                 f"OctoPolicyConfig.readout_regression: expected >= 0, found {self.readout_regression!r}"
             )
-        if not 0 <= self.instruction_dropout < 1:
-            raise ValueError(
-                "OctoPolicyConfig.instruction_dropout: expected a probability in [0, 1), "
-                f"found {self.instruction_dropout!r}"
-            )
+        check_dropout(self.instruction_dropout, "OctoPolicyConfig.instruction_dropout")
         if self.obs_pool is not None and not 1 <= self.obs_pool <= self.latent_tokens:
             raise ValueError(
                 f"OctoPolicyConfig.obs_pool: expected None or 1..latent_tokens ({self.latent_tokens}), "

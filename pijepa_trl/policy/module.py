@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from pijepa_trl import keys
 from pijepa_trl.normalization import BoundsNormalizer
-from pijepa_trl.policy.diffusion import Variance, check_variance
+from pijepa_trl.policy.diffusion import Variance, check_guidance_weight, check_variance
 from pijepa_trl.policy.model import OctoPolicy
 
 #: A text encoder maps a list of strings to (tokens (B, L, d_text), mask (B, L) bool).
@@ -33,8 +33,7 @@ TextEncoder = Callable[[list[str]], tuple[torch.Tensor, torch.Tensor]]
 
 def check_guidance(guidance: float, policy: OctoPolicy) -> None:
     """A finite guidance weight, and a null instruction to guide with unless it is 1."""
-    if not math.isfinite(guidance) or guidance < 0:
-        raise ValueError(f"guidance: expected a finite weight >= 0, found {guidance!r}")
+    check_guidance_weight(guidance)
     if guidance != 1.0 and policy.config.instruction_dropout <= 0:
         raise ValueError(
             f"guidance: a weight of {guidance} needs a policy trained with instruction dropout "

@@ -28,6 +28,7 @@ from pijepa_trl.policy.diffusion import (
     DiffusionHeadConfig,
     Prediction,
     Variance,
+    check_dropout,
     check_prediction,
 )
 from pijepa_trl.policy.loss import DiffusionPolicyLoss
@@ -109,11 +110,7 @@ class PolicyTrainingConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, found {getattr(self, name)}")
         check_prediction(self.diffusion_prediction, "diffusion_prediction")
-        if not 0 <= self.instruction_dropout < 1:
-            raise ValueError(
-                "instruction_dropout: expected a probability in [0, 1), "
-                f"found {self.instruction_dropout!r}"
-            )
+        check_dropout(self.instruction_dropout)
         if self.original_weight + self.counterfactual_weight <= 0:
             raise ValueError("original_weight + counterfactual_weight must be > 0")
 

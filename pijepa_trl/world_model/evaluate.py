@@ -170,6 +170,8 @@ def candidate_separation(
     unexplained = (d_pred - d_true).pow(2).mean() / d_true.pow(2).mean().clamp_min(1e-30)
     cost_pred = goal_cost(predicted, goal[:, None])  # (W, N)
     cost_true = goal_cost(true, goal[:, None])
+    # Spearman per start, all starts at once (pose_metric.spearman is 1-D numpy, and
+    # importing it here would close a circle: it imports this package's goal_cost)
     ranks_pred = cost_pred.argsort(-1).argsort(-1).double()
     ranks_true = cost_true.argsort(-1).argsort(-1).double()
     ranks_pred -= ranks_pred.mean(-1, keepdim=True)
