@@ -17,18 +17,26 @@ from pijepa_trl.policy.report import CSV_COLUMNS
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_plan_cast_smoke_then_cached(tmp_path):
-    out = tmp_path / "run"
-    cmd = [
-        sys.executable,
-        str(ROOT / "examples" / "plan_cast.py"),
-        "--smoke",
-        "--no-progress",
+def _smoke_command(out: Path) -> list[str]:
+    return [sys.executable, str(ROOT / "examples" / "plan_cast.py"), "--smoke", "--no-progress"] + [
         "--out",
         str(out),
     ]
-    first = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
+    """One smoke run of the main job, shared by this module's tests (it takes about a
+    minute): its folder and the finished process."""
+    out = tmp_path_factory.mktemp("plan_cast") / "run"
+    first = subprocess.run(_smoke_command(out), capture_output=True, text=True, timeout=900)
     assert first.returncode == 0, first.stderr[-3000:]
+    return out, first
+
+
+def test_plan_cast_smoke_then_cached(smoke_run):
+    out, first = smoke_run
+    cmd = _smoke_command(out)
     for name in (
         "results.md",
         "results.csv",
@@ -212,13 +220,9 @@ def test_plan_cast_smoke_then_cached(tmp_path):
     assert result_alone["ate_xy_final"]["MPPI [keep]"] == result["ate_xy_final"]["MPPI [keep]"]
 
 
-def test_evaluate_scores_the_checkpoints_of_a_run_with_the_same_numbers(tmp_path):
+def test_evaluate_scores_the_checkpoints_of_a_run_with_the_same_numbers(smoke_run, tmp_path):
     """``pijepa evaluate`` on a finished run's checkpoints and store writes the same table."""
-    out = tmp_path / "run"
-    plan = [sys.executable, "-m", "pijepa_trl", "plan", "--smoke", "--no-progress"]
-    plan += ["--out", str(out), "--closed-loop-episodes", "0"]
-    first = subprocess.run(plan, capture_output=True, text=True, timeout=900)
-    assert first.returncode == 0, first.stderr[-3000:]
+    out, _ = smoke_run
     evaluate = [sys.executable, "-m", "pijepa_trl", "evaluate", "--no-progress"]
     evaluate += ["--world-model", str(out / "world_model"), "--policy", str(out / "policy")]
     evaluate += ["--data", str(out / "data"), "--out", str(tmp_path / "eval")]
