@@ -258,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
         f"- terminal latent MSE: {sep['terminal_mse']:.4f}\n"
         f"- share of the samples' differences left unexplained: {sep['unexplained_difference']:.3f}"
         " (0: exact, 1: one outcome predicted for all)\n"
+        f"- their predicted size (mean square, true = 1): {sep['difference_power']:.3f}, "
+        f"cosine with the true ones: {sep['difference_cosine']:.3f}\n"
         f"- its pick agrees with the true latents' pick: {sep['pick_agreement']:.3f}\n"
         f"- Spearman of its costs against the true ones: {sep['rank_correlation']:.3f}"
     )

@@ -138,6 +138,12 @@ def candidate_separation(
         squared error of the predicted difference over the mean square of the true
         difference (0: the differences are exact; 1: no better than predicting one outcome
         for all);
+        ``difference_power``: mean square of the predicted differences over that of the
+        true ones (below 1: the model predicts them smaller, as a model unsure of them
+        does under a squared loss);
+        ``difference_cosine``: cosine between the predicted and the true differences, all
+        pairs pooled (how well they point the right way; scaling the predicted differences
+        at best leaves ``1 - difference_cosine**2`` unexplained);
         ``pick_agreement``: share of starts where the lowest predicted goal cost (eq.
         plan_cost) picks the candidate of lowest true cost (1 / N by chance);
         ``rank_correlation``: Spearman correlation of predicted against true costs among
@@ -167,7 +173,10 @@ def candidate_separation(
     i, j = torch.triu_indices(N, N, 1)  # every pair once
     d_pred = predicted[:, i] - predicted[:, j]  # (W, P, n, d)
     d_true = true[:, i] - true[:, j]
-    unexplained = (d_pred - d_true).pow(2).mean() / d_true.pow(2).mean().clamp_min(1e-30)
+    true_power = d_true.pow(2).mean().clamp_min(1e-30)
+    unexplained = (d_pred - d_true).pow(2).mean() / true_power
+    pred_power = d_pred.pow(2).mean()
+    cosine = (d_pred * d_true).mean() / (pred_power * true_power).sqrt().clamp_min(1e-30)
     cost_pred = goal_cost(predicted, goal[:, None])  # (W, N)
     cost_true = goal_cost(true, goal[:, None])
     # Spearman per start, all starts at once (pose_metric.spearman is 1-D numpy, and
@@ -182,6 +191,8 @@ def candidate_separation(
     return {
         "terminal_mse": float((predicted - true).pow(2).mean()),
         "unexplained_difference": float(unexplained),
+        "difference_power": float(pred_power / true_power),
+        "difference_cosine": float(cosine),
         "pick_agreement": float((cost_pred.argmin(-1) == cost_true.argmin(-1)).double().mean()),
         "rank_correlation": float(rho.mean()),
     }

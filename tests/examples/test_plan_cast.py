@@ -154,6 +154,7 @@ def test_plan_cast_smoke_then_cached(smoke_run):
     sep = json.loads((out / "oracle.json").read_text())["separation"]
     assert sep["terminal_mse"] > 0 and sep["unexplained_difference"] >= 0
     assert 0 <= sep["pick_agreement"] <= 1 and -1 <= sep["rank_correlation"] <= 1
+    assert sep["difference_power"] >= 0 and -1 <= sep["difference_cosine"] <= 1
     # The closed-loop ceiling: Octo and Octo-WM under every score and plan cost, on 16 tasks.
     ceiling = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "closed_loop_ceiling.py"), "--out", str(out)]

@@ -73,10 +73,13 @@ def test_candidate_separation_of_exact_and_of_outcome_blind_predictions():
     exact = candidate_separation(true, true, goal)
     assert exact["terminal_mse"] == 0.0 and exact["unexplained_difference"] == 0.0
     assert exact["pick_agreement"] == 1.0 and exact["rank_correlation"] == pytest.approx(1.0)
+    assert exact["difference_power"] == 1.0 and exact["difference_cosine"] == pytest.approx(1.0)
     # one outcome for every candidate (what copying the last frame predicts): no difference
     # is explained, however small the terminal error
     blind = candidate_separation(true.mean(1, keepdim=True).expand_as(true), true, goal)
     assert blind["unexplained_difference"] == pytest.approx(1.0)
+    assert blind["difference_power"] == pytest.approx(0.0, abs=1e-20)
+    assert blind["difference_cosine"] == pytest.approx(0.0, abs=1e-6)
     assert blind["terminal_mse"] < exact["terminal_mse"] + true.var().item()
 
 
@@ -86,7 +89,25 @@ def test_candidate_separation_scores_the_differences_not_the_offset():
     shifted = 0.5 * true + torch.randn(true.shape[0], 1, *true.shape[2:])
     sep = candidate_separation(shifted, true, goal)
     assert sep["unexplained_difference"] == pytest.approx(0.25, abs=1e-9)
+    # they point the right way and are a quarter as strong
+    assert sep["difference_power"] == pytest.approx(0.25) and sep["difference_cosine"] == (
+        pytest.approx(1.0)
+    )
     assert sep["terminal_mse"] > 0.5  # the offset makes every latent wrong
+
+
+def test_candidate_separation_parts_direction_from_size():
+    true, goal = _outcomes()
+    noise = torch.randn(true.shape, generator=torch.Generator().manual_seed(5))
+    # the true differences plus as much independent noise: the cosine about 1 / sqrt(2)
+    sep = candidate_separation(true + noise, true, goal)
+    assert sep["difference_power"] == pytest.approx(2.0, rel=0.1)
+    assert sep["difference_cosine"] == pytest.approx(2**-0.5, abs=0.05)
+    # flipped differences: as strong, pointing the other way
+    flipped = candidate_separation(-true, true, goal)
+    assert flipped["difference_power"] == pytest.approx(1.0)
+    assert flipped["difference_cosine"] == pytest.approx(-1.0)
+    assert flipped["unexplained_difference"] == pytest.approx(4.0)
 
 
 def test_candidate_separation_sees_a_reversed_ranking():
