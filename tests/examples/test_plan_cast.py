@@ -18,16 +18,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _smoke_command(out: Path) -> list[str]:
-    return [sys.executable, str(ROOT / "examples" / "plan_cast.py"), "--smoke", "--no-progress"] + [
-        "--out",
-        str(out),
-    ]
+    script = str(ROOT / "examples" / "plan_cast.py")
+    return [sys.executable, script, "--smoke", "--no-progress", "--out", str(out)]
 
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
-    """One smoke run of the main job, shared by this module's tests (it takes about a
-    minute): its folder and the finished process."""
+    """One smoke run of the main job, shared by this module's tests (the longest step of
+    either): its folder and the finished process."""
     out = tmp_path_factory.mktemp("plan_cast") / "run"
     first = subprocess.run(_smoke_command(out), capture_output=True, text=True, timeout=900)
     assert first.returncode == 0, first.stderr[-3000:]

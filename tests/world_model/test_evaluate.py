@@ -86,7 +86,10 @@ def test_candidate_separation_of_exact_and_of_outcome_blind_predictions():
 def test_candidate_separation_scores_the_differences_not_the_offset():
     true, goal = _outcomes()
     # half of every difference, plus an offset shared by the candidates of a start
-    shifted = 0.5 * true + torch.randn(true.shape[0], 1, *true.shape[2:])
+    offset = torch.randn(
+        true.shape[0], 1, *true.shape[2:], generator=torch.Generator().manual_seed(3)
+    )
+    shifted = 0.5 * true + offset
     sep = candidate_separation(shifted, true, goal)
     assert sep["unexplained_difference"] == pytest.approx(0.25, abs=1e-9)
     # they point the right way and are a quarter as strong
