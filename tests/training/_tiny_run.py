@@ -10,6 +10,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from pijepa_trl.training import Trainer, TrainerConfig
+from pijepa_trl.training.distributed import shutdown_distributed
 
 
 def build():
@@ -64,4 +65,9 @@ def main(out_dir, steps, stop_after=None):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]) if len(sys.argv) > 3 else None)
+    try:
+        main(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]) if len(sys.argv) > 3 else None)
+    finally:
+        # leave the process group as the CLIs do (a rank once ended in std::terminate, SIGABRT,
+        # in CI without it; gloo left running at exit is the likely cause)
+        shutdown_distributed()
