@@ -66,7 +66,7 @@ from pijepa_trl.evaluation.stages import (
 )
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.training.checkpoint import safe_torch_load
-from pijepa_trl.world_model.evaluate import rollout_errors, token_errors
+from pijepa_trl.world_model.evaluate import action_use, rollout_errors, token_errors
 from pijepa_trl.world_model.train import WorldModelEvalConfig, validation_batch
 
 
@@ -323,7 +323,7 @@ def _evaluate(
 
     extra = {
         **checkpoint_reports(setup.layout),
-        "world_model_tokens": world_model_token_report(context, config),
+        **world_model_reports(context, config),
         "schedule": schedule_summary(runs, origin=t0, one_graph=one_graph),
     }
     if ("instruction_following", "policy") in results:
@@ -402,29 +402,55 @@ def checkpoint_reports(layout: RunLayout) -> dict:
     }
 
 
-def world_model_token_report(context: EvaluationContext, config) -> dict | None:
-    """Where in the frame the world model errs: :func:`~pijepa_trl.world_model.token_errors`
-    at the last rollout step, on the validation windows its checkpoint names
-    (``WorldModelEvalConfig``; the windows of ``world_model_quality`` when the store
-    is the one it trained on). None, with a log line, when this store has no such
-    windows: the diagnostic never fails a finished evaluation.
+def world_model_reports(context: EvaluationContext, config) -> dict:
+    """The world model on the validation windows its checkpoint names
+    (``WorldModelEvalConfig``; the windows of ``world_model_quality`` when the store is
+    the one it trained on).
+
+    ``world_model_tokens``: where in the frame it errs
+    (:func:`~pijepa_trl.world_model.token_errors` at the last rollout step).
+    ``world_model_actions``: whether it acts on its actions
+    (:func:`~pijepa_trl.world_model.action_use`: its error with another window's
+    actions and with the mean action), and ``train_ratio_to_copy``, its error with the
+    true actions on as many windows of the training split (seen worlds), drawn the same
+    way: the gap to the validation windows is what it learnt of the training worlds
+    themselves. Each is None, with a log line, when this store has no such windows:
+    the diagnostics never fail a finished evaluation.
     """
     predictor = context.predictor
     recorded = (getattr(predictor, "extras", {}).get("config") or {}).get("eval")
     eval_config = WorldModelEvalConfig(**recorded) if recorded else WorldModelEvalConfig()
     window = predictor.config.window
-    try:
-        batch = validation_batch(
-            context.store,
-            context.features.world_model,
-            predictor.normalizer,
-            context=window,
-            config=eval_config,
-        )
-    except ValueError as err:
-        log(config, f"world-model token errors skipped: {err}")
-        return None
-    return token_errors(rollout_errors(predictor, batch, context=window))
+
+    def windows(split: str) -> TensorDict | None:
+        try:
+            return validation_batch(
+                context.store,
+                context.features.world_model,
+                predictor.normalizer,
+                context=window,
+                config=dataclasses.replace(eval_config, split=split),
+            )
+        except ValueError as err:
+            log(config, f"world-model diagnostics on the {split} split skipped: {err}")
+            return None
+
+    val = windows(eval_config.split)
+    if val is None:
+        return {"world_model_tokens": None, "world_model_actions": None}
+    tokens = token_errors(rollout_errors(predictor, val, context=window))
+    actions = None
+    if val.shape[0] >= 2:
+        generator = torch.Generator().manual_seed(eval_config.seed)
+        actions = action_use(predictor, val, context=window, generator=generator)
+        train = windows("train") if eval_config.split != "train" else None
+        if train is not None:
+            errors = rollout_errors(predictor, train, context=window)
+            actions["train_windows"] = train.shape[0]
+            actions["train_ratio_to_copy"] = (
+                errors["model"] / errors["copy"].clamp_min(1e-12)
+            ).tolist()
+    return {"world_model_tokens": tokens, "world_model_actions": actions}
 
 
 def _rollout_quality(last: dict) -> dict | None:

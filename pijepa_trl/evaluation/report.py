@@ -47,6 +47,7 @@ from pijepa_trl.evaluation.tables import (
     planner_settings,
     policy_settings,
     sampling_settings,
+    world_model_actions_table,
     world_model_table,
     world_model_token_table,
     write_csv,
@@ -260,6 +261,18 @@ def write_reports(
             "per step, against copying the last context frame (ratio < 1: better than "
             "copying).\n",
             world_model_table(extra["world_model_quality"]),
+        ]
+    if extra.get("world_model_actions"):
+        md += [
+            "\n## What the world model acts on\n\n"
+            "Its rollout MSE over copying the last context frame, per step, from the same true "
+            "context: with the true planned actions, with another window's and with the mean "
+            "action at every step (validation windows), and with the true actions on as many "
+            "windows of the training split (the worlds it trained on). A model that errs no "
+            "more with another window's actions ignores them, and no planner can steer it; "
+            "the gap between training and validation windows is what it learnt of the "
+            "training worlds themselves (`world_model_actions` in `summary.json`).\n",
+            world_model_actions_table(extra["world_model_actions"]),
         ]
     tokens = extra.get("world_model_tokens")
     if tokens:

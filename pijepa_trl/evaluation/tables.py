@@ -148,6 +148,46 @@ def world_model_table(quality: Mapping) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: Row labels of :func:`world_model_actions_table`, by ``action_use`` rollout.
+ACTION_USE_LABELS = {
+    "true": "validation windows, true actions",
+    "swapped": "validation windows, another window's actions",
+    "mean_action": "validation windows, the mean action",
+}
+
+
+def world_model_actions_table(actions: Mapping) -> str:
+    """Markdown: the world model's rollout MSE / copying per step with true, another
+    window's and the mean actions (``action_use``), and on training windows.
+
+    Example:
+        >>> a = {"steps": [1, 2], "ratio_to_copy": {"true": [0.8, 0.5], "swapped": [1.1, 1.0],
+        ...      "mean_action": [0.9, 0.8]}, "train_ratio_to_copy": [0.7, 0.4]}
+        >>> print(world_model_actions_table(a))
+        | rollout | step 1 | step 2 |
+        |---|---|---|
+        | validation windows, true actions | 0.80 | 0.50 |
+        | validation windows, another window's actions | 1.10 | 1.00 |
+        | validation windows, the mean action | 0.90 | 0.80 |
+        | training windows (seen worlds), true actions | 0.70 | 0.40 |
+        <BLANKLINE>
+    """
+    steps = actions["steps"]
+    rows = [(ACTION_USE_LABELS[k], v) for k, v in actions["ratio_to_copy"].items()]
+    if actions.get("train_ratio_to_copy"):
+        rows.append(
+            ("training windows (seen worlds), true actions", actions["train_ratio_to_copy"])
+        )
+    lines = [
+        "| rollout | " + " | ".join(f"step {h}" for h in steps) + " |",
+        "|---" * (len(steps) + 1) + "|",
+    ]
+    lines += [
+        f"| {label} | " + " | ".join(f"{r:.2f}" for r in ratios) + " |" for label, ratios in rows
+    ]
+    return "\n".join(lines) + "\n"
+
+
 #: Largest token grid :func:`world_model_token_table` prints cell by cell (larger: by row).
 TOKEN_GRID_CELLS = 8
 

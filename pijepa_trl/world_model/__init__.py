@@ -4,6 +4,7 @@ from pijepa_trl.world_model.config import PredictorConfig
 from pijepa_trl.world_model.data import LatentWindows
 from pijepa_trl.world_model.env import JEPAWorldModelEnv
 from pijepa_trl.world_model.evaluate import (
+    action_use,
     candidate_separation,
     rollout_errors,
     rollout_metrics,
@@ -20,6 +21,7 @@ from pijepa_trl.world_model.train import (
 )
 
 __all__ = [
+    "action_use",
     "candidate_separation",
     "FrameCausalPredictor",
     "goal_cost",

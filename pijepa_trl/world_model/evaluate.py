@@ -62,6 +62,57 @@ def rollout_errors(
     }
 
 
+#: The rollouts :func:`action_use` compares, in its table's order.
+ACTION_USE_ROLLOUTS = ("true", "swapped", "mean_action")
+
+
+@torch.no_grad()
+def action_use(
+    predictor: FrameCausalPredictor,
+    batch: TensorDict,
+    *,
+    context: int,
+    generator: torch.Generator,
+    chunk: int = 256,
+) -> dict:
+    """Does a world model act on its actions? :func:`rollout_errors` three ways.
+
+    The same windows ``batch`` (B >= 2, context + H frames) are rolled out from the same
+    true context with, for the H planned steps, the true actions (``"true"``), the
+    planned actions of another window (``"swapped"``: every window gets another's, the
+    pairing drawn from ``generator``) and the mean planned action of the batch at every
+    step (``"mean_action"``). The actions taken at the context frames stay the true
+    ones. A model that ignores its actions is as good with another window's; one that
+    reads them errs more with them than with no information (the mean action). A model
+    only the swapped actions hurt little is what a planner cannot steer.
+
+    Returns:
+        ``{"windows": B, "steps": [1..H], "ratio_to_copy": {name: [H floats]}}``: each
+        rollout's MSE per step over copying the last context frame.
+    """
+    actions = batch[keys.ACTION]  # (B, T-1, A): actions[:, t] taken at frame t
+    B = actions.shape[0]
+    if B < 2:
+        raise ValueError(f"batch: expected at least 2 windows to swap actions between, found {B}")
+    planned = slice(context - 1, None)
+    # another window for each: a random cyclic order, so that no window keeps its own
+    order = torch.randperm(B, generator=generator)
+    other = torch.empty_like(order)
+    other[order] = order.roll(1)
+    swapped = actions.clone()
+    swapped[:, planned] = actions[other, planned]
+    mean = actions.clone()
+    mean[:, planned] = actions[:, planned].mean(dim=(0, 1))
+    ratios = {}
+    for name, acts in zip(ACTION_USE_ROLLOUTS, (actions, swapped, mean)):
+        errors = rollout_errors(
+            predictor, batch.clone(False).set(keys.ACTION, acts), context=context, chunk=chunk
+        )
+        ratios[name] = (errors["model"] / errors["copy"].clamp_min(1e-12)).tolist()
+    H = len(ratios["true"])
+    return {"windows": B, "steps": list(range(1, H + 1)), "ratio_to_copy": ratios}
+
+
 def token_grid(num_tokens: int) -> tuple[int, int] | None:
     """(rows, cols) of a square token grid, or None: every bundled encoder writes its
     patch tokens row-major on a square grid (4 x 4 NavWorld, 16 x 16 DINOv2 at 224 px).

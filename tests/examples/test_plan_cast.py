@@ -83,9 +83,16 @@ def test_plan_cast_smoke_then_cached(smoke_run):
     mean = sum(tokens["rollout_mse"]) / len(tokens["rollout_mse"])
     assert mean == pytest.approx(quality["rollout_mse"][-1], rel=1e-5)
     assert (out / "world_model_error.png").is_file()
+    # what it acts on: the same windows with true, another window's and the mean actions
+    actions = first_summary["world_model_actions"]
+    assert actions["steps"] == quality["steps"] and actions["windows"] >= 2
+    assert actions["ratio_to_copy"]["true"] == pytest.approx(quality["ratio_to_copy"], rel=1e-5)
+    assert set(actions["ratio_to_copy"]) == {"true", "swapped", "mean_action"}
+    assert len(actions["train_ratio_to_copy"]) == 8 and actions["train_windows"] > 0
     results_md = (out / "results.md").read_text()
     assert "## The world model on validation windows" in results_md
     assert "## Where in the frame the world model errs (step 8)" in results_md
+    assert "| validation windows, another window's actions |" in results_md
     # the failed closed-loop tasks' paths from above, when any task failed
     if any(f["failed"] for f in failures.values()):
         assert (out / "closed_loop_paths.png").is_file()

@@ -5,7 +5,12 @@ import torch
 from tensordict import TensorDict
 
 from pijepa_trl.world_model import FrameCausalPredictor, PredictorConfig, rollout_errors
-from pijepa_trl.world_model.evaluate import candidate_separation, token_errors, token_grid
+from pijepa_trl.world_model.evaluate import (
+    action_use,
+    candidate_separation,
+    token_errors,
+    token_grid,
+)
 
 
 def _batch(B=6, T=7, n=9, d=4, seed=0):
@@ -129,3 +134,73 @@ def test_candidate_separation_refuses_mismatched_shapes():
         candidate_separation(true, true, goal[:, :2])
     with pytest.raises(ValueError, match="at least 2"):
         candidate_separation(true[:, :1], true[:, :1], goal)
+
+
+def _action_reading_model(seed=0):
+    """A predictor whose output depends on its actions (random AdaLN modulation)."""
+    torch.manual_seed(seed)
+    config = PredictorConfig(
+        num_tokens=9, token_dim=4, width=8, depth=1, heads=2, window=2, action_hidden=8
+    )
+    model = FrameCausalPredictor(config=config).eval()
+    with torch.no_grad():
+        for p in (*model.modulation.parameters(), *model.out_proj.parameters()):
+            p.normal_(0, 0.5)
+    return model
+
+
+def test_action_use_of_a_model_blind_to_its_actions_is_the_same_every_way():
+    # the untrained predictor's zero modulation ignores the actions: one error for all three
+    config = PredictorConfig(
+        num_tokens=9, token_dim=4, width=8, depth=1, heads=2, window=2, action_hidden=8
+    )
+    use = action_use(
+        FrameCausalPredictor(config=config),
+        _batch(),
+        context=2,
+        generator=torch.Generator().manual_seed(0),
+    )
+    assert use["windows"] == 6 and use["steps"] == [1, 2, 3, 4, 5]
+    for name in ("swapped", "mean_action"):
+        assert use["ratio_to_copy"][name] == pytest.approx(use["ratio_to_copy"]["true"])
+
+
+def test_action_use_sees_a_model_that_reads_its_actions():
+    model, batch = _action_reading_model(), _batch(B=16, T=6)
+    use = action_use(model, batch, context=2, generator=torch.Generator().manual_seed(0))
+    true, swapped = use["ratio_to_copy"]["true"], use["ratio_to_copy"]["swapped"]
+    assert true == pytest.approx(
+        (lambda e: (e["model"] / e["copy"]).tolist())(rollout_errors(model, batch, context=2))
+    )
+    assert all(abs(s - t) > 1e-4 for s, t in zip(swapped, true))
+    assert all(abs(m - t) > 1e-4 for m, t in zip(use["ratio_to_copy"]["mean_action"], true))
+
+
+def test_action_use_swaps_planned_actions_only_and_never_a_window_with_itself():
+    batch = _batch(B=5, T=6)
+    seen = []
+
+    class Recorder(FrameCausalPredictor):
+        def rollout(self, latent_context, actions, *, past_actions=None, bptt=None):
+            seen.append((actions.clone(), past_actions.clone()))
+            return super().rollout(latent_context, actions, past_actions=past_actions)
+
+    config = PredictorConfig(
+        num_tokens=9, token_dim=4, width=8, depth=1, heads=2, window=3, action_hidden=8
+    )
+    action_use(
+        Recorder(config=config), batch, context=3, generator=torch.Generator().manual_seed(1)
+    )
+    (true, past), (swapped, swapped_past), (mean, mean_past) = seen
+    torch.testing.assert_close(past, swapped_past)  # the context's actions are kept
+    torch.testing.assert_close(past, mean_past)
+    for i in range(5):  # every window's planned actions are another window's
+        others = [j for j in range(5) if torch.equal(swapped[i], true[j])]
+        assert others and i not in others
+    torch.testing.assert_close(mean, true.mean(dim=(0, 1)).expand_as(true))
+
+
+def test_action_use_needs_two_windows():
+    model = _action_reading_model()
+    with pytest.raises(ValueError, match="at least 2 windows"):
+        action_use(model, _batch(B=1), context=2, generator=torch.Generator())
