@@ -104,6 +104,15 @@ class MPPIConfig:
     """Noise colour of the exploring candidates (Default MPPI's in the main job)."""
     explore_update: ExploreUpdate = "own"
     """How the exploring Gaussian moves between iterations: "own" or "fixed"."""
+    prior_penalty: float = 0.0
+    """Weight of a trust region around the prior's own samples: every candidate's cost gets
+    ``prior_penalty`` x its squared distance to the nearest of them (mean over the plan's
+    H x A entries, normalised action units), so that the search leaves the policy's
+    chunks only for a clearly lower world-model cost; the costs the plan outputs record
+    include it. Needs a prior with samples (the policy's N_pi chunks). 0: off (the paper).
+    On NavWorld's tuning worlds 2 and 4 moved PiJEPA by -0.004 and -0.001 m (seeds 7 and
+    21, intervals including 0), so the main job leaves it off (docs/results.md, "What
+    limits planning", item 4)."""
     eps: float = 1e-8
     """Added to every denominator."""
 
@@ -130,6 +139,10 @@ class MPPIConfig:
             raise ValueError(
                 f"action_low, action_high: expected low < high, "
                 f"found {self.action_low!r}, {self.action_high!r}"
+            )
+        if not (math.isfinite(self.prior_penalty) and self.prior_penalty >= 0):
+            raise ValueError(
+                f"prior_penalty: expected a finite value >= 0, found {self.prior_penalty!r}"
             )
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection: expected one of {SELECTIONS}, found {self.selection!r}")

@@ -210,6 +210,12 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
         costs = candidate_costs(self.env, td, actions, generic_cost=self.config.generic_cost)
         return torch.nan_to_num(costs, nan=math.inf, posinf=math.inf)
 
+    def prior_distance(self, candidates: torch.Tensor, samples: torch.Tensor) -> torch.Tensor:
+        """(*B, N): each candidate's (*B, N, H, A) squared distance to the nearest of the
+        prior's samples (*B, M, H, A), mean over H x A (``config.prior_penalty``'s term)."""
+        gaps = candidates.unsqueeze(-3) - samples.unsqueeze(-4)  # (*B, N, M, H, A)
+        return gaps.square().mean((-1, -2)).amin(-1)
+
     def elites(
         self, candidates: torch.Tensor, costs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -289,6 +295,19 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
             explore_mean = torch.zeros_like(mean)
             explore_std = torch.full_like(std, self.config.std_max)
             exploring = self.exploring_rows(prior)  # (*B,) or None: every row
+        penalty = self.config.prior_penalty
+        if penalty and prior.samples is None:
+            raise ValueError(
+                "prior_penalty: expected a prior with samples (PolicyPrior's N_pi chunks) to "
+                "measure the candidates' distance to, found none"
+            )
+
+        def scored(candidates: torch.Tensor) -> torch.Tensor:
+            costs = self.score(state, candidates)  # (*B, N)
+            if penalty:
+                costs = costs + penalty * self.prior_distance(candidates, prior.samples)
+            return costs
+
         all_costs = []
         for _ in range(self.config.iterations):
             samples = self.sample(mean, std, self.config.num_samples - explore)  # (*B, N-E, H, A)
@@ -302,10 +321,10 @@ class PolicyPriorMPPIPlanner(MPCPlannerBase):
                 samples = torch.cat((samples, explored), dim=-3)
             candidates = samples if kept is None else torch.cat((kept, samples), dim=-3)
             if kept_costs is None:  # every candidate is new; the kept ones join the first
-                costs = self.score(state, candidates)  # rollout instead of one of their own
+                costs = scored(candidates)  # rollout instead of one of their own
                 kept_costs = None if kept is None else costs[..., : kept.shape[-3]]  # (*B, M)
             else:
-                costs = torch.cat((kept_costs, self.score(state, samples)), dim=-1)
+                costs = torch.cat((kept_costs, scored(samples)), dim=-1)
             all_costs.append(costs)
             elite_actions, elite_costs, weights = self.elites(candidates, costs)
             mean, std = self.update(elite_actions, weights)

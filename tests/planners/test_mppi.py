@@ -234,6 +234,51 @@ def test_keep_prior_samples_never_loses_the_best_prior_sample(fast_env, keep):
         assert (out[keys.PLAN_COST] > good_cost).any()
 
 
+def test_prior_distance_is_the_mean_square_to_the_nearest_sample(fast_env):
+    planner = PolicyPriorMPPIPlanner(fast_env)
+    samples = torch.stack((torch.zeros(8, 2), torch.ones(8, 2)))  # (M=2, H, A)
+    candidates = torch.stack((torch.zeros(8, 2), torch.full((8, 2), 0.75), -torch.ones(8, 2)))
+    distance = planner.prior_distance(candidates, samples)
+    torch.testing.assert_close(distance, torch.tensor([0.0, 0.0625, 1.0]))
+
+
+def test_a_large_prior_penalty_plans_the_best_prior_sample(fast_env):
+    """With the penalty dominating, only the prior's own samples stay competitive: the plan is
+    the one of them the model scores lowest (Octo-WM's pick), with its model cost."""
+    td = make_state(fast_env, (4,), goal_scale=0.02)
+    good = torch.zeros(4, 8, 2)
+    prior = _SamplesPrior(good)
+    cfg = MPPIConfig(keep_prior_samples=True, selection="best", iterations=2, prior_penalty=1e6)
+    out = PolicyPriorMPPIPlanner(fast_env, prior=prior, config=cfg, generator=gen())(td.clone())
+    samples = torch.stack((torch.full_like(good, 0.9), good), dim=1)  # the prior's two
+    costs = fast_env.candidate_costs(td, samples)  # (4, 2)
+    best = costs.argmin(-1)
+    torch.testing.assert_close(out[keys.PLAN], samples[torch.arange(4), best])
+    torch.testing.assert_close(out[keys.PLAN_COST], costs.min(-1).values)
+
+
+def test_a_prior_penalty_moves_the_plan_towards_the_prior_samples(fast_env):
+    td = make_state(fast_env, (6,), goal_scale=0.5)
+    good = torch.zeros(6, 8, 2)
+    prior = _SamplesPrior(good)
+    samples = torch.stack((torch.full_like(good, 0.9), good), dim=1)
+    distances = []
+    for weight in (0.0, 10.0):
+        cfg = MPPIConfig(keep_prior_samples=True, std_max=1.0, prior_penalty=weight)
+        planner = PolicyPriorMPPIPlanner(fast_env, prior=prior, config=cfg, generator=gen())
+        distances.append(planner.prior_distance(planner(td.clone())[keys.PLAN][:, None], samples))
+    assert distances[1].mean() < distances[0].mean()
+
+
+def test_a_prior_penalty_needs_prior_samples(fast_env):
+    td = make_state(fast_env, (2,))
+    planner = PolicyPriorMPPIPlanner(fast_env, config=MPPIConfig(prior_penalty=1.0))
+    with pytest.raises(ValueError, match="prior_penalty: expected a prior with samples"):
+        planner(td)
+    with pytest.raises(ValueError, match="prior_penalty: expected a finite value >= 0"):
+        MPPIConfig(prior_penalty=-1.0)
+
+
 def test_kept_candidates_are_scored_with_the_first_samples(fast_env, monkeypatch):
     """One rollout per iteration: the kept candidates join the first iteration's batch, with
     the same costs (to the bit) as scored alone, and are not scored again."""
