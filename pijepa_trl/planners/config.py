@@ -108,11 +108,12 @@ class MPPIConfig:
     """Weight of a trust region around the prior's own samples: every candidate's cost gets
     ``prior_penalty`` x its squared distance to the nearest of them (mean over the plan's
     H x A entries, normalised action units), so that the search leaves the policy's
-    chunks only for a clearly lower world-model cost; the costs the plan outputs record
-    include it. Needs a prior with samples (the policy's N_pi chunks). 0: off (the paper).
-    On NavWorld's tuning worlds 2 and 4 moved PiJEPA by -0.004 and -0.001 m (seeds 7 and
-    21, intervals including 0), so the main job leaves it off (docs/results.md, "What
-    limits planning", item 4)."""
+    chunks only for a clearly lower world-model cost; the candidates' and elites' costs
+    in the plan outputs include it. Needs a prior with samples (the policy's N_pi
+    chunks). 0: off (the paper). On NavWorld's tuning worlds the weights 2 and 4 moved
+    PiJEPA by -0.004 m (generator seed 7) and by -0.001 m or less (seed 21), every
+    interval including 0, so the main job leaves it off (docs/results.md, "What limits
+    planning", item 4)."""
     eps: float = 1e-8
     """Added to every denominator."""
 

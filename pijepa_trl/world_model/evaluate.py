@@ -82,9 +82,9 @@ def action_use(
     planned actions of another window (``"swapped"``: every window gets another's, the
     pairing drawn from ``generator``) and the mean planned action of the batch at every
     step (``"mean_action"``). The actions taken at the context frames stay the true
-    ones. A model that ignores its actions is as good with another window's; one that
-    reads them errs more with them than with no information (the mean action). A model
-    only the swapped actions hurt little is what a planner cannot steer.
+    ones. A model that ignores its actions is as good with another window's, and no
+    planner can steer it; one that reads them errs more with another window's actions
+    than with the mean action (no information about where this window goes).
 
     Returns:
         ``{"windows": B, "steps": [1..H], "ratio_to_copy": {name: [H floats]}}``: each
