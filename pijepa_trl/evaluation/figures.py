@@ -118,6 +118,38 @@ def plot_token_errors(path: str | os.PathLike, tokens: Mapping) -> None:
     _save(fig, path)
 
 
+#: Line styles of :func:`plot_action_use`, by rollout (``action_use``'s names, then training).
+ACTION_USE_STYLES = {
+    "true": ("validation, true actions", "tab:green", "-"),
+    "swapped": ("validation, another window's actions", "tab:red", "-"),
+    "mean_action": ("validation, the mean action", "tab:orange", "--"),
+    "train": ("training windows, true actions", "tab:blue", ":"),
+}
+
+
+def plot_action_use(path: str | os.PathLike, actions: Mapping) -> None:
+    """What the world model acts on (``world_model_actions``): its rollout MSE over copying
+    the last frame per step, with the true, another window's and the mean actions, and on
+    training windows; copying is the line at 1. Written atomically to ``path`` (PNG)."""
+    plt = _pyplot()
+
+    curves = dict(actions["ratio_to_copy"])
+    if actions.get("train_ratio_to_copy"):
+        curves["train"] = actions["train_ratio_to_copy"]
+    fig, ax = plt.subplots(figsize=(5.6, 3.8))
+    for name, ratios in curves.items():
+        label, colour, style = ACTION_USE_STYLES[name]
+        ax.plot(actions["steps"], ratios, style, color=colour, marker="o", ms=3, label=label)
+    ax.axhline(1.0, color="black", lw=0.8, ls="--")
+    ax.set_xlabel("rollout step")
+    ax.set_ylabel("latent MSE / copying the last frame")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=7, loc="lower left")
+    ax.set_title("What the world model acts on", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+
+
 def plot_closest_approaches(path: str | os.PathLike, results: Mapping[str, object]) -> None:
     """How the closed loop's tasks missed: one panel per method, each task's closest
     approach to the goal (m) against its heading error there (deg), successes as dots and

@@ -33,6 +33,7 @@ from pijepa_trl.evaluation.diagnostics import (
 )
 from pijepa_trl.evaluation.figures import (
     can_draw_paths,
+    plot_action_use,
     plot_closed_loop_paths,
     plot_closest_approaches,
     plot_token_errors,
@@ -62,6 +63,8 @@ MISSES_FIGURE = "closed_loop_misses.png"
 PATHS_FIGURE = "closed_loop_paths.png"
 #: The world model's per-token error figure (``plot_token_errors``).
 TOKEN_FIGURE = "world_model_error.png"
+#: What the world model acts on, per rollout step (``plot_action_use``).
+ACTION_USE_FIGURE = "world_model_actions.png"
 #: The method every other one is compared with, window by window.
 PAIRED_REFERENCE = "PiJEPA"
 
@@ -271,9 +274,11 @@ def write_reports(
             "windows of the training split (the worlds it trained on). A model that errs no "
             "more with another window's actions ignores them, and no planner can steer it; "
             "the gap between training and validation windows is what it learnt of the "
-            "training worlds themselves (`world_model_actions` in `summary.json`).\n",
+            f"training worlds themselves (`{ACTION_USE_FIGURE}`; `world_model_actions` in "
+            "`summary.json`).\n",
             world_model_actions_table(extra["world_model_actions"]),
         ]
+        plot_action_use(out / ACTION_USE_FIGURE, extra["world_model_actions"])
     tokens = extra.get("world_model_tokens")
     if tokens:
         plot_token_errors(out / TOKEN_FIGURE, tokens)

@@ -2,7 +2,7 @@
 
 import pytest
 
-from pijepa_trl.evaluation.figures import plot_token_errors
+from pijepa_trl.evaluation.figures import plot_action_use, plot_token_errors
 from pijepa_trl.evaluation.tables import TOKEN_GRID_CELLS, world_model_token_table
 
 
@@ -45,3 +45,21 @@ def test_the_figure_is_written_for_grids_and_plain_tokens(tmp_path, n, grid):
     plot_token_errors(path, _tokens(n, grid))
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left behind
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_the_action_use_figure_is_written_with_or_without_training_windows(tmp_path, train):
+    actions = {
+        "steps": [1, 2, 3],
+        "ratio_to_copy": {
+            "true": [0.8, 0.6, 0.5],
+            "swapped": [1.0, 1.0, 1.0],
+            "mean_action": [0.9, 0.8, 0.7],
+        },
+    }
+    if train:
+        actions["train_ratio_to_copy"] = [0.7, 0.5, 0.4]
+    path = tmp_path / "world_model_actions.png"
+    plot_action_use(path, actions)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]

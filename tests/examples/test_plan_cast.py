@@ -93,6 +93,7 @@ def test_plan_cast_smoke_then_cached(smoke_run):
     assert "## The world model on validation windows" in results_md
     assert "## Where in the frame the world model errs (step 8)" in results_md
     assert "| validation windows, another window's actions |" in results_md
+    assert (out / "world_model_actions.png").is_file()
     # the failed closed-loop tasks' paths from above, when any task failed
     if any(f["failed"] for f in failures.values()):
         assert (out / "closed_loop_paths.png").is_file()
