@@ -167,7 +167,9 @@ def test_action_use_of_a_model_blind_to_its_actions_is_the_same_every_way():
 
 def test_action_use_sees_a_model_that_reads_its_actions():
     model, batch = _action_reading_model(), _batch(B=16, T=6)
+    before = batch["action"].clone()
     use = action_use(model, batch, context=2, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(batch["action"], before)  # the caller's windows are left as they were
     true, swapped = use["ratio_to_copy"]["true"], use["ratio_to_copy"]["swapped"]
     assert true == pytest.approx(
         (lambda e: (e["model"] / e["copy"]).tolist())(rollout_errors(model, batch, context=2))
