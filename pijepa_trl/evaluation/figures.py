@@ -8,6 +8,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
+from pijepa_trl.evaluation.tables import ACTION_USE_LABELS, action_use_rows
 from pijepa_trl.io import atomic_path
 
 #: Colours of the paper's Figure 3.
@@ -118,12 +119,12 @@ def plot_token_errors(path: str | os.PathLike, tokens: Mapping) -> None:
     _save(fig, path)
 
 
-#: Line styles of :func:`plot_action_use`, by rollout (``action_use``'s names, then training).
+#: Colour and line style of :func:`plot_action_use`'s curves, by ``ACTION_USE_LABELS`` key.
 ACTION_USE_STYLES = {
-    "true": ("validation, true actions", "tab:green", "-"),
-    "swapped": ("validation, another window's actions", "tab:red", "-"),
-    "mean_action": ("validation, the mean action", "tab:orange", "--"),
-    "train": ("training windows, true actions", "tab:blue", ":"),
+    "true": ("tab:green", "-"),
+    "swapped": ("tab:red", "-"),
+    "mean_action": ("tab:orange", "--"),
+    "train": ("tab:blue", ":"),
 }
 
 
@@ -133,12 +134,10 @@ def plot_action_use(path: str | os.PathLike, actions: Mapping) -> None:
     training windows; copying is the line at 1. Written atomically to ``path`` (PNG)."""
     plt = _pyplot()
 
-    curves = dict(actions["ratio_to_copy"])
-    if actions.get("train_ratio_to_copy"):
-        curves["train"] = actions["train_ratio_to_copy"]
     fig, ax = plt.subplots(figsize=(5.6, 3.8))
-    for name, ratios in curves.items():
-        label, colour, style = ACTION_USE_STYLES[name]
+    for name, ratios in action_use_rows(actions).items():
+        colour, style = ACTION_USE_STYLES[name]
+        label = ACTION_USE_LABELS[name]
         ax.plot(actions["steps"], ratios, style, color=colour, marker="o", ms=3, label=label)
     ax.axhline(1.0, color="black", lw=0.8, ls="--")
     ax.set_xlabel("rollout step")

@@ -66,7 +66,12 @@ from pijepa_trl.evaluation.stages import (
 )
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.training.checkpoint import safe_torch_load
-from pijepa_trl.world_model.evaluate import action_use, rollout_errors, token_errors
+from pijepa_trl.world_model.evaluate import (
+    action_use,
+    ratio_to_copy,
+    rollout_errors,
+    token_errors,
+)
 from pijepa_trl.world_model.train import WorldModelEvalConfig, validation_batch
 
 
@@ -438,18 +443,20 @@ def world_model_reports(context: EvaluationContext, config) -> dict:
     val = windows(eval_config.split)
     if val is None:
         return {"world_model_tokens": None, "world_model_actions": None}
-    tokens = token_errors(rollout_errors(predictor, val, context=window))
+    errors = rollout_errors(predictor, val, context=window)  # shared by both reports
+    tokens = token_errors(errors)
     actions = None
     if val.shape[0] >= 2:
         generator = torch.Generator().manual_seed(eval_config.seed)
-        actions = action_use(predictor, val, context=window, generator=generator)
+        actions = action_use(
+            predictor, val, context=window, generator=generator, true_errors=errors
+        )
         train = windows("train") if eval_config.split != "train" else None
         if train is not None:
-            errors = rollout_errors(predictor, train, context=window)
             actions["train_windows"] = train.shape[0]
-            actions["train_ratio_to_copy"] = (
-                errors["model"] / errors["copy"].clamp_min(1e-12)
-            ).tolist()
+            actions["train_ratio_to_copy"] = ratio_to_copy(
+                rollout_errors(predictor, train, context=window)
+            )
     return {"world_model_tokens": tokens, "world_model_actions": actions}
 
 

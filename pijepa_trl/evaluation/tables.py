@@ -148,12 +148,23 @@ def world_model_table(quality: Mapping) -> str:
     return "\n".join(lines) + "\n"
 
 
-#: Row labels of :func:`world_model_actions_table`, by ``action_use`` rollout.
+#: Row labels of :func:`world_model_actions_table` (and the figure's legend), by
+#: ``action_use`` rollout, and ``"train"`` for the training windows.
 ACTION_USE_LABELS = {
     "true": "validation windows, true actions",
     "swapped": "validation windows, another window's actions",
     "mean_action": "validation windows, the mean action",
+    "train": "training windows (seen worlds), true actions",
 }
+
+
+def action_use_rows(actions: Mapping) -> dict[str, list[float]]:
+    """``world_model_actions``' ratio-to-copy lists by :data:`ACTION_USE_LABELS` key,
+    the training windows' last when recorded."""
+    rows = dict(actions["ratio_to_copy"])
+    if actions.get("train_ratio_to_copy"):
+        rows["train"] = actions["train_ratio_to_copy"]
+    return rows
 
 
 def world_model_actions_table(actions: Mapping) -> str:
@@ -173,11 +184,7 @@ def world_model_actions_table(actions: Mapping) -> str:
         <BLANKLINE>
     """
     steps = actions["steps"]
-    rows = [(ACTION_USE_LABELS[k], v) for k, v in actions["ratio_to_copy"].items()]
-    if actions.get("train_ratio_to_copy"):
-        rows.append(
-            ("training windows (seen worlds), true actions", actions["train_ratio_to_copy"])
-        )
+    rows = [(ACTION_USE_LABELS[k], v) for k, v in action_use_rows(actions).items()]
     lines = [
         "| rollout | " + " | ".join(f"step {h}" for h in steps) + " |",
         "|---" * (len(steps) + 1) + "|",

@@ -62,6 +62,11 @@ def rollout_errors(
     }
 
 
+def ratio_to_copy(errors: dict[str, torch.Tensor]) -> list[float]:
+    """Per step, the model's error over copying's, from :func:`rollout_errors`."""
+    return (errors["model"] / errors["copy"].clamp_min(1e-12)).tolist()
+
+
 #: The rollouts :func:`action_use` compares, in its table's order.
 ACTION_USE_ROLLOUTS = ("true", "swapped", "mean_action")
 
@@ -74,6 +79,7 @@ def action_use(
     context: int,
     generator: torch.Generator,
     chunk: int = 256,
+    true_errors: dict[str, torch.Tensor] | None = None,
 ) -> dict:
     """Does a world model act on its actions? :func:`rollout_errors` three ways.
 
@@ -85,6 +91,8 @@ def action_use(
     ones. A model that ignores its actions is as good with another window's, and no
     planner can steer it; one that reads them errs more with another window's actions
     than with the mean action (no information about where this window goes).
+    ``true_errors``: :func:`rollout_errors` of ``batch`` as it is, when the caller has
+    them already (then that rollout is not run again).
 
     Returns:
         ``{"windows": B, "steps": [1..H], "ratio_to_copy": {name: [H floats]}}``: each
@@ -105,10 +113,12 @@ def action_use(
     mean[:, planned] = actions[:, planned].mean(dim=(0, 1))
     ratios = {}
     for name, acts in zip(ACTION_USE_ROLLOUTS, (actions, swapped, mean)):
-        errors = rollout_errors(
-            predictor, batch.clone(False).set(keys.ACTION, acts), context=context, chunk=chunk
-        )
-        ratios[name] = (errors["model"] / errors["copy"].clamp_min(1e-12)).tolist()
+        if name == "true" and true_errors is not None:
+            errors = true_errors
+        else:
+            windows = batch.clone(False).set(keys.ACTION, acts)
+            errors = rollout_errors(predictor, windows, context=context, chunk=chunk)
+        ratios[name] = ratio_to_copy(errors)
     H = len(ratios["true"])
     return {"windows": B, "steps": list(range(1, H + 1)), "ratio_to_copy": ratios}
 

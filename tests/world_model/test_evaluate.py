@@ -206,3 +206,12 @@ def test_action_use_needs_two_windows():
     model = _action_reading_model()
     with pytest.raises(ValueError, match="at least 2 windows"):
         action_use(model, _batch(B=1), context=2, generator=torch.Generator())
+
+
+def test_action_use_reuses_the_callers_true_rollout():
+    model, batch = _action_reading_model(), _batch(B=8, T=6)
+    gen = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    fresh = action_use(model, batch, context=2, generator=gen())
+    given = rollout_errors(model, batch, context=2)
+    reused = action_use(model, batch, context=2, generator=gen(), true_errors=given)
+    assert reused == fresh
