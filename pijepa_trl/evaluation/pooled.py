@@ -164,8 +164,10 @@ def pool_runs(
     """Per-run and pooled paired differences, ``reference`` minus each method.
 
     Open loop on ``metric`` (< 0: the reference errs less), closed loop on the
-    success rate (> 0: it succeeds more often) and the final distance. Returns a
-    JSON-ready dict; :func:`pooled_markdown` renders it.
+    success rate (> 0: it succeeds more often) and the final distance. Each pooled
+    difference also counts ``runs_excluding_zero``: the runs whose own interval lies
+    on the reference's side of 0 (below it in the open loop, above it in the closed
+    loop). Returns a JSON-ready dict; :func:`pooled_markdown` renders it.
     """
     check_pool_settings(metric, n_resamples)
     methods = _check_methods(runs, reference)
@@ -280,6 +282,7 @@ def _pool_closed_loop(
             "final_distance_diff_low": d_low,
             "final_distance_diff_high": d_high,
             "tasks": sum(r["tasks"] for r in rows),
+            "runs_excluding_zero": sum(r["diffs"][m]["success_diff_low"] > 0 for r in rows),
         }
     out = {"per_run": rows, "pooled": pooled}
     failures = {m: _pooled_failures([run.closed_loop[m] for run in runs]) for m in names}
@@ -364,11 +367,12 @@ def pooled_markdown(result: Mapping) -> str:
         rows = [row(run_label(r), r[size], r) for r in table["per_run"]]
         rows.append(row("**pooled**", sum(r[size] for r in table["per_run"]), pooled))
         lines += [title, *_table(size, names, [f"{ref} - {m} [95%]" for m in others], rows)]
-        if kind == "open_loop":
-            wins = ", ".join(
-                f"{pooled['diffs'][m]['runs_excluding_zero']} of {n} against {m}" for m in others
-            )
-            lines.append(f"\nRuns whose interval lies below 0: {wins}.\n")
+        wins = ", ".join(
+            f"{pooled['diffs'][m]['runs_excluding_zero']} of {len(table['per_run'])} against {m}"
+            for m in others
+        )
+        side = "below" if kind == "open_loop" else "above"
+        lines.append(f"\nRuns whose interval lies {side} 0: {wins}.\n")
     failures = (result.get("closed_loop") or {}).get("failures")
     if failures:
         lines += [

@@ -223,6 +223,35 @@ def test_runs_must_share_their_methods_and_name_the_reference(tmp_path):
         pool_runs([uneven])
 
 
+def closed_only_run(name: str, tasks: int, octo: int, pijepa: int) -> RunCases:
+    """A run whose closed loop has Octo succeed on its first ``octo`` tasks, PiJEPA on ``pijepa``."""
+    results = {}
+    for method, wins in (("Octo", octo), ("PiJEPA", pijepa)):
+        results[method] = ClosedLoopResult(
+            success=torch.arange(tasks) < wins,
+            final_distance=torch.zeros(tasks),
+            steps=torch.ones(tasks, dtype=torch.long),
+            behaviour=["stop"] * tasks,
+        )
+    return RunCases(
+        name=name, seed=None, open_loop=constant_run(name, 4, -1.0).open_loop, closed_loop=results
+    )
+
+
+def test_the_closed_loop_counts_the_runs_whose_interval_lies_above_zero():
+    # PiJEPA wins every task Octo loses in runs a and b, none in c: a and b exclude 0
+    runs = [
+        closed_only_run("a", 64, 32, 64),
+        closed_only_run("b", 64, 40, 64),
+        closed_only_run("c", 64, 40, 40),
+    ]
+    result = pool_runs(runs)
+    assert result["closed_loop"]["pooled"]["diffs"]["Octo"]["runs_excluding_zero"] == 2
+    text = pooled_markdown(result)
+    assert "Runs whose interval lies above 0: 2 of 3 against Octo." in text
+    assert "Runs whose interval lies below 0: 3 of 3 against Octo" in text
+
+
 def test_markdown_has_a_row_per_run_and_the_pooled_row(tmp_path):
     runs = [load_run(write_run(tmp_path / f"s{s}", seed=s, run_seed=s)) for s in range(3)]
     text = pooled_markdown(pool_runs(runs))
