@@ -59,13 +59,17 @@ MAIN_JOB_CLOSED_LOOP_MPPI = {
 #: departures from the paper"; ATE XY Final 0.453 -> 0.417 m with the noise, -> 0.396 m with
 #: the plan too, while PiJEPA was 0.205 m with white noise and 0.210 m with coloured): sampling
 #: noise correlated along the plan (iCEM), so that a search with no policy to start from tries
-#: smooth paths rather than jitter, and the plan returned as the weighted mean of 8 elites
-#: rather than one elite drawn from 4, which averages out the noise of a broad search. It
-#: does not take the closed loop's exploring Gaussian: its own is that search already.
+#: smooth paths rather than jitter, and the plan returned as the weighted mean of its elites
+#: rather than one elite drawn from 4, which averages out the noise of a broad search. With no
+#: policy to start from it also searches 4 times as wide: 128 candidates per iteration and 16
+#: elites where PiJEPA has 32 and 4 (tuning worlds of seeds 7 and 21, 200 windows x 3 seeds:
+#: 0.367 -> 0.307 m and 0.393 -> 0.322 m; docs/results.md). It does not take the closed loop's
+#: exploring Gaussian: its own is that search already.
 MAIN_JOB_DEFAULT_MPPI = {
     "noise_beta": 2.0,
     "selection": "mean",
-    "num_elites": 8,
+    "num_samples": 128,
+    "num_elites": 16,
     "explore_fraction": 0.0,
 }
 

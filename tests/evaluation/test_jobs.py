@@ -483,12 +483,15 @@ def test_the_main_jobs_default_mppi_departures_reach_default_mppi_only():
     assert budget.default_mppi == {
         "noise_beta": 2.0,
         "selection": "mean",
-        "num_elites": 8,
+        "num_samples": 128,
+        "num_elites": 16,
         "explore_fraction": 0.0,
     }
     pijepa, default = budget.mppi_config(), budget.mppi_config(default_mppi=True)
     assert (pijepa.noise_beta, pijepa.selection, pijepa.num_elites) == (0.0, "sample", 4)
-    assert (default.noise_beta, default.selection, default.num_elites) == (2.0, "mean", 8)
+    assert pijepa.num_samples == 32  # the paper's: PiJEPA searches around the policy's samples
+    assert (default.noise_beta, default.selection) == (2.0, "mean")
+    assert (default.num_samples, default.num_elites) == (128, 16)
     closed = budget.mppi_config(closed_loop=True)  # PiJEPA's closed loop takes the best
     assert (closed.noise_beta, closed.selection, closed.num_elites) == (0.0, "best", 4)
     closed_default = budget.mppi_config(closed_loop=True, default_mppi=True)
