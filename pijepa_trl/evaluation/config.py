@@ -367,6 +367,7 @@ class PlanCastConfig:
             budget=Budget(
                 episodes=24,
                 mppi={"num_samples": 8, "iterations": 2},
+                default_mppi={**MAIN_JOB_DEFAULT_MPPI, "num_samples": 8, "num_elites": 4},
                 windows=6,
                 seeds=(0,),
                 closed_loop_episodes=2,
