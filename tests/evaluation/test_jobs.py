@@ -405,7 +405,8 @@ def test_closed_loop_mppi_overrides_reach_the_closed_loop_planners_only(tmp_path
     context.__dict__["predictor"] = make_predictor(window=3)  # no checkpoint to load
     closed = context.method("MPPI", plan_cost="min", closed_loop=True).config
     assert (closed.iterations, closed.keep_previous_plan) == (3, False)
-    assert closed.num_samples == context.mppi.num_samples  # the rest comes from ``mppi``
+    assert closed.std_max == context.mppi.std_max  # the rest comes from ``mppi``
+    assert closed.num_samples == config.budget.default_mppi["num_samples"]  # and its own
     assert context.method("MPPI").config.iterations == context.mppi.iterations
 
 

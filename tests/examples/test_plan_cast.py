@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.evaluation.pooled import load_run, pool_runs
 from pijepa_trl.metrics import ERROR_KEYS
 from pijepa_trl.navworld import generator_config_of
@@ -235,7 +236,8 @@ def test_evaluate_scores_the_checkpoints_of_a_run_with_the_same_numbers(smoke_ru
     evaluate += ["--data", str(out / "data"), "--out", str(tmp_path / "eval")]
     evaluate += ["--windows", "6", "--seeds", "0", "--closed-loop-episodes", "0"]
     evaluate += ["--latency-repeats", "1", "--report-starts", "6"]
-    evaluate += ["--mppi", '{"num_samples": 8, "iterations": 2}']
+    smoke = PlanCastConfig.smoke().budget
+    evaluate += ["--mppi", json.dumps(smoke.mppi), "--default-mppi", json.dumps(smoke.default_mppi)]
     second = subprocess.run(evaluate, capture_output=True, text=True, timeout=900)
     assert second.returncode == 0, second.stderr[-3000:]
     planned = json.loads((out / "summary.json").read_text())
