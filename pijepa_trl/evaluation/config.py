@@ -80,7 +80,8 @@ class Budget:
 
     The defaults fit the main job in under 10 minutes on 2 CPU cores when the shared host
     runs at its usual speed (measured: 9 min 00 s, 9 min 25 s and 9 min 43 s; 10 min 38 s in a slow
-    hour; README "Results on the embedded default").
+    hour; with Default MPPI's 128 candidates, 6 min 59 s to 8 min 43 s for seeds 11-18 on an
+    AMD EPYC in a slow hour; README "Results on the embedded default").
     """
 
     episodes: int = 2048
