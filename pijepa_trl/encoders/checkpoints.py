@@ -7,6 +7,7 @@ from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import fields
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -150,3 +151,22 @@ def arch_config(name: str, overrides: dict, *, archs: Mapping[str, dict], config
             f"encoder {name!r}: unknown options {unknown}; backbone options are {sorted(allowed)}"
         )
     return config_cls(**{**archs[name], **overrides})
+
+
+def check_hf_fields(folder, found: Mapping[str, Any], expected, name: str) -> None:
+    """Raise a ``ValueError`` naming every field of ``found`` (a Hugging Face folder's
+    config, in our config's field names) that differs from config ``expected`` of ``name``."""
+    bad = {k: (v, getattr(expected, k)) for k, v in found.items() if v != getattr(expected, k)}
+    if bad:
+        shown = ", ".join(f"{k}: folder {a} vs {name} {b}" for k, (a, b) in bad.items())
+        raise ValueError(
+            f"{folder}: the Hugging Face model does not match {name!r} ({shown}); pick the matching name"
+        )
+
+
+def join_fused(out: dict, parts: Mapping[str, Mapping[Any, torch.Tensor]]) -> dict:
+    """Write each fused parameter of ``parts`` (key -> {position: piece}) into ``out``: its
+    pieces concatenated along dim 0 in position order (q, k, v into one qkv). Returns ``out``."""
+    for key, pieces in parts.items():
+        out[key] = torch.cat([pieces[j] for j in sorted(pieces)], dim=0)
+    return out

@@ -33,6 +33,8 @@ from torch import nn
 
 from pijepa_trl.encoders.checkpoints import (
     arch_config,
+    check_hf_fields,
+    join_fused,
     load_exact,
     quiet_transformers,
     read_state_dict,
@@ -256,9 +258,7 @@ def hf_to_official(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
             parts.setdefault(f"blocks.{i}.{target}.{kind}", {})[pos] = val
         else:
             out[key] = val
-    for key, pieces in parts.items():
-        out[key] = torch.cat([pieces[j] for j in sorted(pieces)], dim=0)
-    return out
+    return join_fused(out, parts)
 
 
 def _config_for(name: str, overrides: dict) -> DINOv2Config:
@@ -284,12 +284,7 @@ def _hf_config(folder: Path, expected: DINOv2Config, name: str) -> tuple[DINOv2C
         if model_type == "dinov2_with_registers"
         else 0,
     }
-    bad = {k: (v, getattr(expected, k)) for k, v in found.items() if v != getattr(expected, k)}
-    if bad:
-        shown = ", ".join(f"{k}: folder {a} vs {name} {b}" for k, (a, b) in bad.items())
-        raise ValueError(
-            f"{folder}: the Hugging Face model does not match {name!r} ({shown}); pick the matching name"
-        )
+    check_hf_fields(folder, found, expected, name)
     image_size = cfg.get("image_size", 518)
     image_size = image_size[0] if isinstance(image_size, list) else image_size
     config = DINOv2Config(

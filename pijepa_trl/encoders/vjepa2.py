@@ -36,6 +36,8 @@ from torch import nn
 
 from pijepa_trl.encoders.checkpoints import (
     arch_config,
+    check_hf_fields,
+    join_fused,
     load_exact,
     quiet_transformers,
     read_state_dict,
@@ -207,9 +209,7 @@ def hf_to_official(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
             out[f"blocks.{i}.{name}.{kind}"] = val
         else:
             out[key] = val
-    for key, pieces in parts.items():
-        out[key] = torch.cat([pieces[j] for j in sorted(pieces)], dim=0)
-    return out
+    return join_fused(out, parts)
 
 
 def _config_for(name: str, overrides: dict) -> VJEPA2Config:
@@ -231,12 +231,7 @@ def _check_hf_config(folder: Path, expected: VJEPA2Config, name: str) -> None:
         "patch_size": cfg.get("patch_size"),
         "tubelet_size": cfg.get("tubelet_size"),
     }
-    bad = {k: (v, getattr(expected, k)) for k, v in found.items() if v != getattr(expected, k)}
-    if bad:
-        shown = ", ".join(f"{k}: folder {a} vs {name} {b}" for k, (a, b) in bad.items())
-        raise ValueError(
-            f"{folder}: the Hugging Face model does not match {name!r} ({shown}); pick the matching name"
-        )
+    check_hf_fields(folder, found, expected, name)
 
 
 def build_vjepa2(

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pijepa_trl.configuration import RUNTIME, check_reuse, to_dict, write_config
+from pijepa_trl.configuration import RUNTIME, to_dict
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.windows import fit_action_normalizer
 from pijepa_trl.encoders import load_text_encoder
@@ -34,13 +34,12 @@ from pijepa_trl.policy.diffusion import (
 from pijepa_trl.policy.loss import DiffusionPolicyLoss
 from pijepa_trl.policy.model import OctoPolicy, OctoPolicyConfig
 from pijepa_trl.policy.module import OctoPolicyModule
-from pijepa_trl.training import Trainer, TrainerConfig, load_checkpoint
+from pijepa_trl.training import Trainer, TrainerConfig, fit_in_run_folder, load_checkpoint
 
 PRESETS = ("embedded", "octo-small")
 #: ``kind`` of policy checkpoints.
 CHECKPOINT_KIND = "policy"
 #: The policy's (start-frame) action normaliser, written beside its checkpoint.
-NORMALIZER_NAME = "normalizer.json"
 
 
 def _policy_trainer() -> TrainerConfig:
@@ -280,14 +279,7 @@ def train_policy(
         model_config=model_config,
         kind=CHECKPOINT_KIND,
     )
-    if trainer_config.out_dir is not None:
-        # The one reuse rule: a run of other settings in out_dir is refused, never rewritten.
-        check_reuse(trainer_config.out_dir, {CHECKPOINT_KIND: config}, what="the training")
-        if trainer.info.is_main:
-            write_config(trainer_config.out_dir, {CHECKPOINT_KIND: config})
-    result = trainer.fit()
-    if trainer_config.out_dir is not None and trainer.info.is_main:
-        normalizer.save(os.path.join(trainer_config.out_dir, NORMALIZER_NAME))
+    result = fit_in_run_folder(trainer, config, normalizer=normalizer)
     result["checkpoint"] = None if trainer.checkpoint_path is None else str(trainer.checkpoint_path)
     module = OctoPolicyModule(
         policy=policy.eval(), normalizer=normalizer, text_encoder=sampler.text

@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
-from pijepa_trl.configuration import result_fields
+from pijepa_trl.configuration import check_reuse, result_fields, write_config
 from pijepa_trl.progress import progress_bar
 from pijepa_trl.training.checkpoint import (
     CHECKPOINT_NAME,
@@ -367,3 +367,27 @@ class Trainer:
             "elapsed_s": time.perf_counter() - start,
             "samples_per_s": self.samples_per_s,
         }
+
+
+#: The action normaliser's file beside a component's checkpoint.
+NORMALIZER_NAME = "normalizer.json"
+
+
+def fit_in_run_folder(trainer: Trainer, settings: Any, *, normalizer) -> dict:
+    """``trainer.fit()`` under the one reuse rule of a run folder (``trainer.config.out_dir``).
+
+    A folder holding a training of other ``settings`` is refused before any step, and
+    nothing in it is rewritten; otherwise rank 0 records ``settings`` (``config.json``,
+    section ``trainer.kind``) before training and ``normalizer`` (a
+    :class:`~pijepa_trl.normalization.BoundsNormalizer`, ``normalizer.json``) after it.
+    Without an ``out_dir`` it is ``trainer.fit()``. Returns what ``fit`` returns.
+    """
+    out = trainer.config.out_dir
+    if out is not None:
+        check_reuse(out, {trainer.kind: settings}, what="the training")
+        if trainer.info.is_main:
+            write_config(out, {trainer.kind: settings})
+    summary = trainer.fit()
+    if out is not None and trainer.info.is_main:
+        normalizer.save(Path(out) / NORMALIZER_NAME)
+    return summary

@@ -10,12 +10,12 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from pijepa_trl.configuration import RUNTIME, check_reuse, to_dict, write_config
+from pijepa_trl.configuration import RUNTIME, to_dict
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.windows import eval_windows, fit_action_normalizer
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.normalization import BoundsNormalizer
-from pijepa_trl.training import Trainer, TrainerConfig, load_checkpoint
+from pijepa_trl.training import Trainer, TrainerConfig, fit_in_run_folder, load_checkpoint
 from pijepa_trl.world_model.config import PredictorConfig
 from pijepa_trl.world_model.data import LatentWindows
 from pijepa_trl.world_model.evaluate import rollout_errors, rollout_metrics
@@ -25,7 +25,6 @@ from pijepa_trl.world_model.predictor import FrameCausalPredictor
 #: ``kind`` of world-model checkpoints.
 CHECKPOINT_KIND = "world_model"
 #: The world model's action normaliser, written beside its checkpoint (the policy writes its own).
-NORMALIZER_NAME = "normalizer.json"
 
 
 @dataclasses.dataclass
@@ -195,14 +194,7 @@ def train_world_model(
         model_config=predictor_config,
         kind=CHECKPOINT_KIND,
     )
-    if trainer_config.out_dir is not None:
-        # The one reuse rule: a run of other settings in out_dir is refused, never rewritten.
-        check_reuse(trainer_config.out_dir, {CHECKPOINT_KIND: config}, what="the training")
-        if trainer.info.is_main:
-            write_config(trainer_config.out_dir, {CHECKPOINT_KIND: config})
-    summary = trainer.fit()
-    if trainer_config.out_dir is not None and trainer.info.is_main:
-        normalizer.save(Path(trainer_config.out_dir) / NORMALIZER_NAME)
+    summary = fit_in_run_folder(trainer, config, normalizer=normalizer)
     predictor.eval()
     predictor.normalizer, predictor.extras = normalizer, extras
     return predictor, summary
