@@ -52,6 +52,12 @@ def available_encoders() -> list[str]:
     return ["navworld", "navworld_learned", *DINOV2_ARCHS, *VJEPA2_ARCHS]
 
 
+def needs_weights(name: str) -> bool:
+    """Whether encoder ``name`` can only be built from weights the user gives (DINOv2,
+    V-JEPA 2); the embedded encoders have their own (random features, shipped weights)."""
+    return name in DINOV2_ARCHS or name in VJEPA2_ARCHS
+
+
 def load_encoder(name: str, weights: str | os.PathLike | None = None, **options) -> FrozenEncoder:
     """Build a frozen image encoder: a TensorDictModule ``pixels -> latent``.
 

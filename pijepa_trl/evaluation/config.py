@@ -17,7 +17,7 @@ from pathlib import Path
 from pijepa_trl.configuration import POSITIONAL, RUNTIME, check_device, from_dict
 from pijepa_trl.data.cast import CastConfig
 from pijepa_trl.data.gnm import GNMConfig
-from pijepa_trl.encoders import available_encoders
+from pijepa_trl.encoders import available_encoders, needs_weights
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.evaluation.pooled import check_pool_settings
@@ -171,6 +171,24 @@ class Budget:
         }
         return MPPIConfig(**merged)
 
+    def check_planner_settings(self) -> None:
+        """Raise ValueError naming the planner whose merged MPPI settings are invalid.
+
+        Each of the four planners merges its own overrides (PiJEPA open loop: ``mppi``;
+        closed loop: with ``closed_loop_mppi``; Default MPPI: with ``default_mppi``), so a
+        value one of them overrides cannot hide a bad value of another's.
+        """
+        for closed_loop, default_mppi, planner in (
+            (False, False, "PiJEPA's open loop (mppi)"),
+            (True, False, "PiJEPA's closed loop (mppi, closed_loop_mppi)"),
+            (False, True, "Default MPPI's open loop (mppi, default_mppi)"),
+            (True, True, "Default MPPI's closed loop (mppi, closed_loop_mppi, default_mppi)"),
+        ):
+            try:
+                self.mppi_config(closed_loop=closed_loop, default_mppi=default_mppi)
+            except ValueError as err:
+                raise ValueError(f"{planner}: {err}") from None
+
     def check_default_mppi_closed_loop(self) -> None:
         """Raise ValueError if Default MPPI, driven closed loop, would gate exploring
         candidates on the spread of prior samples it does not have."""
@@ -222,7 +240,7 @@ class Budget:
                 raise ValueError(
                     f"{name}: unknown MPPIConfig fields {unknown}; expected some of {sorted(fields)}"
                 )
-        self.mppi_config(closed_loop=True, default_mppi=True)  # checks the values
+        self.check_planner_settings()
         if "MPPI" in self.closed_loop_methods:
             self.check_default_mppi_closed_loop()
         check_variance(self.policy_variance, "policy_variance")
@@ -330,6 +348,9 @@ class PlanCastConfig:
             raise ValueError(f"image_size: expected none or >= 1, found {self.image_size}")
         check_encoder_name("encoder", self.encoder_name)
         check_encoder_name("policy_encoder", self.policy_encoder_name)
+        check_encoder_weights("weights", self.encoder_name, self.weights)
+        if self.policy_encoder is not None:
+            check_encoder_weights("policy_weights", self.policy_encoder_name, self.policy_weights)
         check_device(self.device)
         # model_overrides replace the training config's fields (PolicyTrainingConfig.model_config)
         dropout = self.policy.model_overrides.get(
@@ -474,6 +495,21 @@ def check_encoder_name(field_name: str, name: str) -> None:
         short = ", ".join(ENCODERS)
         raise ValueError(
             f"{field_name}: expected one of {short} or a registry name {known}, found {name!r}"
+        )
+
+
+def check_encoder_weights(field_name: str, name: str, weights: str | None) -> None:
+    """Raise before any work if encoder ``name`` needs weights and none are given, or if the
+    weights given do not exist (nothing is ever downloaded)."""
+    if weights is None:
+        if needs_weights(name):
+            raise ValueError(
+                f"{field_name}: encoder {name!r} needs weights (its official checkpoint file or "
+                "a Hugging Face folder; nothing is downloaded), found none"
+            )
+    elif not Path(weights).exists():
+        raise FileNotFoundError(
+            f"{field_name}: expected an existing weights file or folder, found {weights!r}"
         )
 
 

@@ -26,6 +26,22 @@ ROOT = Path(__file__).resolve().parents[2]
         (["--windows", "abc"], "expected int, found 'abc'"),
         (["--navworld.fov-deg", "200"], "fov_deg: expected in [20, 170] degrees, found 200.0"),
         (["--navworld.supersample", "0"], "supersample"),
+        # Default MPPI overrides num_samples: PiJEPA's own bad value is still caught
+        (
+            ["--mppi", '{"num_samples": -1}'],
+            "PiJEPA's open loop (mppi): num_samples: expected a positive int, found -1",
+        ),
+        (
+            ["--closed-loop-mppi", '{"num_elites": 64}'],
+            "PiJEPA's closed loop (mppi, closed_loop_mppi): num_elites: expected 1 <= num_elites",
+        ),
+        (
+            ["--default-mppi", '{"num_elites": 500}'],
+            "Default MPPI's open loop (mppi, default_mppi): num_elites",
+        ),
+        (["--encoder", "dinov2"], "weights: encoder 'dinov2_vits14' needs weights"),
+        (["--policy-encoder", "vjepa2"], "policy_weights: encoder 'vjepa2_vitl' needs weights"),
+        (["--weights", "/no/such/weights.pt"], "weights: expected an existing weights file"),
     ],
 )
 def test_plan_rejects_bad_arguments_before_any_work(tmp_path, capsys, flags, expected):
