@@ -8,7 +8,7 @@ from pijepa_trl.encoders.frozen import (
     freeze_module,
 )
 from pijepa_trl.encoders.navworld_encoder import NavWorldEncoderConfig, RandomConvBackbone
-from pijepa_trl.encoders.registry import available_encoders, load_encoder, needs_weights
+from pijepa_trl.encoders.registry import available_encoders, check_weights, load_encoder
 from pijepa_trl.encoders.text import (
     HashedTextConfig,
     HashedTextEncoder,
@@ -29,7 +29,7 @@ __all__ = [
     "T5TextEncoder",
     "TextEncoder",
     "available_encoders",
-    "needs_weights",
+    "check_weights",
     "encode_store",
     "freeze_module",
     "load_encoder",

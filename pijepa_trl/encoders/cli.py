@@ -41,7 +41,7 @@ from pijepa_trl.encoders.cache import (
     DEFAULT_DTYPE,
     encode_store,
 )
-from pijepa_trl.encoders.registry import available_encoders, load_encoder
+from pijepa_trl.encoders.registry import available_encoders, check_weights, load_encoder
 
 #: Section name of the command in ``<out>/config.json``.
 SECTION = "encode"
@@ -77,6 +77,7 @@ class EncodeCommand:
         known = available_encoders()
         if self.encoder not in known:
             raise ValueError(f"encoder: expected one of {known}, found {self.encoder!r}")
+        check_weights("weights", self.encoder, self.weights)
         if self.batch_size < 1:
             raise ValueError(f"batch_size: expected >= 1, found {self.batch_size}")
         if self.dtype not in CACHE_DTYPES:

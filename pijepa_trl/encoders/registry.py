@@ -52,10 +52,20 @@ def available_encoders() -> list[str]:
     return ["navworld", "navworld_learned", *DINOV2_ARCHS, *VJEPA2_ARCHS]
 
 
-def needs_weights(name: str) -> bool:
-    """Whether encoder ``name`` can only be built from weights the user gives (DINOv2,
-    V-JEPA 2); the embedded encoders have their own (random features, shipped weights)."""
-    return name in DINOV2_ARCHS or name in VJEPA2_ARCHS
+def check_weights(field_name: str, name: str, weights: str | os.PathLike | None) -> None:
+    """Raise before any work if encoder ``name`` can only be built from weights the user
+    gives (DINOv2, V-JEPA 2) and none are, or if the weights given do not exist. The
+    embedded encoders have their own (random features, shipped weights)."""
+    if weights is None:
+        if name in DINOV2_ARCHS or name in VJEPA2_ARCHS:
+            raise ValueError(
+                f"{field_name}: encoder {name!r} needs weights (its official checkpoint file or "
+                "a Hugging Face folder; nothing is downloaded), found none"
+            )
+    elif not os.path.exists(weights):
+        raise FileNotFoundError(
+            f"{field_name}: expected an existing weights file or folder, found {str(weights)!r}"
+        )
 
 
 def load_encoder(name: str, weights: str | os.PathLike | None = None, **options) -> FrozenEncoder:

@@ -17,7 +17,7 @@ from pathlib import Path
 from pijepa_trl.configuration import POSITIONAL, RUNTIME, check_device, from_dict
 from pijepa_trl.data.cast import CastConfig
 from pijepa_trl.data.gnm import GNMConfig
-from pijepa_trl.encoders import available_encoders, needs_weights
+from pijepa_trl.encoders import available_encoders, check_weights
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.evaluation.pooled import check_pool_settings
@@ -348,9 +348,9 @@ class PlanCastConfig:
             raise ValueError(f"image_size: expected none or >= 1, found {self.image_size}")
         check_encoder_name("encoder", self.encoder_name)
         check_encoder_name("policy_encoder", self.policy_encoder_name)
-        check_encoder_weights("weights", self.encoder_name, self.weights)
+        check_weights("weights", self.encoder_name, self.weights)
         if self.policy_encoder is not None:
-            check_encoder_weights("policy_weights", self.policy_encoder_name, self.policy_weights)
+            check_weights("policy_weights", self.policy_encoder_name, self.policy_weights)
         check_device(self.device)
         # model_overrides replace the training config's fields (PolicyTrainingConfig.model_config)
         dropout = self.policy.model_overrides.get(
@@ -495,21 +495,6 @@ def check_encoder_name(field_name: str, name: str) -> None:
         short = ", ".join(ENCODERS)
         raise ValueError(
             f"{field_name}: expected one of {short} or a registry name {known}, found {name!r}"
-        )
-
-
-def check_encoder_weights(field_name: str, name: str, weights: str | None) -> None:
-    """Raise before any work if encoder ``name`` needs weights and none are given, or if the
-    weights given do not exist (nothing is ever downloaded)."""
-    if weights is None:
-        if needs_weights(name):
-            raise ValueError(
-                f"{field_name}: encoder {name!r} needs weights (its official checkpoint file or "
-                "a Hugging Face folder; nothing is downloaded), found none"
-            )
-    elif not Path(weights).exists():
-        raise FileNotFoundError(
-            f"{field_name}: expected an existing weights file or folder, found {weights!r}"
         )
 
 

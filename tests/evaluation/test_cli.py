@@ -153,6 +153,11 @@ def tiny_store(tmp_path_factory):
     [
         (["encode", "--encoder", "nope"], "encoder: expected one of"),
         (["encode", "--batch-size", "0"], "batch_size: expected >= 1, found 0"),
+        (
+            ["encode", "--encoder", "dinov2_vits14"],
+            "weights: encoder 'dinov2_vits14' needs weights",
+        ),
+        (["encode", "--weights", "/no/such.pt"], "weights: expected an existing weights file"),
         (["train-wm", "--steps", "0"], "steps: expected a positive int, found 0"),
         (["train-wm", "--width", "30", "--heads", "4"], "width: expected a multiple of heads"),
         (["train-policy", "--preset", "huge"], "preset: expected one of"),
@@ -167,6 +172,7 @@ def test_every_command_checks_its_arguments_first(tiny_store, tmp_path, capsys, 
     err = capsys.readouterr().err
     assert "error:" in err and expected in err and "Traceback" not in err
     assert not (tmp_path / "out" / "checkpoint.pt").exists()
+    assert not (tmp_path / "out" / "cache.json").exists()
 
 
 def test_plan_on_a_store_without_format_reads_the_store(tiny_store, tmp_path, capsys):
