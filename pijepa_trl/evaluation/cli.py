@@ -20,8 +20,9 @@ import torch
 from pijepa_trl.configuration import add_arguments, check_writable, from_namespace
 from pijepa_trl.evaluation.config import EvaluateConfig, PlanCastConfig, PoolConfig
 from pijepa_trl.evaluation.figures import plot_pooled
-from pijepa_trl.evaluation.pipeline import evaluate_checkpoints, run_plan_cast
+from pijepa_trl.evaluation.pipeline import evaluate_checkpoints, layout_of, run_plan_cast
 from pijepa_trl.evaluation.pooled import load_run, pool_runs, pooled_markdown
+from pijepa_trl.evaluation.stages import check_run_folder
 from pijepa_trl.io import atomic_write_json, atomic_write_text
 
 #: Fields the job sets itself (from --seed, --device, --out, --image-size, the cache, the window).
@@ -83,6 +84,7 @@ def plan_config(args: argparse.Namespace) -> PlanCastConfig:
     base = PlanCastConfig.smoke() if getattr(args, "smoke", False) else PlanCastConfig()
     config = from_namespace(PlanCastConfig, args, default=base)
     check_writable(config.out)
+    check_run_folder(config, layout_of(config))  # a folder of other settings: refused now
     return config
 
 

@@ -101,7 +101,6 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
     t0 = time.perf_counter()
     layout = layout_of(config)
     layout.root.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(layout.config, {"plan": to_dict(config)})
     store = prepare_store(config, layout)
     # imported frames were resized by the import's policy; the encoders resize the same way
     encoder_options = (
@@ -125,6 +124,9 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
 
     started = time.perf_counter()
     training = training_tasks(config, layout)  # both reuse checks, before any work
+    # The run's config, once every stage has accepted the folder: a refused run leaves
+    # the previous run's config.json as it was.
+    atomic_write_json(layout.config, {"plan": to_dict(config)})
     setup = dataclasses.replace(
         setup_of(config), world_model_interface=world_model_interface(config, layout)
     )

@@ -28,7 +28,7 @@ from pijepa_trl.encoders.cache import FeatureCache, encode_store
 from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.evaluation.graph import Task, run_graph
 from pijepa_trl.evaluation.layout import RunLayout
-from pijepa_trl.navworld import generate_dataset
+from pijepa_trl.navworld import check_generated, generate_dataset
 from pijepa_trl.policy.diffusion import Variance
 from pijepa_trl.policy.train import CHECKPOINT_KIND as POLICY
 from pijepa_trl.policy.train import load_policy, train_policy
@@ -206,6 +206,29 @@ def training_tasks(config: PlanCastConfig, layout: RunLayout) -> list[Task]:
             cost = training_cost(kind, resolved.trainer)
             tasks.append(Task(TRAINING_TASKS[kind], fn, (config, layout), cost=cost))
     return tasks
+
+
+def check_run_folder(config: PlanCastConfig, layout: RunLayout) -> None:
+    """The main job's refusals that need no work, checked before any.
+
+    Raises :class:`~pijepa_trl.configuration.ReuseRefused` when ``layout`` holds a
+    generated NavWorld store, or a training (finished or started), of other settings
+    than ``config``'s: the stages would refuse them later, after minutes of the others'
+    work. (A world-model training is checked here when its feature cache exists: its
+    settings include the cache's token shape; otherwise before training, as ever.)
+    """
+    if config.data_format == "navworld":
+        check_generated(
+            layout.store,
+            episodes=config.budget.episodes,
+            seed=config.seed,
+            **config.navworld.generator_options(),
+        )
+    training_done(layout.policy_dir, POLICY, config.policy)
+    if (layout.features(config.encoder_name) / "cache.json").is_file():
+        training_done(
+            layout.world_model_dir, WORLD_MODEL, resolved_world_model_config(config, layout)
+        )
 
 
 def train_stages(config: PlanCastConfig, layout: RunLayout) -> None:

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pijepa_trl.configuration import ReuseRefused
 from pijepa_trl.data.episodes import Episode, _init_store, safe_episode_id, write_episode
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.navworld.expert import (
@@ -306,10 +307,28 @@ def _saved_config(out: Path) -> dict | None:
 def _check_existing(out: Path, config: GeneratorConfig) -> None:
     found = _saved_config(out)
     if found is not None and found != json.loads(json.dumps(config.to_dict())):
-        raise ValueError(
+        raise ReuseRefused(
             f"{out}: holds a NavWorld dataset made with another configuration "
             f"({found}); use a new --out folder"
         )
+
+
+def check_generated(
+    out: str | os.PathLike,
+    *,
+    episodes: int = DEFAULT_EPISODES,
+    seed: int = 0,
+    resolution: int = 64,
+    val_fraction: float = 0.1,
+    **options,
+) -> None:
+    """Raise :class:`~pijepa_trl.configuration.ReuseRefused` if ``out`` holds a NavWorld
+    store generated with other settings than :func:`generate_dataset` with these arguments
+    would use (it would refuse them too, after the caller's other work)."""
+    config = GeneratorConfig(
+        episodes=episodes, seed=seed, resolution=resolution, val_fraction=val_fraction, **options
+    )
+    _check_existing(Path(out), config)
 
 
 def generate_dataset(

@@ -245,3 +245,24 @@ def test_evaluate_scores_the_checkpoints_of_a_run_with_the_same_numbers(smoke_ru
     assert evaluated["open_loop"] == planned["open_loop"]
     assert evaluated["instruction_following"] == planned["instruction_following"]
     assert (tmp_path / "eval" / "config.json").is_file()
+
+
+def test_a_run_of_other_settings_into_a_finished_folder_is_refused_and_rewrites_nothing(
+    smoke_run,
+):
+    """Another world seed (the generated store), another training: refused before any
+    work, exit 2, one line; the folder's config.json and results stay the run's own."""
+    out, _ = smoke_run
+    kept = {p: p.read_bytes() for p in (out / "config.json", out / "summary.json")}
+    for flags, expected in (
+        (["--seed", "1"], "holds a NavWorld dataset made with another configuration"),
+        (["--policy.trainer.steps", "5"], "policy.trainer.steps: saved=4 asked=5"),
+        (["--world-model.trainer.steps", "5"], "world_model.trainer.steps: saved=4 asked=5"),
+    ):
+        run = subprocess.run(
+            [*_smoke_command(out), *flags], capture_output=True, text=True, timeout=300
+        )
+        assert run.returncode == 2, run.stderr[-2000:]
+        assert "error:" in run.stderr and expected in run.stderr
+        assert "Traceback" not in run.stderr
+        assert {p: p.read_bytes() for p in kept} == kept
