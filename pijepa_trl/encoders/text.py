@@ -248,21 +248,33 @@ def load_text_encoder(
         [torch.Size([1, 8, 32]), torch.Size([1, 8])]
     """
     device = options.pop("device", None)
+    check_text_encoder(name, weights)
+    if name == "navworld":
+        enc = HashedTextEncoder(config=HashedTextConfig(**options))
+    else:
+        enc = T5TextEncoder(folder=weights, **options)
+    return enc.to(device) if device is not None else enc
+
+
+def check_text_encoder(name: str, weights: str | os.PathLike | None) -> None:
+    """Raise ``ValueError`` unless ``name`` and ``weights`` can build a text encoder: the
+    embedded one takes no weights, T5 needs an existing local folder (nothing is downloaded)."""
     if name == "navworld":
         if weights is not None:
             raise ValueError(
                 f"text encoder 'navworld' is embedded and takes no weights, found {weights!r}"
             )
-        enc = HashedTextEncoder(config=HashedTextConfig(**options))
     elif name == "t5":
         if weights is None:
             raise ValueError(
                 "text encoder 't5' needs weights=<local folder with the T5 model and tokenizer>"
             )
-        enc = T5TextEncoder(folder=weights, **options)
+        if not os.path.isdir(weights):
+            raise ValueError(
+                f"text encoder 't5': expected its weights in an existing folder, found {str(weights)!r}"
+            )
     else:
         raise ValueError(f"unknown text encoder {name!r}; expected 'navworld' or 't5'")
-    return enc.to(device) if device is not None else enc
 
 
 __all__ = [
@@ -270,5 +282,6 @@ __all__ = [
     "HashedTextEncoder",
     "T5TextEncoder",
     "TextEncoder",
+    "check_text_encoder",
     "load_text_encoder",
 ]

@@ -21,6 +21,7 @@ from pijepa_trl.configuration import RUNTIME, to_dict
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.windows import fit_action_normalizer
 from pijepa_trl.encoders import load_text_encoder
+from pijepa_trl.encoders.text import check_text_encoder
 from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.policy.data import COUNTERFACTUAL, ORIGINAL, PolicyBatchSampler
 from pijepa_trl.policy.diffusion import (
@@ -112,6 +113,7 @@ class PolicyTrainingConfig:
         check_dropout(self.instruction_dropout)
         if self.original_weight + self.counterfactual_weight <= 0:
             raise ValueError("original_weight + counterfactual_weight must be > 0")
+        check_text_encoder(self.text_encoder, self.text_weights)
 
     def model_config(
         self, *, latent_tokens: int, latent_dim: int, text_dim: int, text_tokens: int

@@ -162,6 +162,11 @@ def tiny_store(tmp_path_factory):
         (["train-wm", "--width", "30", "--heads", "4"], "width: expected a multiple of heads"),
         (["train-policy", "--preset", "huge"], "preset: expected one of"),
         (["train-policy", "--batch-size", "-1"], "batch_size: expected a positive int"),
+        (["train-policy", "--text-encoder", "t5"], "text encoder 't5' needs weights"),
+        (
+            ["train-policy", "--text-encoder", "t5", "--text-weights", "/no/such/t5"],
+            "expected its weights in an existing folder",
+        ),
     ],
 )
 def test_every_command_checks_its_arguments_first(tiny_store, tmp_path, capsys, command, expected):
