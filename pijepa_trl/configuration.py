@@ -412,6 +412,28 @@ class ReuseRefused(ValueError):
     """A finished (or started) stage was run with settings that change its result."""
 
 
+def check_folder_owner(folder: str | Path, section: str | Iterable[str], *, what: str) -> None:
+    """Refuse ``folder`` when its ``config.json`` belongs to another command.
+
+    Each command records its settings in its output folder under its own section
+    (``plan``, ``evaluate``, ``world_model``, ``policy``, ``encode``...). Writing one
+    command's results over another's (``pijepa evaluate --out`` a main-job run, ``pijepa
+    plan --out`` a training folder) would lose them: raises :class:`ReuseRefused` naming
+    what the folder holds. A folder without ``config.json``, or of the same command, passes.
+    """
+    path = Path(folder) / CONFIG_NAME
+    if not path.is_file():
+        return
+    saved = json.loads(path.read_text())
+    own = {section} if isinstance(section, str) else set(section)
+    others = sorted(set(saved) - own) if isinstance(saved, dict) else []
+    if others:
+        raise ReuseRefused(
+            f"{what}: {folder} holds the output of another command ({', '.join(others)} in "
+            f"its {CONFIG_NAME}); use another output folder"
+        )
+
+
 def check_reuse(folder: str | Path, sections: Mapping[str, Any], *, what: str) -> bool:
     """Whether ``folder`` holds a run of exactly these settings (the one rule for reuse).
 
@@ -423,6 +445,7 @@ def check_reuse(folder: str | Path, sections: Mapping[str, Any], *, what: str) -
     path = Path(folder) / CONFIG_NAME
     if not path.is_file():
         return False
+    check_folder_owner(folder, sections, what=what)
     saved = json.loads(path.read_text())
     differ = config_diff(saved, sections)
     if differ:
@@ -440,6 +463,7 @@ __all__ = [
     "ReuseRefused",
     "add_arguments",
     "check_device",
+    "check_folder_owner",
     "check_reuse",
     "check_writable",
     "config_diff",

@@ -17,7 +17,12 @@ from pathlib import Path
 
 import torch
 
-from pijepa_trl.configuration import add_arguments, check_writable, from_namespace
+from pijepa_trl.configuration import (
+    add_arguments,
+    check_folder_owner,
+    check_writable,
+    from_namespace,
+)
 from pijepa_trl.evaluation.config import EvaluateConfig, PlanCastConfig, PoolConfig
 from pijepa_trl.evaluation.figures import plot_pooled
 from pijepa_trl.evaluation.pipeline import evaluate_checkpoints, layout_of, run_plan_cast
@@ -84,6 +89,7 @@ def plan_config(args: argparse.Namespace) -> PlanCastConfig:
     base = PlanCastConfig.smoke() if getattr(args, "smoke", False) else PlanCastConfig()
     config = from_namespace(PlanCastConfig, args, default=base)
     check_writable(config.out)
+    check_folder_owner(config.out, "plan", what="out")  # e.g. a `pijepa evaluate` folder
     check_run_folder(config, layout_of(config))  # a folder of other settings: refused now
     return config
 
@@ -102,6 +108,7 @@ def run_plan(config: PlanCastConfig) -> int:
 def evaluate_config(args: argparse.Namespace) -> EvaluateConfig:
     config = from_namespace(EvaluateConfig, args)
     check_writable(config.out)
+    check_folder_owner(config.out, "evaluate", what="out")  # e.g. a main-job run's folder
     return config
 
 

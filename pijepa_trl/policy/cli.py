@@ -15,8 +15,8 @@ import json
 
 import torch
 
-from pijepa_trl.configuration import add_arguments, from_namespace
-from pijepa_trl.policy.train import PolicyTrainingConfig, train_policy
+from pijepa_trl.configuration import add_arguments, check_reuse, from_namespace
+from pijepa_trl.policy.train import CHECKPOINT_KIND, PolicyTrainingConfig, train_policy
 from pijepa_trl.training.distributed import process_rank, shutdown_distributed
 from pijepa_trl.training.inputs import TrainingInputs
 
@@ -44,6 +44,8 @@ def _build(args: argparse.Namespace):
     config = dataclasses.replace(
         config, trainer=dataclasses.replace(config.trainer, out_dir=inputs.out)
     )
+    # a folder of other settings or of another command: refused with the arguments
+    check_reuse(inputs.out, {CHECKPOINT_KIND: config}, what="the training")
     return store, features, config, inputs.threads
 
 

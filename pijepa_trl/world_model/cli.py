@@ -16,10 +16,14 @@ import json
 
 import torch
 
-from pijepa_trl.configuration import add_arguments, from_namespace
+from pijepa_trl.configuration import add_arguments, check_reuse, from_namespace
 from pijepa_trl.training.distributed import process_rank, shutdown_distributed
 from pijepa_trl.training.inputs import TrainingInputs
-from pijepa_trl.world_model.train import WorldModelTrainingConfig, train_world_model
+from pijepa_trl.world_model.train import (
+    CHECKPOINT_KIND,
+    WorldModelTrainingConfig,
+    train_world_model,
+)
 
 #: Set from the feature cache (token shape), the predictor (context) or --out.
 EXCLUDE = (
@@ -58,7 +62,10 @@ def _build(args: argparse.Namespace):
     config = dataclasses.replace(
         config, trainer=dataclasses.replace(config.trainer, out_dir=inputs.out)
     )
-    return store, features, config.resolve(features), inputs.threads
+    config = config.resolve(features)
+    # a folder of other settings or of another command: refused with the arguments
+    check_reuse(inputs.out, {CHECKPOINT_KIND: config}, what="the training")
+    return store, features, config, inputs.threads
 
 
 def _run(built) -> int:

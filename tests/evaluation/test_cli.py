@@ -1,5 +1,6 @@
 """``pijepa plan`` / ``pijepa evaluate`` / ``plan_cast.py``: arguments checked before any work."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -230,3 +231,37 @@ def test_debug_prints_the_traceback(tmp_path, capsys):
     assert main(["plan", "--out", str(tmp_path / "r"), "--windows", "0", "--debug"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" in err and err.strip().splitlines()[-1].endswith("found 0")
+
+
+@pytest.mark.parametrize(
+    "command, owner",
+    [
+        (["evaluate", "--world-model", "W", "--policy", "W", "--data", "D"], "plan"),
+        (["plan"], "world_model"),
+        (["plan"], "evaluate"),
+        (["encode", "--data", "D"], "plan"),
+        (["navworld", "generate", "--episodes", "2"], "plan"),
+        (["train-wm", "--data", "D", "--features", "F"], "plan"),
+        (["train-policy", "--data", "D", "--features", "F"], "world_model"),
+    ],
+)
+def test_no_command_writes_over_another_commands_folder(
+    tiny_store, tmp_path, capsys, command, owner
+):
+    """A folder holding one command's output (its config.json section) is refused by every
+    other command before any work, exit 2, and left byte for byte as it was."""
+    out = tmp_path / "taken"
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps({owner: {"seed": 0}}))
+    paths = {"W": str(out), "D": str(tiny_store / "data"), "F": str(tiny_store / "f")}
+    args = [paths.get(a, a) for a in command] + ["--out", str(out)]
+    if command[0] == "evaluate":
+        args[args.index("--world-model") + 1] = str(tmp_path / "wm")
+        args[args.index("--policy") + 1] = str(tmp_path / "wm")
+        (tmp_path / "wm").mkdir()
+    before = sorted(p.name for p in out.iterdir())
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"holds the output of another command ({owner} in its config.json)" in err
+    assert sorted(p.name for p in out.iterdir()) == before
+    assert json.loads((out / "config.json").read_text()) == {owner: {"seed": 0}}
