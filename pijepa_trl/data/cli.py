@@ -32,7 +32,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from pijepa_trl.configuration import POSITIONAL, add_arguments, check_writable, from_namespace
+from pijepa_trl.configuration import (
+    POSITIONAL,
+    add_arguments,
+    check_folder_owner,
+    check_writable,
+    from_namespace,
+)
 from pijepa_trl.data.cast import CastConfig, import_cast
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import GNMConfig, import_gnm
@@ -108,6 +114,9 @@ def _build_import(args: argparse.Namespace) -> ImportCommand:
     if splits is not None and not Path(splits).is_dir():
         raise FileNotFoundError(f"splits: expected a folder of split files, found {splits!r}")
     check_writable(command.out)
+    # an import records itself in the store (import.json), never in a config.json: a folder
+    # with one holds another command's output (a main-job run, a training, a NavWorld store)
+    check_folder_owner(command.out, (), what="out")
     return command
 
 

@@ -243,6 +243,7 @@ def test_debug_prints_the_traceback(tmp_path, capsys):
         (["navworld", "generate", "--episodes", "2"], "plan"),
         (["train-wm", "--data", "D", "--features", "F"], "plan"),
         (["train-policy", "--data", "D", "--features", "F"], "world_model"),
+        (["data", "import", "--format", "gnm", "D"], "plan"),
     ],
 )
 def test_no_command_writes_over_another_commands_folder(
