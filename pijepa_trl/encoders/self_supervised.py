@@ -28,12 +28,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pijepa_trl.configuration import RUNTIME
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders.frozen import IMAGENET_MEAN, IMAGENET_STD
 from pijepa_trl.encoders.learned_encoder import (
@@ -73,8 +74,8 @@ class EncoderTrainingConfig:
     """Frames per exploration sequence."""
     seed: int = 0
     """Seed of the batches, the noise, the exploration and the initial weights."""
-    threads: int | None = None
-    """torch CPU threads (None: torch's default)."""
+    threads: int | None = field(default=None, metadata=RUNTIME)
+    """torch CPU threads (None: torch's default); a resource, not a setting of the result."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "episodes_per_batch"):

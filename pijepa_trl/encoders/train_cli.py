@@ -15,12 +15,12 @@ import argparse
 import json
 import shlex
 import sys
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from pijepa_trl.configuration import add_arguments, from_namespace
+from pijepa_trl.configuration import ReuseRefused, add_arguments, config_diff, from_namespace
 from pijepa_trl.data.episodes import EpisodeStore
-from pijepa_trl.encoders.learned_encoder import LearnedEncoderConfig
+from pijepa_trl.encoders.learned_encoder import LearnedEncoderConfig, load_backbone
 from pijepa_trl.encoders.self_supervised import EncoderTrainingConfig, train_encoder
 
 
@@ -66,9 +66,41 @@ def register(subparsers) -> None:
     p.set_defaults(build=_build, run=_run, parser=p)
 
 
+def check_out(command: TrainEncoderCommand, store: EpisodeStore) -> None:
+    """Refuse an existing ``--out`` unless it is an encoder this command trained with the same
+    settings on the same store (then training again writes the same weights).
+
+    Any other file (a world model's ``checkpoint.pt``, another encoder) is never written over:
+    ``FileExistsError`` or :class:`~pijepa_trl.configuration.ReuseRefused` name why.
+    """
+    path = Path(command.out)
+    if not path.exists():
+        return
+    try:
+        backbone, metadata = load_backbone(path)
+    except (ValueError, KeyError, TypeError) as e:
+        raise FileExistsError(
+            f"out: {path} exists and is not a learned-encoder checkpoint ({e}); it is never "
+            "written over: use another --out"
+        ) from None
+    saved = json.loads(
+        json.dumps({"training": metadata.get("training"), "arch": asdict(backbone.config)})
+    )
+    differ = config_diff(saved, {"training": command.training, "arch": command.arch})
+    if metadata.get("store") != str(store.root):
+        differ.append(f"data: saved={metadata.get('store')!r} asked={str(store.root)!r}")
+    if differ:
+        raise ReuseRefused(
+            f"out: {path} holds an encoder trained with other settings ({'; '.join(differ)}); "
+            "use another --out, or delete it to train again"
+        )
+
+
 def _build(args: argparse.Namespace):
     command = from_namespace(TrainEncoderCommand, args)
-    return command.open(), command
+    store = command.open()
+    check_out(command, store)
+    return store, command
 
 
 def _run(built) -> int:
