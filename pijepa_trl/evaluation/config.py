@@ -26,6 +26,7 @@ from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.policy.diffusion import Variance, check_guidance_weight, check_variance
 from pijepa_trl.policy.train import PolicyTrainingConfig
 from pijepa_trl.training import TrainerConfig
+from pijepa_trl.training.checkpoint import check_checkpoint
 from pijepa_trl.world_model.config import PredictorConfig
 from pijepa_trl.world_model.env import PLAN_COSTS, PlanCost
 from pijepa_trl.world_model.train import WorldModelTrainingConfig
@@ -477,6 +478,11 @@ class EvaluateConfig:
                 )
             if not Path(value).exists():
                 raise FileNotFoundError(f"{name}: expected an existing path, found {value!r}")
+        for name in ("world_model", "policy"):  # the kind each checkpoint holds, unloaded
+            try:
+                check_checkpoint(getattr(self, name), name)
+            except (ValueError, FileNotFoundError) as e:
+                raise ValueError(f"{name}: {e}") from None
         for name in ("features", "policy_features"):
             value = getattr(self, name)
             if value is not None and not (Path(value) / "cache.json").is_file():

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import pickle
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +73,8 @@ def safe_torch_load(path: str | os.PathLike, *, map_location="cpu", mmap: bool =
             holds anything the restricted unpickler refuses (the message says
             which global).
     """
+    if mmap and Path(path).is_file() and not zipfile.is_zipfile(path):
+        raise ValueError(f"{path}: not a torch checkpoint (torch.save writes a zip archive)")
     try:
         return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except pickle.UnpicklingError as e:
@@ -102,6 +105,31 @@ def config_mismatch(found: dict, expected: dict) -> list[str]:
         if a != b:
             diffs.append(f"{key}: checkpoint={a!r} expected={b!r}")
     return diffs
+
+
+def check_checkpoint(path: str | os.PathLike, expected_kind: str) -> Path:
+    """The checkpoint file of ``path`` (a file, or a trainer ``out_dir``), checked to be a
+    readable trainer checkpoint of ``expected_kind`` without loading its tensors (mmap).
+
+    Raises ``FileNotFoundError`` or ``ValueError`` naming the file and what it holds (a
+    policy given for a world model, a file that is not a checkpoint).
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    state = safe_torch_load(path, map_location="cpu", mmap=True)
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise ValueError(
+            f"{path}: expected a checkpoint of format {CHECKPOINT_FORMAT!r}, found {found!r}"
+        )
+    if state.get("kind") != expected_kind:
+        raise ValueError(
+            f"{path}: expected a {expected_kind!r} checkpoint, found kind {state.get('kind')!r}"
+        )
+    return path
 
 
 def load_checkpoint(

@@ -74,6 +74,27 @@ def test_evaluate_checks_its_paths(tmp_path, capsys):
     assert "world_model: expected a path" in capsys.readouterr().err
 
 
+def test_evaluate_checks_what_each_checkpoint_holds(tmp_path, capsys):
+    """Swapped checkpoints, a file that is not one, a folder without one: exit 2, nothing done."""
+    from pijepa_trl.training.checkpoint import save_checkpoint
+
+    for kind in ("world_model", "policy"):
+        (tmp_path / kind).mkdir()
+        save_checkpoint(tmp_path / kind / "checkpoint.pt", {"kind": kind, "step": 1})
+    (tmp_path / "junk.pt").write_text("not a checkpoint")
+    data = tmp_path / "data"
+    data.mkdir()
+    for wm, policy, expected in (
+        ("policy", "world_model", "expected a 'world_model' checkpoint, found kind 'policy'"),
+        ("junk.pt", "policy", "world_model: " + str(tmp_path / "junk.pt") + ": not a torch"),
+        ("world_model", "data", "policy: no checkpoint at"),
+    ):
+        args = ["evaluate", "--world-model", str(tmp_path / wm), "--policy", str(tmp_path / policy)]
+        assert main([*args, "--data", str(data), "--out", str(tmp_path / "e")]) == 2
+        assert expected in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()
+
+
 def test_plan_cast_script_validates_too(tmp_path):
     res = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "plan_cast.py"), "--windows", "0"]
@@ -257,9 +278,12 @@ def test_no_command_writes_over_another_commands_folder(
     paths = {"W": str(out), "D": str(tiny_store / "data"), "F": str(tiny_store / "f")}
     args = [paths.get(a, a) for a in command] + ["--out", str(out)]
     if command[0] == "evaluate":
-        args[args.index("--world-model") + 1] = str(tmp_path / "wm")
-        args[args.index("--policy") + 1] = str(tmp_path / "wm")
-        (tmp_path / "wm").mkdir()
+        from pijepa_trl.training.checkpoint import save_checkpoint
+
+        for kind, flag in (("world_model", "--world-model"), ("policy", "--policy")):
+            (tmp_path / kind).mkdir()
+            save_checkpoint(tmp_path / kind / "checkpoint.pt", {"kind": kind, "step": 1})
+            args[args.index(flag) + 1] = str(tmp_path / kind)
     before = sorted(p.name for p in out.iterdir())
     assert main(args) == 2
     err = capsys.readouterr().err
