@@ -28,7 +28,7 @@ from pijepa_trl.encoders.cache import FeatureCache, encode_store
 from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.evaluation.graph import Task, run_graph
 from pijepa_trl.evaluation.layout import RunLayout
-from pijepa_trl.navworld import check_generated, generate_dataset
+from pijepa_trl.navworld import GeneratorConfig, check_generated, generate_dataset
 from pijepa_trl.policy.diffusion import Variance
 from pijepa_trl.policy.train import CHECKPOINT_KIND as POLICY
 from pijepa_trl.policy.train import load_policy, train_policy
@@ -218,12 +218,9 @@ def check_run_folder(config: PlanCastConfig, layout: RunLayout) -> None:
     settings include the cache's token shape; otherwise before training, as ever.)
     """
     if config.data_format == "navworld":
-        check_generated(
-            layout.store,
-            episodes=config.budget.episodes,
-            seed=config.seed,
-            **config.navworld.generator_options(),
-        )
+        options = config.navworld.generator_options()
+        generator = GeneratorConfig(episodes=config.budget.episodes, seed=config.seed, **options)
+        check_generated(layout.store, generator)
     training_done(layout.policy_dir, POLICY, config.policy)
     if (layout.features(config.encoder_name) / "cache.json").is_file():
         training_done(

@@ -313,21 +313,10 @@ def _check_existing(out: Path, config: GeneratorConfig) -> None:
         )
 
 
-def check_generated(
-    out: str | os.PathLike,
-    *,
-    episodes: int = DEFAULT_EPISODES,
-    seed: int = 0,
-    resolution: int = 64,
-    val_fraction: float = 0.1,
-    **options,
-) -> None:
+def check_generated(out: str | os.PathLike, config: GeneratorConfig) -> None:
     """Raise :class:`~pijepa_trl.configuration.ReuseRefused` if ``out`` holds a NavWorld
-    store generated with other settings than :func:`generate_dataset` with these arguments
-    would use (it would refuse them too, after the caller's other work)."""
-    config = GeneratorConfig(
-        episodes=episodes, seed=seed, resolution=resolution, val_fraction=val_fraction, **options
-    )
+    store generated with another ``config`` (what :func:`generate_dataset` refuses, checked
+    before a caller's other work)."""
     _check_existing(Path(out), config)
 
 
