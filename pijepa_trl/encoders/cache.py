@@ -144,12 +144,38 @@ class FeatureCache:
                 f"{self.root}: episode {self.episode_ids[index]!r} is not encoded yet; "
                 "run `pijepa encode` again with the same arguments to finish the cache"
             )
-        return np.load(path, mmap_mode="r")
+        return self._load(index, "latent.npy")
 
     def placeholder(self, index: int) -> np.ndarray:
         """(T,) bool: True for frames without an image (their latents are zeros)."""
         self.latent(index)  # same checks and message
-        return np.load(self._folder(index) / "placeholder.npy", mmap_mode="r")
+        return self._load(index, "placeholder.npy")
+
+    def readable(self, index: int, store: EpisodeStore) -> bool:
+        """Whether episode ``index``'s files open, with one row per step of ``store``'s episode
+        (headers only: memory-mapped, nothing read)."""
+        try:
+            latent, placeholder = self.latent(index), self.placeholder(index)
+        except ValueError:
+            return False
+        length = int(store.info(index)["length"])
+        return len(latent) == len(placeholder) == length and latent.shape[1:] == self.tokens_shape
+
+    def _load(self, index: int, name: str) -> np.ndarray:
+        """One of episode ``index``'s arrays, memory-mapped; a damaged file is named.
+
+        The cache writes each episode under a temporary name and renames it into place,
+        so a file is only ever damaged from outside (a disk error, a copy cut short).
+        """
+        folder = self._folder(index)
+        try:
+            return np.load(folder / name, mmap_mode="r")
+        except (ValueError, OSError) as e:
+            raise ValueError(
+                f"{self.root}: {name} of episode {self.episode_ids[index]!r} is damaged "
+                f"({type(e).__name__}: {e}); delete {folder} and run `pijepa encode` again with "
+                "the same arguments to encode that episode again"
+            ) from None
 
     def latents(self, index: int, start: int, stop: int) -> np.ndarray:
         """Tokens of frames ``start:stop`` of episode ``index`` as an in-memory float32 array."""
@@ -299,6 +325,16 @@ def encode_store(
         )
     for i in changed:  # a regenerated store: these latents belong to other frames
         shutil.rmtree(cache._folder(i))
+    damaged = [i for i in mine if cache.is_encoded(i) and not cache.readable(i, store)]
+    for i in damaged:  # damaged from outside (a disk error, a copy cut short): encoded again
+        shutil.rmtree(cache._folder(i))
+    if damaged and progress:
+        print(
+            f"[encode] {out}: {len(damaged)} episode(s) have damaged files (e.g. "
+            f"{cache.episode_ids[damaged[0]]!r}): encoding them again",
+            file=sys.stderr,
+            flush=True,
+        )
     if changed and progress:
         print(
             f"[encode] {out}: {len(changed)} episode(s) changed in the store since they were "

@@ -82,6 +82,24 @@ def test_interrupted_run_resumes(tiny_store, tmp_path, enc):
     assert again.frames == 0
 
 
+def test_a_damaged_episode_is_named_and_encoded_again(tiny_store, tmp_path, enc):
+    """A latent file cut short (from outside: the cache's own writes are atomic) is named
+    when read, and the next ``encode_store`` encodes that episode again, alone."""
+    out = tmp_path / "cache"
+    cache = encode_store(tiny_store, enc, out, batch_size=3, progress=False)
+    good = np.array(cache.latent(2))
+    path = cache._folder(2) / "latent.npy"
+    path.write_bytes(path.read_bytes()[:100])
+    store = EpisodeStore(tiny_store)
+    assert not cache.readable(2, store) and cache.readable(1, store)
+    with pytest.raises(ValueError, match=r"latent.npy of episode .* is damaged .*pijepa encode"):
+        cache.latent(2)
+    again = CountingEncoder(enc)
+    cache = encode_store(tiny_store, again, out, batch_size=3, progress=False)
+    assert again.frames == 7  # that episode's frames only
+    np.testing.assert_array_equal(cache.latent(2), good)
+
+
 def test_placeholders_are_not_encoded(tiny_store, tmp_path, enc):
     counting = CountingEncoder(enc)
     encode_store(tiny_store, counting, tmp_path / "c", batch_size=100, progress=False)
