@@ -323,7 +323,14 @@ class EpisodeStore:
         arr = self._open.get(key)
         if arr is None:
             folder = self.root / "episodes" / self._names[index]
-            arr = np.load(folder / f"{name}.npy", mmap_mode="r")
+            try:
+                arr = np.load(folder / f"{name}.npy", mmap_mode="r")
+            except (ValueError, OSError) as e:  # written atomically: damaged from outside
+                raise ValueError(
+                    f"{self.root}: {name}.npy of episode {self._infos[index]['episode_id']!r} "
+                    f"is damaged or missing ({type(e).__name__}: {e}); delete {folder} and run "
+                    "the import or the generation again: it writes the episodes that are missing"
+                ) from None
             self._open[key] = arr
             if len(self._open) > _OPEN_MEMMAPS:
                 self._open.popitem(last=False)

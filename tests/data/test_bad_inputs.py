@@ -158,3 +158,27 @@ def test_requested_split_that_no_dataset_has_is_an_error(tmp_path):
     with pytest.raises(ValueError, match=r"splits \['validation'\] are in no dataset"):
         import_cast(src, tmp_path / "store", splits=["train", "validation"], progress=False)
     assert import_cast(src, tmp_path / "store", splits=["val"], progress=False).written == 1
+
+
+def test_a_damaged_episode_array_names_the_episode_and_the_repair(tmp_path):
+    """An episode's pixels cut short (from outside: stores are written atomically) is named
+    when read; deleting its folder and importing again writes it back."""
+    import numpy as np
+
+    from pijepa_trl.data.episodes import EpisodeStore
+
+    src = cast_like_dataset(tmp_path / "src", "d", {"train": [3, 3]}, image=8, shards=1)
+    import_cast(src, tmp_path / "store", progress=False)
+    store = EpisodeStore(tmp_path / "store")
+    good = np.array(store.pixels(0))
+    folder = tmp_path / "store" / "episodes" / store._names[0]
+    path = folder / "pixels.npy"
+    path.write_bytes(path.read_bytes()[:90])
+    with pytest.raises(ValueError, match=r"pixels.npy of episode .* is damaged") as e:
+        EpisodeStore(tmp_path / "store").pixels(0)
+    assert f"delete {folder}" in str(e.value)
+    import shutil
+
+    shutil.rmtree(folder)
+    import_cast(src, tmp_path / "store", progress=False)
+    np.testing.assert_array_equal(EpisodeStore(tmp_path / "store").pixels(0), good)
