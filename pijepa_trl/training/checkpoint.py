@@ -74,7 +74,10 @@ def safe_torch_load(path: str | os.PathLike, *, map_location="cpu", mmap: bool =
             which global).
     """
     if mmap and Path(path).is_file() and not zipfile.is_zipfile(path):
-        raise ValueError(f"{path}: not a torch checkpoint (torch.save writes a zip archive)")
+        raise ValueError(
+            f"{path}: not a torch checkpoint, or one cut short (torch.save writes a zip "
+            "archive and this file is not a complete one)"
+        )
     try:
         return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except pickle.UnpicklingError as e:
