@@ -24,6 +24,7 @@ protocol does (no wall collisions).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -232,6 +233,11 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out)
     if not (out / "summary.json").is_file():
         p.error(f"{out} holds no trained world model: run examples/plan_cast.py --out {out} first")
+    for name in ("windows", "threads"):
+        if getattr(a, name) < 1:
+            p.error(f"--{name}: expected >= 1, found {getattr(a, name)}")
+    if len(set(a.seeds)) != len(a.seeds):
+        p.error(f"--seeds: expected distinct seeds, found {a.seeds}")
     torch.set_num_threads(a.threads)
     mppi = {}
     for item in a.mppi:
@@ -239,6 +245,14 @@ def main(argv: list[str] | None = None) -> int:
         if not sep:
             p.error(f"--mppi: expected FIELD=VALUE, found {item!r}")
         mppi[field] = json.loads(value) if value[:1] in "-.0123456789tfn[{" else value
+    try:
+        budget = PlanCastConfig.from_run(out).budget
+    except (TypeError, ValueError, FileNotFoundError) as e:
+        p.error(f"{out}: its config.json no longer describes a usable run ({e})")
+    try:  # merged into the run's own settings, as run() does, and checked like them
+        dataclasses.replace(budget, mppi={**budget.mppi, **mppi})
+    except (TypeError, ValueError) as e:
+        p.error(f"--mppi: {e}")
     result = run(out, a.windows, a.seeds, mppi=mppi, progress=not a.quiet)
     print(f"{result['windows']} windows x {len(a.seeds)} seeds (mean over windows, then seeds)")
     print("| Method | ATE XY RMSE (m) | ATE XY Final (m) | ATE Hdg RMSE (deg) |")

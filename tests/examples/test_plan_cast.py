@@ -266,3 +266,20 @@ def test_a_run_of_other_settings_into_a_finished_folder_is_refused_and_rewrites_
         assert "error:" in run.stderr and expected in run.stderr
         assert "Traceback" not in run.stderr
         assert {p: p.read_bytes() for p in kept} == kept
+
+
+def test_oracle_ceiling_checks_its_arguments_against_the_run(smoke_run):
+    out, _ = smoke_run
+    script = str(ROOT / "examples" / "oracle_ceiling.py")
+    for flags, expected in (
+        (["--windows", "0"], "--windows: expected >= 1, found 0"),
+        (["--mppi", "num_samples=-1"], "PiJEPA's open loop (mppi): num_samples"),
+    ):
+        run = subprocess.run(
+            [sys.executable, script, "--out", str(out), *flags],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert run.returncode == 2 and expected in run.stderr, run.stderr[-2000:]
+        assert "Traceback" not in run.stderr
