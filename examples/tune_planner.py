@@ -192,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     out = check_tuning_run(p, a)
     if a.windows < 1:
         p.error(f"--windows: expected >= 1, found {a.windows}")
+    if len(set(a.seeds)) != len(a.seeds):  # a seed twice would count its windows twice
+        p.error(f"--seeds: expected distinct seeds, found {a.seeds}")
     try:
         variants = {name: json.loads(text) for name, text in a.variant} if a.variant else None
         for overrides in (variants or {}).values():

@@ -3,8 +3,10 @@
 The main job's departures from the paper are chosen on these worlds, never on the
 run's validation split (``examples/tune_planner.py`` for the planners,
 ``examples/tune_policy.py`` for the policy). Both keep the tuning store and its
-features under the run's folder, ``OUT/tuning/seed-<seed>/``, so the two scripts
-and later calls share them.
+features under the run's folder, ``OUT/tuning/seed-<seed>/episodes-<N>/``, so calls
+of either script with the same worlds and size share them. (The size is in the path:
+the scripts' defaults differ, 256 episodes for the planners and 2048 for the policy,
+and a store of one size is never rewritten to the other.)
 """
 
 from __future__ import annotations
@@ -18,15 +20,21 @@ from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.navworld import generate_dataset, generator_config_of
 
 
+def tuning_root(out: Path, *, seed: int, episodes: int) -> Path:
+    """The folder of a run's tuning store of ``episodes`` episodes of generator seed ``seed``
+    (its ``data`` and ``features``)."""
+    return Path(out) / "tuning" / f"seed-{seed}" / f"episodes-{episodes}"
+
+
 def tuning_store(
     out: Path, *, seed: int, episodes: int, progress: bool, like: Path | None = None
 ) -> Path:
-    """NavWorld episodes of generator seed ``seed`` under ``out/tuning/seed-<seed>/data``,
+    """NavWorld episodes of generator seed ``seed`` under :func:`tuning_root`'s ``data``,
     generated like the store ``like`` (its camera, worlds and expert) when that is a
     NavWorld store: a run on a wide camera is tuned on frames of that camera.
 
     Generation resumes: episodes already there are kept."""
-    root = Path(out) / "tuning" / f"seed-{seed}" / "data"
+    root = tuning_root(out, seed=seed, episodes=episodes) / "data"
     made_like = generator_config_of(like) if like is not None else None
     options = {} if made_like is None else made_like.to_dict()
     options.update(episodes=episodes, seed=seed)

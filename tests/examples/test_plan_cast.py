@@ -205,7 +205,7 @@ def test_plan_cast_smoke_then_cached(smoke_run):
     result = json.loads((out / "tuning" / "seed-7" / "tuning.json").read_text())
     assert {"Octo", "Octo-WM", "PiJEPA [keep]", "MPPI [keep]"} <= set(result["ate_xy_final"])
     # the tuning worlds are rendered like the run's own (camera, worlds, expert)
-    tuned_like = generator_config_of(out / "tuning" / "seed-7" / "data").to_dict()
+    tuned_like = generator_config_of(out / "tuning" / "seed-7" / "episodes-8" / "data").to_dict()
     run_like = generator_config_of(out / "data").to_dict()
     for made in (tuned_like, run_like):
         del made["episodes"], made["seed"]

@@ -56,3 +56,16 @@ def test_table_has_a_row_per_behaviour_and_a_column_per_variant():
     assert lines[2] == "| follow_wall_left | 12 | 0.640 [0.54, 0.74] | 0.830 [0.73, 0.93] |"
     assert lines[3] == "| stop | 12 | 1.000 [0.90, 1.00] | 0.997 [0.90, 1.00] |"
     json.dumps(results)  # what --json writes
+
+
+def test_each_tuning_size_keeps_a_store_of_its_own():
+    """The planners' default (256 episodes) and the policy's (2048) used to share one folder,
+    so whichever ran second was refused by the other's store."""
+    from pathlib import Path
+
+    from pijepa_trl.evaluation.tuning import tuning_root
+
+    run = Path("runs/x")
+    small, large = (tuning_root(run, seed=7, episodes=n) for n in (256, 2048))
+    assert small != large and small.parent == large.parent == run / "tuning" / "seed-7"
+    assert tuning_root(run, seed=21, episodes=256).parent.name == "seed-21"
