@@ -215,6 +215,10 @@ class Budget:
                 raise ValueError(f"{name}: expected >= 1, found {getattr(self, name)}")
         if not self.seeds:
             raise ValueError("seeds: expected at least one seed, found none")
+        for name in ("seeds", "closed_loop_methods"):  # one given twice would count twice
+            values = list(getattr(self, name))
+            if len(set(values)) != len(values):
+                raise ValueError(f"{name}: expected distinct values, found {values}")
         unknown = sorted(set(self.closed_loop_methods) - set(METHODS))
         if unknown:
             raise ValueError(

@@ -20,6 +20,8 @@ ROOT = Path(__file__).resolve().parents[2]
     "flags, expected",
     [
         (["--windows", "0"], "windows: expected >= 1, found 0"),
+        (["--seeds", "0", "0"], "seeds: expected distinct values, found [0, 0]"),
+        (["--closed-loop-methods", "Octo", "Octo"], "closed_loop_methods: expected distinct"),
         (["--encoder", "nope"], "encoder: expected one of navworld, dinov2, vjepa2"),
         (["--data", "/no/such/folder"], "data: expected an existing folder"),
         (["--image-size", "0"], "image_size: expected none or >= 1, found 0"),
