@@ -67,6 +67,13 @@ def torch_threads(threads: int | None):
 # --------------------------------------------------------------------------- data
 
 
+def navworld_generator(config: PlanCastConfig) -> GeneratorConfig:
+    """The NavWorld generation of the main job's store: its budget's episodes, its seed and
+    its camera."""
+    options = config.navworld.generator_options()
+    return GeneratorConfig(episodes=config.budget.episodes, seed=config.seed, **options)
+
+
 def prepare_store(config: PlanCastConfig, layout: RunLayout) -> EpisodeStore:
     """The episode store: generated (NavWorld), imported (CAST/GNM) or given."""
     out = layout.store
@@ -74,11 +81,7 @@ def prepare_store(config: PlanCastConfig, layout: RunLayout) -> EpisodeStore:
         return EpisodeStore(out)
     if config.data_format == "navworld":
         summary = generate_dataset(
-            out,
-            episodes=config.budget.episodes,
-            seed=config.seed,
-            progress=config.progress,
-            **config.navworld.generator_options(),
+            out, progress=config.progress, **navworld_generator(config).to_dict()
         )
         log(config, f"NavWorld data: {summary['written']} written, {summary['skipped']} cached")
         return EpisodeStore(out)
@@ -218,9 +221,7 @@ def check_run_folder(config: PlanCastConfig, layout: RunLayout) -> None:
     settings include the cache's token shape; otherwise before training, as ever.)
     """
     if config.data_format == "navworld":
-        options = config.navworld.generator_options()
-        generator = GeneratorConfig(episodes=config.budget.episodes, seed=config.seed, **options)
-        check_generated(layout.store, generator)
+        check_generated(layout.store, navworld_generator(config))
     training_done(layout.policy_dir, POLICY, config.policy)
     if (layout.features(config.encoder_name) / "cache.json").is_file():
         training_done(

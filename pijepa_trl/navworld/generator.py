@@ -304,20 +304,16 @@ def _saved_config(out: Path) -> dict | None:
     return {"supersample": 1, **found}  # stores from before the option: one ray per pixel
 
 
-def _check_existing(out: Path, config: GeneratorConfig) -> None:
-    found = _saved_config(out)
+def check_generated(out: str | os.PathLike, config: GeneratorConfig) -> None:
+    """Raise :class:`~pijepa_trl.configuration.ReuseRefused` if ``out`` holds a NavWorld
+    store generated with another ``config`` (what :func:`generate_dataset` refuses; callers
+    check it before their other work)."""
+    found = _saved_config(Path(out))
     if found is not None and found != json.loads(json.dumps(config.to_dict())):
         raise ReuseRefused(
             f"{out}: holds a NavWorld dataset made with another configuration "
             f"({found}); use a new --out folder"
         )
-
-
-def check_generated(out: str | os.PathLike, config: GeneratorConfig) -> None:
-    """Raise :class:`~pijepa_trl.configuration.ReuseRefused` if ``out`` holds a NavWorld
-    store generated with another ``config`` (what :func:`generate_dataset` refuses, checked
-    before a caller's other work)."""
-    _check_existing(Path(out), config)
 
 
 def generate_dataset(
@@ -354,7 +350,7 @@ def generate_dataset(
         workers = min(2, os.cpu_count() or 1)
     if workers < 1:
         raise ValueError(f"workers: expected >= 1, found {workers}")
-    _check_existing(out, config)
+    check_generated(out, config)
     jobs = _jobs(out, config)
     t0 = time.perf_counter()
     if _complete(out, config):  # a finished run: no world planned again to find its episodes

@@ -110,6 +110,29 @@ def config_mismatch(found: dict, expected: dict) -> list[str]:
     return diffs
 
 
+def _checkpoint_file(path: str | os.PathLike) -> Path:
+    """The checkpoint file of ``path``: the file itself, or a trainer ``out_dir``'s."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    return path
+
+
+def _check_state(path: Path, state: Any, expected_kind: str | None) -> None:
+    """Raise ``ValueError`` unless ``state`` is a trainer checkpoint (of ``expected_kind``)."""
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise ValueError(
+            f"{path}: expected a checkpoint of format {CHECKPOINT_FORMAT!r}, found {found!r}"
+        )
+    if expected_kind is not None and state.get("kind") != expected_kind:
+        raise ValueError(
+            f"{path}: expected a {expected_kind!r} checkpoint, found kind {state.get('kind')!r}"
+        )
+
+
 def check_checkpoint(path: str | os.PathLike, expected_kind: str) -> Path:
     """The checkpoint file of ``path`` (a file, or a trainer ``out_dir``), checked to be a
     readable trainer checkpoint of ``expected_kind`` without loading its tensors (mmap).
@@ -117,21 +140,8 @@ def check_checkpoint(path: str | os.PathLike, expected_kind: str) -> Path:
     Raises ``FileNotFoundError`` or ``ValueError`` naming the file and what it holds (a
     policy given for a world model, a file that is not a checkpoint).
     """
-    path = Path(path)
-    if path.is_dir():
-        path = path / CHECKPOINT_NAME
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    state = safe_torch_load(path, map_location="cpu", mmap=True)
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise ValueError(
-            f"{path}: expected a checkpoint of format {CHECKPOINT_FORMAT!r}, found {found!r}"
-        )
-    if state.get("kind") != expected_kind:
-        raise ValueError(
-            f"{path}: expected a {expected_kind!r} checkpoint, found kind {state.get('kind')!r}"
-        )
+    path = _checkpoint_file(path)
+    _check_state(path, safe_torch_load(path, map_location="cpu", mmap=True), expected_kind)
     return path
 
 
@@ -154,21 +164,9 @@ def load_checkpoint(
     Returns:
         The checkpoint dict (see the module docstring).
     """
-    path = Path(path)
-    if path.is_dir():
-        path = path / CHECKPOINT_NAME
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
+    path = _checkpoint_file(path)
     state = safe_torch_load(path, map_location=map_location)
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise ValueError(
-            f"{path}: expected a checkpoint of format {CHECKPOINT_FORMAT!r}, found {found!r}"
-        )
-    if expected_kind is not None and state.get("kind") != expected_kind:
-        raise ValueError(
-            f"{path}: expected a {expected_kind!r} checkpoint, found kind {state.get('kind')!r}"
-        )
+    _check_state(path, state, expected_kind)
     if expected_config is not None:
         diffs = config_mismatch(state.get("model_config", {}), config_to_dict(expected_config))
         if diffs:
