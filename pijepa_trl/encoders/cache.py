@@ -152,14 +152,21 @@ class FeatureCache:
         return self._load(index, "placeholder.npy")
 
     def readable(self, index: int, store: EpisodeStore) -> bool:
-        """Whether episode ``index``'s files open, with one row per step of ``store``'s episode
-        (headers only: memory-mapped, nothing read)."""
-        try:
-            latent, placeholder = self.latent(index), self.placeholder(index)
-        except ValueError:
-            return False
+        """Whether episode ``index``'s files have the size of one row per step of ``store``'s
+        episode: a ``.npy`` header (a multiple of 64 bytes) and the data. Sizes only (two
+        ``stat`` calls, where opening the arrays cost about 1 s per 2048 episodes on every
+        cached run); a damaged header of the right size is still named when read."""
         length = int(store.info(index)["length"])
-        return len(latent) == len(placeholder) == length and latent.shape[1:] == self.tokens_shape
+        rows = length * int(np.prod(self.tokens_shape)) * self.dtype.itemsize
+        folder = self._folder(index)
+        for name, data in (("latent.npy", rows), ("placeholder.npy", length)):  # bool: 1 byte
+            try:
+                header = (folder / name).stat().st_size - data
+            except OSError:
+                return False
+            if not (0 < header <= 65536 and header % 64 == 0):
+                return False
+        return True
 
     def _load(self, index: int, name: str) -> np.ndarray:
         """One of episode ``index``'s arrays, memory-mapped; a damaged file is named.
