@@ -20,7 +20,11 @@ from pijepa_trl.data.gnm import GNMConfig
 from pijepa_trl.encoders import available_encoders, check_weights
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
-from pijepa_trl.evaluation.pooled import check_pool_settings
+from pijepa_trl.evaluation.pooled import (
+    check_pool_settings,
+    read_run_config,
+    settings_differences,
+)
 from pijepa_trl.navworld import ExpertConfig, RendererConfig
 from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.policy.diffusion import Variance, check_guidance_weight, check_variance
@@ -524,6 +528,9 @@ class PoolConfig:
     """Bootstrap resamples of the pooled interval."""
     seed: int = 0
     """Seed of the pooled bootstrap."""
+    mixed_settings: bool = False
+    """Pool runs whose settings differ in more than their seed, paths and resources (the
+    report lists the differences); without it such runs are refused."""
 
     def __post_init__(self) -> None:
         if not self.runs:
@@ -538,6 +545,17 @@ class PoolConfig:
                     f"{run!r} without it (a cached rerun of the main job writes it)"
                 )
         check_pool_settings(self.metric, self.resamples)
+        differ = settings_differences(
+            [read_run_config(r) for r in self.runs], [str(r) for r in self.runs]
+        )
+        if differ and not self.mixed_settings:
+            shown = "; ".join(differ[:4]) + (
+                f"; and {len(differ) - 4} more" if len(differ) > 4 else ""
+            )
+            raise ValueError(
+                f"runs: expected runs of the same settings but for their seed, found {shown} "
+                "(--mixed-settings pools them anyway and lists the differences)"
+            )
 
 
 __all__ = [

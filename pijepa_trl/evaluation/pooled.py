@@ -29,6 +29,7 @@ from pathlib import Path
 
 import torch
 
+from pijepa_trl.configuration import CONFIG_NAME
 from pijepa_trl.evaluation.cases import (
     CLOSED_LOOP_CASES,
     OPEN_LOOP_CASES,
@@ -58,6 +59,8 @@ class RunCases:
     """``{method: {error key: (N, S)}}`` windows x planning seeds."""
     closed_loop: dict[str, ClosedLoopResult]
     """``{method: result}``; empty when the run had no closed loop."""
+    settings: dict | None = None
+    """The run's ``config.json`` (None when it has none)."""
 
     @property
     def windows(self) -> int:
@@ -68,14 +71,108 @@ class RunCases:
         return next(iter(self.closed_loop.values())).success.numel() if self.closed_loop else 0
 
 
-def _run_seed(folder: Path) -> int | None:
-    """The main job's ``--seed`` from the run's ``config.json`` (None if it has none)."""
+def read_run_config(folder: str | Path) -> dict | None:
+    """A run's ``config.json`` (None when it has none or it is not a JSON object)."""
     try:
-        config = json.loads((folder / "config.json").read_text())
+        config = json.loads((Path(folder) / CONFIG_NAME).read_text())
     except (OSError, ValueError):
         return None
-    seed = config.get("plan", config).get("seed") if isinstance(config, dict) else None
+    return config if isinstance(config, dict) else None
+
+
+def _run_seed(config: dict | None) -> int | None:
+    """The command's ``--seed`` (the main job's or ``pijepa evaluate``'s; None if none)."""
+    if not config:
+        return None
+    section = next(iter(config.values()))
+    seed = section.get("seed") if isinstance(section, dict) else None
     return seed if isinstance(seed, int) else None
+
+
+# Settings that differ between runs of one experiment by nature: the seed (the world's and
+# the trainers' it sets), where a run reads and writes, and how it runs. Paths are not
+# compared: the same weights or store may lie at another path on another machine.
+_PER_RUN = frozenset(
+    {
+        "seed",
+        "out",
+        "data",
+        "features",
+        "policy_features",
+        "world_model",
+        "policy",
+        "threads",
+        "device",
+        "parallel_training",
+        "parallel_evaluation",
+        "progress",
+    }
+)
+_PER_TRAINER = frozenset(
+    {
+        "seed",
+        "out_dir",
+        "exp_name",
+        "device",
+        "progress",
+        "resume",
+        "logger",
+        "log_every",
+        "ckpt_every",
+    }
+)
+
+
+def _is_per_run(parts: tuple[str, ...], leaf) -> bool:
+    """Whether the config key ``parts`` (section first) may differ between pooled runs."""
+    key = parts[-1]
+    if key == "weights" or key.endswith("_weights"):  # weight files: paths
+        return not isinstance(leaf, dict)
+    if len(parts) == 2 and key in _PER_RUN:  # the command's own fields
+        return not isinstance(leaf, dict)  # (plan's world_model and policy are sections)
+    return len(parts) > 2 and parts[-2] == "trainer" and key in _PER_TRAINER
+
+
+def _flat_settings(value: dict, parts: tuple[str, ...] = ()) -> dict[str, object]:
+    """``{dotted key: leaf}`` of a JSON config, the per-run keys left out."""
+    out: dict[str, object] = {}
+    for key, leaf in value.items():
+        path = (*parts, key)
+        if _is_per_run(path, leaf):
+            continue
+        if isinstance(leaf, dict) and leaf:
+            out.update(_flat_settings(leaf, path))
+        else:
+            out[".".join(path)] = leaf
+    return out
+
+
+def settings_differences(configs: Sequence[dict | None], names: Sequence[str]) -> list[str]:
+    """How each run's settings differ from the first run's, the per-run ones left out.
+
+    Pooling over worlds means one method measured on several worlds: runs whose
+    planner, budget or training differ (a smoke run beside a full one, another
+    ``--mppi``) pool into a number no single setting produced. Returns one line
+    per difference, ``"run: key first -> this"`` (``"run: no config.json"`` when a
+    run has none, ``"run: command"`` when another command made it); empty when
+    every run shares its settings but the seed, paths and resources.
+    """
+    flat = [None if c is None else _flat_settings(c) for c in configs]
+    if flat[0] is None:
+        return [f"{names[0]}: no {CONFIG_NAME}"]
+    differ = []
+    for name, config, other in zip(names[1:], configs[1:], flat[1:], strict=True):
+        if other is None:
+            differ.append(f"{name}: no {CONFIG_NAME}")
+            continue
+        if sorted(config) != sorted(configs[0]):
+            differ.append(f"{name}: command {'/'.join(configs[0])} -> {'/'.join(config)}")
+            continue
+        for key in sorted(set(flat[0]) | set(other)):
+            first, this = flat[0].get(key, "<absent>"), other.get(key, "<absent>")
+            if first != this:
+                differ.append(f"{name}: {key} {first!r} -> {this!r}")
+    return differ
 
 
 def _success_radii(folder: Path) -> dict[str, float]:
@@ -105,7 +202,14 @@ def load_run(folder: str | Path) -> RunCases:
         for method, radius in _success_radii(folder).items():
             if method in closed:
                 closed[method].success_radius = radius
-    return RunCases(name=folder.name, seed=_run_seed(folder), open_loop=errors, closed_loop=closed)
+    config = read_run_config(folder)
+    return RunCases(
+        name=folder.name,
+        seed=_run_seed(config),
+        open_loop=errors,
+        closed_loop=closed,
+        settings=config,
+    )
 
 
 def check_pool_settings(metric: str, n_resamples: int) -> None:
@@ -225,6 +329,7 @@ def pool_runs(
         "metric": metric,
         "runs": len(runs),
         "n_resamples": n_resamples,
+        "settings_differ": settings_differences([r.settings for r in runs], [r.name for r in runs]),
         "open_loop": {"per_run": open_rows, "pooled": open_pooled},
     }
     closed_runs = [r for r in runs if r.closed_loop]
@@ -336,6 +441,16 @@ def pooled_markdown(result: Mapping) -> str:
         "its interval redraws each run's windows (tasks) within that run "
         f"({result['n_resamples']} resamples).\n",
     ]
+    differ = result.get("settings_differ")
+    if differ:
+        lines += [
+            "**The runs' settings differ** beyond their seed, paths and resources (pooled with "
+            "`--mixed-settings`):\n",
+            *[f"- {d}" for d in differ],
+            "",
+        ]
+    elif "settings_differ" in result:
+        lines.append("Every run has the same settings but its seed, paths and resources.\n")
     sections = [
         (
             "open_loop",

@@ -18,7 +18,13 @@ from pijepa_trl.evaluation.cases import (
 )
 from pijepa_trl.evaluation.closed_loop import ClosedLoopResult, paired_closed_loop
 from pijepa_trl.evaluation.open_loop import paired_differences
-from pijepa_trl.evaluation.pooled import RunCases, load_run, pool_runs, pooled_markdown
+from pijepa_trl.evaluation.pooled import (
+    RunCases,
+    load_run,
+    pool_runs,
+    pooled_markdown,
+    settings_differences,
+)
 from pijepa_trl.metrics import ERROR_KEYS
 
 METHODS = ("Octo", "Octo-WM", "PiJEPA")
@@ -49,6 +55,22 @@ def closed_results(tasks: int, *, seed: int = 0, rates=(0.6, 0.8)):
     return out
 
 
+def plan_config(folder, seed: int, **budget) -> dict:
+    """A main job's config.json as it writes one, reduced to what pooling reads."""
+    trainer = {"seed": seed, "out_dir": str(folder / "world_model"), "steps": 2150}
+    return {
+        "plan": {
+            "seed": seed,
+            "out": str(folder),
+            "data": None,
+            "threads": 1,
+            "weights": None,
+            "world_model": {"trainer": trainer, "predictor": {"width": 64}},
+            "budget": {"windows": 12, "mppi": {"std_max": 1.0}, **budget},
+        }
+    }
+
+
 def write_run(folder, *, windows=12, seeds=2, tasks=16, seed=0, shift=0.1, run_seed=None):
     folder.mkdir(parents=True)
     behaviours = [f"b{w % 3}" for w in range(windows)]
@@ -56,8 +78,8 @@ def write_run(folder, *, windows=12, seeds=2, tasks=16, seed=0, shift=0.1, run_s
         folder / OPEN_LOOP_CASES, open_errors(windows, seeds, shift=shift, seed=seed), behaviours
     )
     write_closed_loop_cases(folder / CLOSED_LOOP_CASES, closed_results(tasks, seed=seed))
-    if run_seed is not None:
-        (folder / "config.json").write_text(json.dumps({"plan": {"seed": run_seed}}))
+    run_seed = seed if run_seed is None else run_seed
+    (folder / "config.json").write_text(json.dumps(plan_config(folder, run_seed)))
     return folder
 
 
@@ -310,3 +332,43 @@ def test_pool_command_writes_the_report_and_refuses_bad_input(tmp_path, capsys):
     assert len(err) == 1 and "holding open_loop_windows.csv" in err[0]
     assert main(["pool", runs[0], "--resamples", "10"]) == 2
     assert "resamples: expected >= 100, found 10" in capsys.readouterr().err
+
+
+def test_runs_of_other_settings_are_named_and_per_run_ones_ignored(tmp_path):
+    a, b = plan_config(tmp_path / "s0", 0), plan_config(tmp_path / "s1", 1)
+    b["plan"]["threads"], b["plan"]["weights"] = 2, "/elsewhere/enc.pt"
+    b["plan"]["data"] = "/stores/s1"
+    assert settings_differences([a, b], ["s0", "s1"]) == []  # seed, paths, threads
+    c = plan_config(tmp_path / "s2", 2, windows=6, mppi={"num_samples": 16})
+    c["plan"]["world_model"]["trainer"]["steps"] = 4
+    assert settings_differences([a, b, c], ["s0", "s1", "s2"]) == [
+        "s2: plan.budget.mppi.num_samples '<absent>' -> 16",
+        "s2: plan.budget.mppi.std_max 1.0 -> '<absent>'",
+        "s2: plan.budget.windows 12 -> 6",
+        "s2: plan.world_model.trainer.steps 2150 -> 4",
+    ]
+    evaluate = {"evaluate": {"seed": 7, "budget": a["plan"]["budget"]}}
+    assert settings_differences([a, evaluate, None], ["s0", "e", "x"]) == [
+        "e: command plan -> evaluate",
+        "x: no config.json",
+    ]
+
+
+def test_pool_refuses_runs_of_other_settings_unless_told_and_then_lists_them(tmp_path, capsys):
+    runs = [write_run(tmp_path / f"s{s}", seed=s) for s in range(2)]
+    config = plan_config(runs[1], 1, windows=6)
+    (runs[1] / "config.json").write_text(json.dumps(config))
+    out = tmp_path / "pooled"
+    assert main(["pool", *map(str, runs), "--out", str(out), "--resamples", "200"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "plan.budget.windows 12 -> 6" in err[0], err
+    assert "--mixed-settings" in err[0] and not out.exists()
+    argv = ["pool", *map(str, runs), "--out", str(out), "--resamples", "200", "--mixed-settings"]
+    assert main(argv) == 0
+    assert "- s1: plan.budget.windows 12 -> 6" in (out / "pooled.md").read_text()
+    assert json.loads((out / "pooled.json").read_text())["settings_differ"] == [
+        "s1: plan.budget.windows 12 -> 6"
+    ]
+    (runs[1] / "config.json").write_text(json.dumps(plan_config(runs[1], 1)))
+    assert main(["pool", *map(str, runs), "--out", str(out), "--resamples", "200"]) == 0
+    assert "Every run has the same settings but its seed" in (out / "pooled.md").read_text()
