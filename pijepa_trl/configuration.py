@@ -54,7 +54,7 @@ import os
 import textwrap
 import types
 import typing
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -401,6 +401,23 @@ def config_diff(saved: Mapping, wanted: Mapping[str, Any]) -> list[str]:
     return differ
 
 
+def flatten_json(
+    data: Mapping, skip: Callable[[tuple[str, ...], Any], bool] | None = None, _parts=()
+) -> dict[str, Any]:
+    """``{"a.b.c": leaf}`` of nested JSON objects (an empty object is a leaf); keys for which
+    ``skip(path parts, value)`` is true are left out, with everything under them."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        parts = (*_parts, key)
+        if skip is not None and skip(parts, value):
+            continue
+        if isinstance(value, Mapping) and value:
+            out.update(flatten_json(value, skip, parts))
+        else:
+            out[".".join(parts)] = value
+    return out
+
+
 def write_config(folder: str | Path, sections: Mapping[str, Any]) -> Path:
     """Write ``{section: resolved config}`` as ``folder/config.json`` (atomic); returns the path."""
     path = Path(folder) / CONFIG_NAME
@@ -468,6 +485,7 @@ __all__ = [
     "check_writable",
     "config_diff",
     "field_docs",
+    "flatten_json",
     "from_dict",
     "from_namespace",
     "result_fields",

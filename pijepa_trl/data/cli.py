@@ -34,6 +34,7 @@ from typing import Literal
 
 from pijepa_trl.configuration import (
     POSITIONAL,
+    ReuseRefused,
     add_arguments,
     check_folder_owner,
     check_writable,
@@ -44,6 +45,7 @@ from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import GNMConfig, import_gnm
 from pijepa_trl.data.info import format_summary, store_summary
 from pijepa_trl.data.resize import DEFAULT_RESIZE
+from pijepa_trl.navworld.generator import is_generated_store
 
 #: Importer fields set from the command's own (shared by both formats).
 SHARED = ("image_size", "resize")
@@ -117,6 +119,11 @@ def _build_import(args: argparse.Namespace) -> ImportCommand:
     # an import records itself in the store (import.json), never in a config.json: a folder
     # with one holds another command's output (a main-job run, a training, a NavWorld store)
     check_folder_owner(command.out, (), what="out")
+    if is_generated_store(command.out):  # e.g. a main-job run's data/, which has no config.json
+        raise ReuseRefused(
+            f"out: {command.out} holds a generated NavWorld store; imported episodes go into a "
+            "store of their own: use another output folder"
+        )
     return command
 
 

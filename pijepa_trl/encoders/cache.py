@@ -217,26 +217,40 @@ class FeatureCache:
                 out.append(i)
         return out
 
-    def check_aligned(self, store: EpisodeStore) -> None:
-        """Raise ``ValueError`` unless the cache holds exactly ``store``'s episodes, in order,
-        encoded from their current content (same fingerprints)."""
+    def misalignment(self, store: EpisodeStore) -> str | None:
+        """How the cache differs from ``store`` (None: the same episodes, in order, each
+        encoded one from its current content). Episodes not yet encoded do not count."""
         ids = store.episode_ids()
         if ids != self.episode_ids:
             extra = sorted(set(ids) - set(self.episode_ids))[:5]
             gone = sorted(set(self.episode_ids) - set(ids))[:5]
-            raise ValueError(
-                f"feature cache {self.root} is not aligned with store {store.root}: "
-                f"{len(self.episode_ids)} cached vs {len(ids)} stored episodes "
-                f"(only in store: {extra}, only in cache: {gone}, or another order); re-encode the store"
+            return (
+                f"{len(self.episode_ids)} cached vs {len(ids)} stored episodes (only in store: "
+                f"{extra}, only in cache: {gone}, or another order)"
             )
         stale = self.stale(store)
         if stale:
-            raise ValueError(
-                f"feature cache {self.root} was encoded from other content than store "
-                f"{store.root} for {len(stale)} episode(s) with the same ids (e.g. "
-                f"{[self.episode_ids[i] for i in stale[:3]]}): the store was regenerated or "
-                "re-imported. Run `pijepa encode` again on it (changed episodes are re-encoded)"
+            return (
+                f"{len(stale)} episode(s) with the same ids were encoded from other content (e.g. "
+                f"{[self.episode_ids[i] for i in stale[:3]]}): another store, or this one "
+                "regenerated or re-imported"
             )
+        return None
+
+    def check_aligned(self, store: EpisodeStore) -> None:
+        """Raise ``ValueError`` unless the cache holds exactly ``store``'s episodes, in order,
+        encoded from their current content (same fingerprints)."""
+        problem = self.misalignment(store)
+        if problem is None:
+            return
+        fix = (
+            "re-encode the store"
+            if store.episode_ids() != self.episode_ids
+            else "run `pijepa encode` again on it (changed episodes are re-encoded)"
+        )
+        raise ValueError(
+            f"feature cache {self.root} is not aligned with store {store.root}: {problem}; {fix}"
+        )
 
 
 def distributed_rank_world() -> tuple[int, int]:
@@ -409,21 +423,40 @@ def _check_resize_policy(store: EpisodeStore, encoder) -> None:
     )
 
 
+def _check_cache_key(out: Path, key: str, found, wanted) -> None:
+    """``ValueError`` unless the cache in ``out`` has ``wanted`` as its ``key``."""
+    if found == wanted:
+        return
+    shown = (
+        f"{len(found or [])} episodes vs {len(wanted)}"
+        if key == "episode_ids"
+        else f"found {found!r}, expected {wanted!r}"
+    )
+    raise ValueError(
+        f"{out}: holds a feature cache whose {key} differs from this run ({shown}); "
+        "use another --out folder, or delete this one to re-encode"
+    )
+
+
+def check_cache_folder(out: str | os.PathLike, store: EpisodeStore, *, encoder: str, dtype: str):
+    """What :func:`encode_store` refuses in an existing cache, checked before an encoder is
+    loaded (a command's argument check): another store's episodes, encoder name or dtype.
+    The encoder's full spec and probe are compared when encoding starts."""
+    meta_path = Path(out) / "cache.json"
+    if not meta_path.exists():
+        return
+    found = read_json_file(meta_path)
+    _check_cache_key(Path(out), "episode_ids", found.get("episode_ids"), store.episode_ids())
+    _check_cache_key(Path(out), "encoder name", (found.get("encoder") or {}).get("name"), encoder)
+    _check_cache_key(Path(out), "dtype", found.get("dtype"), dtype)
+
+
 def _init_cache(out: Path, meta: dict) -> None:
     meta_path = out / "cache.json"
     if meta_path.exists():
         found = read_json_file(meta_path)
         for key in ("format", "encoder", "tokens_shape", "dtype", "episode_ids"):
-            if found.get(key) != meta[key]:
-                shown = (
-                    f"{len(found.get(key) or [])} episodes vs {len(meta[key])}"
-                    if key == "episode_ids"
-                    else f"found {found.get(key)!r}, expected {meta[key]!r}"
-                )
-                raise ValueError(
-                    f"{out}: holds a feature cache whose {key} differs from this run ({shown}); "
-                    "use another --out folder, or delete this one to re-encode"
-                )
+            _check_cache_key(out, key, found.get(key), meta[key])
         if "probe" in found and not _same_probe(found["probe"], meta["probe"]):
             raise ValueError(
                 f"{out}: holds a feature cache made by an encoder with the same name and options "

@@ -39,6 +39,7 @@ from pijepa_trl.encoders.cache import (
     CACHE_DTYPES,
     DEFAULT_BATCH_SIZE,
     DEFAULT_DTYPE,
+    check_cache_folder,
     encode_store,
 )
 from pijepa_trl.encoders.registry import available_encoders, check_weights, load_encoder
@@ -96,8 +97,9 @@ class EncodeCommand:
 def check_encode_args(args: argparse.Namespace) -> EncodeCommand:
     """``pijepa encode``'s command, validated before any work (``ValueError`` names the bad one)."""
     command = from_namespace(EncodeCommand, args)
-    EpisodeStore(command.data)  # "not an episode store" otherwise
+    store = EpisodeStore(command.data)  # "not an episode store" otherwise
     check_reuse(command.out, {SECTION: command}, what="the encoding")
+    check_cache_folder(command.out, store, encoder=command.encoder, dtype=command.dtype)
     check_writable(command.out)
     return command
 

@@ -16,8 +16,10 @@ from pathlib import Path
 
 from pijepa_trl.configuration import POSITIONAL, RUNTIME, check_device, from_dict
 from pijepa_trl.data.cast import CastConfig
+from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import GNMConfig
 from pijepa_trl.encoders import available_encoders, check_weights
+from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.evaluation.pooled import (
@@ -30,7 +32,7 @@ from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.policy.diffusion import Variance, check_guidance_weight, check_variance
 from pijepa_trl.policy.train import PolicyTrainingConfig
 from pijepa_trl.training import TrainerConfig
-from pijepa_trl.training.checkpoint import check_checkpoint
+from pijepa_trl.training.checkpoint import check_checkpoint, checkpoint_encoder_spec
 from pijepa_trl.world_model.config import PredictorConfig
 from pijepa_trl.world_model.env import PLAN_COSTS, PlanCost
 from pijepa_trl.world_model.train import WorldModelTrainingConfig
@@ -497,9 +499,39 @@ class EvaluateConfig:
                 raise FileNotFoundError(
                     f"{name}: expected a feature cache folder (with cache.json), found {value!r}"
                 )
+        self._check_given_features()
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads: expected none or >= 1, found {self.threads}")
         check_device(self.device)
+
+    def _check_given_features(self) -> None:
+        """A given feature cache is an input: it must be ``data``'s. Evaluating would
+        otherwise encode ``data``'s frames into it, over the latents of the store it holds
+        (hours of a foundation encoder's work), and leave that store without them."""
+        given = [(n, getattr(self, n)) for n in ("features", "policy_features")]
+        given = [(n, v) for n, v in given if v is not None]
+        if not given:
+            return
+        store = EpisodeStore(self.data)
+        for name, value in given:
+            cache = FeatureCache(value)
+            checkpoint = self.world_model if name == "features" else self.policy
+            wanted, found = checkpoint_encoder_spec(checkpoint), cache.encoder
+            sha = [s.get("options", {}).get("weights_sha256") for s in (wanted, found)]
+            if found.get("name") != wanted["name"] or (None not in sha and sha[0] != sha[1]):
+                raise ValueError(
+                    f"{name}: expected a feature cache of {checkpoint}'s encoder "
+                    f"{wanted['name']!r}, found {value} encoded by {found.get('name')!r}"
+                    + (" with other weights" if found.get("name") == wanted["name"] else "")
+                )
+            problem = cache.misalignment(store)
+            if problem is not None:
+                raise ValueError(
+                    f"{name}: expected the feature cache of --data {self.data}, found {value} "
+                    f"holding another store's ({problem}); give the cache encoded from "
+                    f"{self.data}, or leave --{name.replace('_', '-')} out to encode into "
+                    f"{Path(self.out) / 'features'}"
+                )
 
 
 def check_encoder_name(field_name: str, name: str) -> None:

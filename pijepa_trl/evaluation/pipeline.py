@@ -65,7 +65,7 @@ from pijepa_trl.evaluation.stages import (
     world_model_interface,
 )
 from pijepa_trl.io import atomic_write_json
-from pijepa_trl.training.checkpoint import safe_torch_load
+from pijepa_trl.training.checkpoint import checkpoint_encoder_spec, safe_torch_load
 from pijepa_trl.world_model.evaluate import (
     action_use,
     ratio_to_copy,
@@ -161,8 +161,8 @@ def evaluate_checkpoints(config: EvaluateConfig) -> dict:
     root = Path(config.out)
     root.mkdir(parents=True, exist_ok=True)
     specs = {
-        "world_model": _encoder_spec(config.world_model, "image_encoder"),
-        "policy": _encoder_spec(config.policy, "image_encoder"),
+        "world_model": checkpoint_encoder_spec(config.world_model),
+        "policy": checkpoint_encoder_spec(config.policy),
     }
     given = {"world_model": config.features, "policy": config.policy_features}
     if given["policy"] is None and specs["policy"] == specs["world_model"]:
@@ -216,23 +216,6 @@ def evaluate_checkpoints(config: EvaluateConfig) -> dict:
         t0=t0,
         config=config,
     )
-
-
-def _encoder_spec(checkpoint: str, key: str) -> dict:
-    """The image encoder's spec a checkpoint was trained with (stored in its extras)."""
-    path = Path(checkpoint)
-    path = path / "checkpoint.pt" if path.is_dir() else path
-    extras = safe_torch_load(path, map_location="cpu", mmap=True).get("extras", {})
-    spec = extras.get(key, extras.get("encoder"))  # "encoder": world models before the rename
-    if not isinstance(spec, dict) or "name" not in spec:
-        raise ValueError(
-            f"{path}: expected the image encoder's spec in extras[{key!r}], found none"
-        )
-    return {
-        "name": spec["name"],
-        "weights": spec.get("weights"),
-        "options": spec.get("options", {}),
-    }
 
 
 def _evaluate(

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import torch
 
-from pijepa_trl.configuration import CONFIG_NAME
+from pijepa_trl.configuration import CONFIG_NAME, flatten_json
 from pijepa_trl.evaluation.cases import (
     CLOSED_LOOP_CASES,
     OPEN_LOOP_CASES,
@@ -133,20 +133,6 @@ def _is_per_run(parts: tuple[str, ...], leaf) -> bool:
     return len(parts) > 2 and parts[-2] == "trainer" and key in _PER_TRAINER
 
 
-def _flat_settings(value: dict, parts: tuple[str, ...] = ()) -> dict[str, object]:
-    """``{dotted key: leaf}`` of a JSON config, the per-run keys left out."""
-    out: dict[str, object] = {}
-    for key, leaf in value.items():
-        path = (*parts, key)
-        if _is_per_run(path, leaf):
-            continue
-        if isinstance(leaf, dict) and leaf:
-            out.update(_flat_settings(leaf, path))
-        else:
-            out[".".join(path)] = leaf
-    return out
-
-
 def settings_differences(configs: Sequence[dict | None], names: Sequence[str]) -> list[str]:
     """How each run's settings differ from the first run's, the per-run ones left out.
 
@@ -157,7 +143,7 @@ def settings_differences(configs: Sequence[dict | None], names: Sequence[str]) -
     run has none, ``"run: command"`` when another command made it); empty when
     every run shares its settings but the seed, paths and resources.
     """
-    flat = [None if c is None else _flat_settings(c) for c in configs]
+    flat = [None if c is None else flatten_json(c, _is_per_run) for c in configs]
     if flat[0] is None:
         return [f"{names[0]}: no {CONFIG_NAME}"]
     differ = []

@@ -25,7 +25,11 @@ from pijepa_trl.configuration import (
     from_namespace,
     write_config,
 )
-from pijepa_trl.navworld.generator import GeneratorConfig, generate_dataset
+from pijepa_trl.navworld.generator import (
+    GeneratorConfig,
+    check_generation_folder,
+    generate_dataset,
+)
 
 #: Section name of the command in ``<out>/config.json``.
 SECTION = "navworld_generate"
@@ -54,6 +58,7 @@ class GenerateCommand:
 def _build(args: argparse.Namespace) -> GenerateCommand:
     command = from_namespace(GenerateCommand, args)
     check_reuse(command.out, {SECTION: command}, what="the NavWorld generation")
+    check_generation_folder(command.out, command.generator)  # also a store without config.json
     check_writable(command.out)
     return command
 

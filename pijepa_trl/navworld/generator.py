@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pijepa_trl.configuration import ReuseRefused
+from pijepa_trl.configuration import ReuseRefused, flatten_json
 from pijepa_trl.data.episodes import Episode, _init_store, safe_episode_id, write_episode
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.navworld.expert import (
@@ -309,11 +309,39 @@ def check_generated(out: str | os.PathLike, config: GeneratorConfig) -> None:
     store generated with another ``config`` (what :func:`generate_dataset` refuses; callers
     check it before their other work)."""
     found = _saved_config(Path(out))
-    if found is not None and found != json.loads(json.dumps(config.to_dict())):
+    asked = json.loads(json.dumps(config.to_dict()))
+    if found is not None and found != asked:
+        saved, wanted = flatten_json(found), flatten_json(asked)
+        differ = [
+            f"{k}: saved={saved.get(k)!r} asked={wanted.get(k)!r}"
+            for k in sorted(set(saved) | set(wanted))
+            if saved.get(k) != wanted.get(k)
+        ]
         raise ReuseRefused(
             f"{out}: holds a NavWorld dataset made with another configuration "
-            f"({found}); use a new --out folder"
+            f"({'; '.join(differ)}); use a new --out folder"
         )
+
+
+def check_generation_folder(out: str | os.PathLike, config: GeneratorConfig) -> None:
+    """Raise :class:`~pijepa_trl.configuration.ReuseRefused` unless ``out`` is new, or a
+    NavWorld store of ``config`` (to resume): never a store of other settings
+    (:func:`check_generated`), nor one holding episodes NavWorld did not generate (an
+    imported CAST or GNM store), which generated ones would be mixed into."""
+    check_generated(out, config)
+    out = Path(out)
+    episodes = out / "episodes"
+    has_episodes = episodes.is_dir() and any(episodes.iterdir())
+    if not (out / _META_FILE).exists() and (has_episodes or (out / "import.json").exists()):
+        raise ReuseRefused(
+            f"{out}: holds an episode store that NavWorld did not generate (imported data); "
+            "generated episodes go into a store of their own: use a new --out folder"
+        )
+
+
+def is_generated_store(folder: str | os.PathLike) -> bool:
+    """Whether ``folder`` holds a store that NavWorld generates (its ``navworld.json``)."""
+    return (Path(folder) / _META_FILE).is_file()
 
 
 def generate_dataset(

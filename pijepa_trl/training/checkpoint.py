@@ -145,6 +145,21 @@ def check_checkpoint(path: str | os.PathLike, expected_kind: str) -> Path:
     return path
 
 
+def checkpoint_encoder_spec(path: str | os.PathLike) -> dict:
+    """``{"name", "weights", "options"}`` of the image encoder a world model or policy
+    checkpoint was trained on (stored in its extras), read without loading its tensors."""
+    path = _checkpoint_file(path)
+    extras = safe_torch_load(path, map_location="cpu", mmap=True).get("extras", {})
+    spec = extras.get("image_encoder", extras.get("encoder"))  # "encoder": before the rename
+    if not isinstance(spec, dict) or "name" not in spec:
+        raise ValueError(f"{path}: expected the image encoder's spec in its extras, found none")
+    return {
+        "name": spec["name"],
+        "weights": spec.get("weights"),
+        "options": spec.get("options", {}),
+    }
+
+
 def load_checkpoint(
     path: str | os.PathLike,
     expected_config: Any = None,

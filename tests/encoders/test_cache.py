@@ -168,10 +168,13 @@ def test_cli(tiny_store, tmp_path, capsys):
     assert pijepa_main(other) == 2
     err = capsys.readouterr().err
     assert "encode.dtype: saved='float32' asked='float16'" in err and "encode.options" in err
-    # a cache with no config.json (written by the library) still refuses another encoder
+    # a cache with no config.json (written by the library) still refuses another encoder:
+    # its dtype before any work (exit 2), its options once the encoder is loaded (exit 1)
     (out / "config.json").unlink()
-    assert pijepa_main(other) == 1
-    assert "differs from this run" in capsys.readouterr().err
+    assert pijepa_main(other) == 2
+    assert "dtype differs from this run" in capsys.readouterr().err
+    assert pijepa_main([*other, "--dtype", "float32"]) == 1
+    assert "encoder differs from this run" in capsys.readouterr().err
 
 
 def test_torchrun_two_cpu_ranks(tiny_store, tmp_path):

@@ -1,6 +1,7 @@
 """``pijepa plan`` / ``pijepa evaluate`` / ``plan_cast.py``: arguments checked before any work."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -172,6 +173,42 @@ def tiny_store(tmp_path_factory):
     return root
 
 
+def test_evaluate_refuses_a_given_feature_cache_of_another_store_or_encoder(
+    tiny_store, tmp_path, capsys
+):
+    """``--features`` is an input: a cache of another store (the same episode ids, other
+    frames) or of another encoder is refused before any work and left as it was
+    (evaluating used to encode --data's frames into it, over the other store's latents)."""
+    from pijepa_trl.encoders.cache import FeatureCache
+    from pijepa_trl.training.checkpoint import save_checkpoint
+
+    cache = tiny_store / "f"
+    other = tmp_path / "other"
+    generate = ["navworld", "generate", "--out", str(other), "--episodes", "2", "--seed", "1"]
+    assert main([*generate, "--resolution", "32", "--workers", "1", "--no-progress"]) == 0
+    learned = tmp_path / "learned_features"  # the tiny store's own cache has random features
+    encode = ["encode", "--data", str(tiny_store / "data"), "--encoder", "navworld_learned"]
+    assert main([*encode, "--out", str(learned), "--no-progress"]) == 0
+    extras = {"image_encoder": FeatureCache(cache).encoder}
+    for kind in ("world_model", "policy"):
+        (tmp_path / kind).mkdir()
+        save_checkpoint(tmp_path / kind / "checkpoint.pt", {"kind": kind, "extras": extras})
+    args = ["evaluate", "--world-model", str(tmp_path / "world_model")]
+    args += ["--policy", str(tmp_path / "policy"), "--out", str(tmp_path / "e")]
+    before = (cache / "cache.json").read_bytes()
+    assert main([*args, "--data", str(other), "--features", str(cache)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"expected the feature cache of --data {other}" in err[0]
+    assert "encoded from other content" in err[0] and "leave --features out" in err[0]
+    data = ["--data", str(tiny_store / "data")]
+    assert main([*args, *data, "--policy-features", str(learned)]) == 2
+    err = capsys.readouterr().err
+    assert "policy_features: expected a feature cache of" in err
+    assert "encoder 'navworld', found " in err and "encoded by 'navworld_learned'" in err
+    assert (cache / "cache.json").read_bytes() == before
+    assert not (tmp_path / "e").exists()
+
+
 @pytest.mark.parametrize(
     "command, expected",
     [
@@ -292,3 +329,53 @@ def test_no_command_writes_over_another_commands_folder(
     assert f"holds the output of another command ({owner} in its config.json)" in err
     assert sorted(p.name for p in out.iterdir()) == before
     assert json.loads((out / "config.json").read_text()) == {owner: {"seed": 0}}
+
+
+def _listing(folder) -> dict:
+    return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*")}
+
+
+def test_generated_and_imported_episodes_never_share_a_store(tiny_store, tmp_path, capsys):
+    """A NavWorld store (a main-job run's data/ has no config.json) takes no imported
+    episodes, an imported store no generated ones, and a NavWorld store of other settings
+    names only the settings that differ: exit 2 before any work, the store untouched."""
+    from tests.data.datahelpers import write_plain_gnm
+
+    generated = tmp_path / "run_data"  # as a main job leaves its data/: no config.json
+    shutil.copytree(tiny_store / "data", generated)
+    (generated / "config.json").unlink()
+    gnm = write_plain_gnm(tmp_path / "gnm", trajectories=2, length=12, size=(32, 40))
+    imported = tmp_path / "imported"
+    assert main(["data", "import", "--format", "gnm", str(gnm), "--out", str(imported)]) == 0
+    capsys.readouterr()
+    before = {f: _listing(f) for f in (generated, imported)}
+    assert main(["data", "import", "--format", "gnm", str(gnm), "--out", str(generated)]) == 2
+    assert "holds a generated NavWorld store" in capsys.readouterr().err
+    generate = ["navworld", "generate", "--episodes", "2", "--resolution", "32"]
+    assert main([*generate, "--out", str(imported), "--no-progress"]) == 2
+    assert "holds an episode store that NavWorld did not generate" in capsys.readouterr().err
+    assert main([*generate, "--seed", "3", "--out", str(generated), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "(seed: saved=0 asked=3)" in err[0], err
+    assert {f: _listing(f) for f in (generated, imported)} == before
+
+
+def test_encode_refuses_a_cache_of_another_store_or_encoder_before_loading_one(
+    tiny_store, tmp_path, capsys
+):
+    cache = tmp_path / "features"  # as a main job leaves its features/: no config.json
+    shutil.copytree(tiny_store / "f", cache)
+    (cache / "config.json").unlink()
+    other = tmp_path / "other"
+    generate = ["navworld", "generate", "--out", str(other), "--episodes", "3", "--seed", "1"]
+    assert main([*generate, "--resolution", "32", "--workers", "1", "--no-progress"]) == 0
+    before = _listing(cache)
+    for data, encoder, expected in (
+        (other, "navworld", "episode_ids differs from this run (2 episodes vs 3)"),
+        (tiny_store / "data", "navworld_learned", "encoder name differs"),
+    ):
+        args = ["encode", "--data", str(data), "--out", str(cache), "--encoder", encoder]
+        assert main(args) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and expected in err[0], err
+    assert _listing(cache) == before  # no run.log either
