@@ -41,6 +41,7 @@ import torch
 from tensordict import TensorDict
 
 from pijepa_trl import keys
+from pijepa_trl.configuration import check_output_file
 from pijepa_trl.evaluation.closed_loop import run_closed_loop
 from pijepa_trl.evaluation.jobs import CLOSED_LOOP_ROUND, EvaluationContext
 from pijepa_trl.evaluation.methods import DEFAULT_MPPI, build_methods
@@ -307,6 +308,16 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out)
     if a.tasks < 1 or a.threads < 1 or min(a.samples) < 1:
         p.error("--tasks, --threads and --samples: expected positive values")
+    if a.dataset_seed < 0:
+        p.error(f"--dataset-seed: expected a generator seed >= 0, found {a.dataset_seed}")
+    for name in ("samples", "behaviours", "pijepa", "default_mppi"):
+        values = list(getattr(a, name) or ())
+        if len(set(values)) != len(values):  # the same rows twice, computed twice
+            p.error(f"--{name.replace('_', '-')}: expected distinct values, found {values}")
+    try:
+        check_output_file(a.json, "--json")
+    except ValueError as e:
+        p.error(str(e))
     if a.closed_loop_mppi is not None and not isinstance(a.closed_loop_mppi, dict):
         p.error(f"--closed-loop-mppi: expected a JSON object, found {a.closed_loop_mppi!r}")
     if not (out / "summary.json").is_file():

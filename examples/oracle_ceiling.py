@@ -34,6 +34,7 @@ import torch
 from tensordict import TensorDict
 
 from pijepa_trl import keys
+from pijepa_trl.configuration import check_output_file
 from pijepa_trl.evaluation.jobs import EvaluationContext
 from pijepa_trl.evaluation.open_loop import plan_to_poses
 from pijepa_trl.evaluation.pipeline import PlanCastConfig, setup_of
@@ -238,6 +239,10 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--{name}: expected >= 1, found {getattr(a, name)}")
     if len(set(a.seeds)) != len(a.seeds):
         p.error(f"--seeds: expected distinct seeds, found {a.seeds}")
+    try:
+        check_output_file(a.json, "--json")
+    except ValueError as e:
+        p.error(str(e))
     torch.set_num_threads(a.threads)
     mppi = {}
     for item in a.mppi:

@@ -310,6 +310,17 @@ def check_writable(folder: str | Path, name: str = "out") -> None:
         ) from None
 
 
+def check_output_file(path: str | Path | None, name: str) -> None:
+    """Raise ``ValueError`` (one line) unless ``path`` can be written as a file: not a folder,
+    in a folder that can be created and written (None: nothing asked, nothing to check).
+    Checked before a long job, so its result is never lost at the end to a bad path."""
+    if path is None:
+        return
+    if Path(path).is_dir():
+        raise ValueError(f"{name}: expected a file path, found the folder {str(path)!r}")
+    check_writable(Path(path).parent, name)
+
+
 # --------------------------------------------------------------------------- saved configs
 
 
@@ -481,6 +492,7 @@ __all__ = [
     "add_arguments",
     "check_device",
     "check_folder_owner",
+    "check_output_file",
     "check_reuse",
     "check_writable",
     "config_diff",

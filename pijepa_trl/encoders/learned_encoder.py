@@ -32,6 +32,10 @@ from pijepa_trl.io import atomic_torch_save
 SHIPPED_WEIGHTS = Path(__file__).with_name("weights") / "navworld_learned.pt"
 
 
+#: Attention heads of each token-mixing block (``LearnedEncoderConfig.mixing``).
+MIXING_HEADS = 4
+
+
 @dataclass
 class LearnedEncoderConfig:
     """Architecture of the embedded learned encoder."""
@@ -45,6 +49,10 @@ class LearnedEncoderConfig:
     pool: int = 1
     """Average-pooling factor before the token projection (2: an 8x8 map pooled to 4x4
     tokens, which anti-aliases them: a small move changes them smoothly)."""
+    mixing: int = 0
+    """Transformer blocks over the tokens after the projection (0: none, the shipped
+    encoder). The convolutions give each token about half the frame; a block lets every
+    token see all of it, so a token can describe the place rather than its cell."""
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(s) for s in self.image_size)
@@ -55,6 +63,10 @@ class LearnedEncoderConfig:
             raise ValueError(f"channels must be non-empty and positive, found {self.channels}")
         if self.dim < 1 or self.pool < 1:
             raise ValueError(f"dim and pool must be >= 1, found {self.dim}, {self.pool}")
+        if self.mixing < 0:
+            raise ValueError(f"mixing must be >= 0, found {self.mixing}")
+        if self.mixing and self.dim % MIXING_HEADS:
+            raise ValueError(f"dim must be a multiple of {MIXING_HEADS} to mix, found {self.dim}")
         stride = 2 ** len(self.channels) * self.pool
         if self.image_size[0] % stride or self.image_size[1] % stride:
             raise ValueError(
@@ -87,6 +99,21 @@ class LearnedConvBackbone(nn.Module):
             c_in = c_out
         self.convs = nn.ModuleList(convs)
         self.head = nn.Conv2d(c_in, config.dim, 1)
+        rows, cols = config.grid()
+        if config.mixing:  # a learned position per cell: the blocks alone do not know them
+            self.position = nn.Parameter(torch.zeros(1, rows * cols, config.dim))
+        self.mixers = nn.ModuleList(
+            nn.TransformerEncoderLayer(
+                config.dim,
+                MIXING_HEADS,
+                dim_feedforward=2 * config.dim,
+                dropout=0.0,
+                activation="gelu",
+                batch_first=True,
+                norm_first=True,
+            )
+            for _ in range(config.mixing)
+        )
 
     def tokens_shape(self, image_hw=None) -> tuple[int, int]:
         """(n, d): fixed by the grid and dim (inputs are resized to ``image_size``)."""
@@ -99,7 +126,12 @@ class LearnedConvBackbone(nn.Module):
         if self.config.pool > 1:
             x = F.avg_pool2d(x, self.config.pool)  # (B, C, rows, cols)
         x = self.head(x)  # (B, dim, rows, cols): a 1x1 conv commutes with the pooling
-        return x.flatten(2).transpose(1, 2)  # (B, rows * cols, dim)
+        x = x.flatten(2).transpose(1, 2)  # (B, rows * cols, dim)
+        if self.mixers:
+            x = x + self.position
+            for block in self.mixers:
+                x = block(x)  # every token attends to every cell
+        return x
 
 
 def save_backbone(path: str | Path, backbone: LearnedConvBackbone, metadata: dict) -> None:

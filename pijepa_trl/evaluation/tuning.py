@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pijepa_trl.configuration import check_output_file
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache, encode_store
 from pijepa_trl.evaluation.config import PlanCastConfig
@@ -77,6 +78,12 @@ def check_tuning_run(parser: argparse.ArgumentParser, args: argparse.Namespace) 
         parser.error(f"{out}: expected a finished plan_cast run (config.json), found none")
     if args.episodes < 2:
         parser.error(f"--episodes: expected >= 2, found {args.episodes}")
+    if args.tuning_seed < 0:
+        parser.error(f"--tuning-seed: expected a generator seed >= 0, found {args.tuning_seed}")
+    try:
+        check_output_file(getattr(args, "json", None), "--json")
+    except ValueError as e:
+        parser.error(str(e))
     return out
 
 

@@ -93,6 +93,30 @@ def test_train_save_load_and_deterministic(navworld_store, tmp_path):
     assert len(enc.spec.options["weights_sha256"]) == 64  # caches notice other weights
 
 
+def test_token_mixing_lets_every_token_see_the_whole_frame(navworld_store, tmp_path):
+    """With ``mixing`` a change in one corner of the frame reaches every token (without it,
+    the far corner's token stays put: its receptive field is about half the frame)."""
+    torch.manual_seed(0)
+    frames = torch.rand(1, 3, 64, 64)
+    moved = frames.clone()
+    moved[..., :8, :8] = 1.0  # the top-left corner
+    for mixing, far_moves in ((0, False), (1, True)):
+        net = LearnedConvBackbone(config=LearnedEncoderConfig(dim=8, mixing=mixing)).eval()
+        with torch.no_grad():
+            change = (net(moved) - net(frames)).abs().amax(-1)[0]  # (16,) per token
+        assert bool(change[-1] > 1e-6) is far_moves, (mixing, change)
+    with pytest.raises(ValueError, match="multiple of 4"):
+        LearnedEncoderConfig(dim=6, mixing=1)
+    cfg = EncoderTrainingConfig(steps=2, episodes_per_batch=4)
+    arch = LearnedEncoderConfig(channels=(8, 8, 8, 8), dim=8, mixing=1)
+    train_encoder(
+        navworld_store, tmp_path / "m.pt", config=cfg, encoder_config=arch, progress=False
+    )
+    net, _ = load_backbone(tmp_path / "m.pt")
+    assert net.config.mixing == 1 and len(net.mixers) == 1
+    assert load_backbone(SHIPPED_WEIGHTS)[0].config.mixing == 0  # saved before the option
+
+
 def test_weights_file_that_is_not_plain_data_is_refused(tmp_path):
     path = tmp_path / "bad.pt"
     torch.save({"format": "x", "obj": object}, path)

@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -70,3 +71,23 @@ def test_rows_that_cannot_gate_their_exploring_candidates_are_refused_up_front()
     check(args(samples=[1], closed_loop_mppi={"keep_previous_plan": True}), gated)  # no gate
     with pytest.raises(ValueError, match="--default-mppi: Default MPPI has no policy samples"):
         check(args(default_mppi=("world model",)), Budget(default_mppi={}))
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--samples", "4", "4"], "--samples: expected distinct values, found [4, 4]"),
+        (["--behaviours", "stop", "stop"], "--behaviours: expected distinct values"),
+        (["--dataset-seed", "-3"], "--dataset-seed: expected a generator seed >= 0, found -3"),
+        (["--json", "{out}"], "--json: expected a file path, found the folder"),
+        (["--tasks", "0"], "expected positive values"),
+    ],
+)
+def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys, args, message):
+    """Checked before the run is even read: a duplicate would compute its rows twice, a
+    folder given as --json would lose the whole table at the end."""
+    with pytest.raises(SystemExit) as stop:
+        _example().main(["--out", str(tmp_path), *[a.format(out=tmp_path) for a in args]])
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

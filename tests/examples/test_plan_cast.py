@@ -274,6 +274,7 @@ def test_oracle_ceiling_checks_its_arguments_against_the_run(smoke_run):
     for flags, expected in (
         (["--windows", "0"], "--windows: expected >= 1, found 0"),
         (["--mppi", "num_samples=-1"], "PiJEPA's open loop (mppi): num_samples"),
+        (["--json", str(out)], "--json: expected a file path, found the folder"),
     ):
         run = subprocess.run(
             [sys.executable, script, "--out", str(out), *flags],

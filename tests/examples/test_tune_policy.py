@@ -18,12 +18,14 @@ def _example():
         (["--policy", "no-equals-sign"], "expected NAME=PATH, found 'no-equals-sign'"),
         (["--episodes", "1"], "--episodes: expected >= 2, found 1"),
         (["--variance", "fixed"], "invalid choice: 'fixed'"),
+        (["--tuning-seed", "-3"], "--tuning-seed: expected a generator seed >= 0, found -3"),
+        (["--json", "{out}"], "--json: expected a file path, found the folder"),
     ],
 )
 def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys, args, message):
     (tmp_path / "config.json").write_text("{}")
     with pytest.raises(SystemExit) as stop:
-        _example().main(["--out", str(tmp_path), *args])
+        _example().main(["--out", str(tmp_path), *[a.format(out=tmp_path) for a in args]])
     assert stop.value.code == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "tuning").exists()
