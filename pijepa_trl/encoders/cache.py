@@ -218,8 +218,8 @@ class FeatureCache:
         return out
 
     def misalignment(self, store: EpisodeStore) -> str | None:
-        """How the cache differs from ``store`` (None: the same episodes, in order, each
-        encoded one from its current content). Episodes not yet encoded do not count."""
+        """How the cache differs from ``store`` (None: the same episodes, in order, each one
+        encoded from its current content). Episodes not yet encoded do not count."""
         ids = store.episode_ids()
         if ids != self.episode_ids:
             extra = sorted(set(ids) - set(self.episode_ids))[:5]
@@ -438,7 +438,9 @@ def _check_cache_key(out: Path, key: str, found, wanted) -> None:
     )
 
 
-def check_cache_folder(out: str | os.PathLike, store: EpisodeStore, *, encoder: str, dtype: str):
+def check_cache_folder(
+    out: str | os.PathLike, store: EpisodeStore, *, encoder: str, dtype: str
+) -> None:
     """What :func:`encode_store` refuses in an existing cache, checked before an encoder is
     loaded (a command's argument check): another store's episodes, encoder name or dtype.
     The encoder's full spec and probe are compared when encoding starts."""
