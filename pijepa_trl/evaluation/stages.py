@@ -22,7 +22,7 @@ from pijepa_trl.configuration import ReuseRefused, check_reuse
 from pijepa_trl.data.cast import import_cast
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import import_gnm
-from pijepa_trl.data.windows import fit_action_normalizer
+from pijepa_trl.data.windows import WindowSampler, fit_action_normalizer
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache, encode_store
 from pijepa_trl.evaluation.config import PlanCastConfig
@@ -222,11 +222,30 @@ def check_run_folder(config: PlanCastConfig, layout: RunLayout) -> None:
     """
     if config.data_format == "navworld":
         check_generated(layout.store, navworld_generator(config))
+    if config.data_format == "store":  # imports are checked once imported
+        check_store_windows(config, EpisodeStore(layout.store))
     training_done(layout.policy_dir, POLICY, config.policy)
     if (layout.features(config.encoder_name) / "cache.json").is_file():
         training_done(
             layout.world_model_dir, WORLD_MODEL, resolved_world_model_config(config, layout)
         )
+
+
+def check_store_windows(config: PlanCastConfig, store: EpisodeStore) -> None:
+    """``ValueError`` unless ``store`` holds windows as long as the stages read: the world
+    model trains on train windows of w + rollout steps frames, the open loop plans on val
+    windows of w + H. Checked before any work: episodes too short for them would otherwise
+    fail the training only after every frame was encoded."""
+    w = config.world_model.predictor.window
+    needs = (
+        ("train", config.world_model.loss.rollout_steps, "the world model's training"),
+        ("val", config.budget.mppi_config().horizon, "the open-loop evaluation"),
+    )
+    for split, horizon, reader in needs:
+        try:
+            WindowSampler(store, split=split, context=w, horizon=horizon)
+        except ValueError as e:
+            raise ValueError(f"data: {reader} reads windows of {w + horizon} frames: {e}") from None
 
 
 def train_stages(config: PlanCastConfig, layout: RunLayout) -> None:

@@ -379,3 +379,21 @@ def test_encode_refuses_a_cache_of_another_store_or_encoder_before_loading_one(
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and expected in err[0], err
     assert _listing(cache) == before  # no run.log either
+
+
+def test_plan_refuses_a_store_too_short_for_its_windows_before_encoding(tmp_path, capsys):
+    """Episodes shorter than the windows the stages read used to fail the world model's
+    training after every frame was encoded; now exit 2 before any work."""
+    from tests.data.datahelpers import write_plain_gnm
+
+    gnm = write_plain_gnm(tmp_path / "gnm", trajectories=4, length=7, size=(32, 40))
+    store = tmp_path / "store"
+    args = ["data", "import", "--format", "gnm", str(gnm), "--out", str(store)]
+    assert main([*args, "--min-length", "2", "--no-progress"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "run"
+    assert main(["plan", "--smoke", "--data", str(store), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the world model's training reads windows of 11 frames" in err[0]
+    assert "the longest 7 steps" in err[0]
+    assert not (out / "features").exists()
