@@ -18,6 +18,7 @@ from pijepa_trl.configuration import POSITIONAL, RUNTIME, check_device, from_dic
 from pijepa_trl.data.cast import CastConfig
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import GNMConfig
+from pijepa_trl.data.windows import WindowSampler
 from pijepa_trl.encoders import available_encoders, check_weights
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
@@ -32,7 +33,11 @@ from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.policy.diffusion import Variance, check_guidance_weight, check_variance
 from pijepa_trl.policy.train import PolicyTrainingConfig
 from pijepa_trl.training import TrainerConfig
-from pijepa_trl.training.checkpoint import check_checkpoint, checkpoint_encoder_spec
+from pijepa_trl.training.checkpoint import (
+    check_checkpoint,
+    checkpoint_encoder_spec,
+    checkpoint_model_config,
+)
 from pijepa_trl.world_model.config import PredictorConfig
 from pijepa_trl.world_model.env import PLAN_COSTS, PlanCost
 from pijepa_trl.world_model.train import WorldModelTrainingConfig
@@ -500,9 +505,26 @@ class EvaluateConfig:
                     f"{name}: expected a feature cache folder (with cache.json), found {value!r}"
                 )
         self._check_given_features()
+        self._check_windows()
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads: expected none or >= 1, found {self.threads}")
         check_device(self.device)
+
+    def _check_windows(self) -> None:
+        """The open loop plans on ``data``'s val windows of w + H frames (w: the world
+        model's context): a store without one would fail only after it was encoded."""
+        if not (Path(self.data) / "store.json").is_file():
+            return  # EpisodeStore's own error, where the data is first read
+        w = checkpoint_model_config(self.world_model).get("window")
+        if not isinstance(w, int):
+            return
+        horizon = self.budget.mppi_config().horizon
+        try:
+            WindowSampler(EpisodeStore(self.data), split="val", context=w, horizon=horizon)
+        except ValueError as e:
+            raise ValueError(
+                f"data: the open-loop evaluation reads windows of {w + horizon} frames: {e}"
+            ) from None
 
     def _check_given_features(self) -> None:
         """A given feature cache is an input: it must be ``data``'s. Evaluating would

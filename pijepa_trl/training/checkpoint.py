@@ -145,6 +145,14 @@ def check_checkpoint(path: str | os.PathLike, expected_kind: str) -> Path:
     return path
 
 
+def checkpoint_model_config(path: str | os.PathLike) -> dict:
+    """The ``model_config`` a checkpoint was saved with, read without loading its tensors."""
+    config = safe_torch_load(_checkpoint_file(path), map_location="cpu", mmap=True).get(
+        "model_config"
+    )
+    return config if isinstance(config, dict) else {}
+
+
 def checkpoint_encoder_spec(path: str | os.PathLike) -> dict:
     """``{"name", "weights", "options"}`` of the image encoder a world model or policy
     checkpoint was trained on (stored in its extras), read without loading its tensors."""

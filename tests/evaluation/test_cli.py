@@ -381,7 +381,9 @@ def test_encode_refuses_a_cache_of_another_store_or_encoder_before_loading_one(
     assert _listing(cache) == before  # no run.log either
 
 
-def test_plan_refuses_a_store_too_short_for_its_windows_before_encoding(tmp_path, capsys):
+def test_plan_and_evaluate_refuse_a_store_too_short_for_their_windows_before_encoding(
+    tmp_path, capsys
+):
     """Episodes shorter than the windows the stages read used to fail the world model's
     training after every frame was encoded; now exit 2 before any work."""
     from tests.data.datahelpers import write_plain_gnm
@@ -397,3 +399,15 @@ def test_plan_refuses_a_store_too_short_for_its_windows_before_encoding(tmp_path
     assert len(err) == 1 and "the world model's training reads windows of 11 frames" in err[0]
     assert "the longest 7 steps" in err[0]
     assert not (out / "features").exists()
+    from pijepa_trl.training.checkpoint import save_checkpoint
+
+    args = ["evaluate", "--data", str(store), "--out", str(tmp_path / "e")]
+    for kind in ("world_model", "policy"):
+        (tmp_path / kind).mkdir()
+        state = {"kind": kind, "model_config": {"window": 3}}
+        save_checkpoint(tmp_path / kind / "checkpoint.pt", state)
+        args += [f"--{kind.replace('_', '-')}", str(tmp_path / kind)]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the open-loop evaluation reads windows of 11 frames" in err[0]
+    assert "in split 'val'" in err[0] and not (tmp_path / "e").exists()
