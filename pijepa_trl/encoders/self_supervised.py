@@ -179,10 +179,12 @@ class _TrainFrames:
         store,
         split: str = "train",
         *,
+        image_size: tuple[int, int] | None = None,
         exploration: int = 0,
         length: int = 20,
         rng: np.random.Generator | None = None,
     ) -> None:
+        self.image_size = None if image_size is None else tuple(image_size)
         self.frames, self.episode, self.time, self.group = [], [], [], []
         self.spans: list[tuple[int, int]] = []
         groups: dict = {}  # group name -> id
@@ -214,11 +216,22 @@ class _TrainFrames:
 
     def _add(self, frames: np.ndarray, times: np.ndarray, group: int) -> None:
         start = self.spans[-1][1] if self.spans else 0
-        self.frames.append(frames)
+        self.frames.append(self._sized(frames))
         self.episode.append(np.full(len(times), len(self.spans)))
         self.time.append(np.asarray(times))
         self.group.append(np.full(len(times), group))
         self.spans.append((start, start + len(times)))
+
+    def _sized(self, frames: np.ndarray) -> np.ndarray:
+        """(T, H, W, 3) uint8 frames at ``image_size`` (as :func:`_preprocess` resizes them),
+        so that episodes of several image sizes (stores of several datasets) fit one array."""
+        if self.image_size is None or tuple(frames.shape[1:3]) == self.image_size:
+            return frames
+        x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
+        x = F.interpolate(
+            x, size=self.image_size, mode="bilinear", antialias=True, align_corners=False
+        )
+        return x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
 
     def batch(self, episodes: int, generator: torch.Generator) -> torch.Tensor:
         pick = torch.randperm(len(self.spans), generator=generator)[:episodes]
@@ -278,6 +291,7 @@ def train_encoder(
     gen = torch.Generator().manual_seed(config.seed)
     data = _TrainFrames(
         store,
+        image_size=encoder_config.image_size,
         exploration=config.exploration,
         length=config.exploration_length,
         rng=np.random.default_rng(config.seed),

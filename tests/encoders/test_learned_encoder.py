@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.learned_encoder import (
     SHIPPED_WEIGHTS,
@@ -115,6 +116,26 @@ def test_token_mixing_lets_every_token_see_the_whole_frame(navworld_store, tmp_p
     net, _ = load_backbone(tmp_path / "m.pt")
     assert net.config.mixing == 1 and len(net.mixers) == 1
     assert load_backbone(SHIPPED_WEIGHTS)[0].config.mixing == 0  # saved before the option
+
+
+def test_a_store_of_several_image_sizes_trains(tmp_path):
+    """Datasets of other resolutions share a store (their frames are resized when encoded);
+    training used to fail concatenating them."""
+    from pijepa_trl.data.episodes import Episode, write_episode
+    from pijepa_trl.encoders.self_supervised import _TrainFrames
+
+    rng = np.random.default_rng(0)
+    for i, side in enumerate((64, 96, 128)):
+        frames = rng.integers(0, 256, (6, side, side, 3), dtype=np.uint8)
+        write_episode(tmp_path / "store", Episode(f"ep{i}", frames, np.zeros((6, 3)), ["stop"]))
+    data = _TrainFrames(EpisodeStore(tmp_path / "store"), image_size=(64, 64))
+    assert tuple(data.frames.shape) == (18, 64, 64, 3)
+    original = np.asarray(EpisodeStore(tmp_path / "store").pixels(0))
+    assert np.array_equal(data.frames[:6].numpy(), original)  # the right size: untouched
+    cfg = EncoderTrainingConfig(steps=2, episodes_per_batch=3)
+    arch = LearnedEncoderConfig(channels=(8, 8, 8, 8), dim=8)
+    out = train_encoder(tmp_path / "store", tmp_path / "e.pt", config=cfg, encoder_config=arch)
+    assert np.isfinite(out["loss"]) and out["frames"] == 18
 
 
 def test_weights_file_that_is_not_plain_data_is_refused(tmp_path):
