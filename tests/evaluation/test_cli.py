@@ -72,6 +72,19 @@ def test_cuda_without_cuda_and_unwritable_out_say_so_in_one_line(tmp_path, capsy
     assert len(err) == 1 and "out: expected a writable folder" in err[0]
 
 
+def fake_checkpoints(folder, **state) -> dict[str, str]:
+    """A world-model and a policy checkpoint holding ``state`` (no weights):
+    ``{kind: its folder}``, for the checks that read no tensors."""
+    from pijepa_trl.training.checkpoint import save_checkpoint
+
+    out = {}
+    for kind in ("world_model", "policy"):
+        (folder / kind).mkdir()
+        save_checkpoint(folder / kind / "checkpoint.pt", {"kind": kind, **state})
+        out[kind] = str(folder / kind)
+    return out
+
+
 def test_evaluate_checks_its_paths(tmp_path, capsys):
     assert main(["evaluate", "--out", str(tmp_path / "e")]) == 2
     assert "world_model: expected a path" in capsys.readouterr().err
@@ -79,11 +92,7 @@ def test_evaluate_checks_its_paths(tmp_path, capsys):
 
 def test_evaluate_checks_what_each_checkpoint_holds(tmp_path, capsys):
     """Swapped checkpoints, a file that is not one, a folder without one: exit 2, nothing done."""
-    from pijepa_trl.training.checkpoint import save_checkpoint
-
-    for kind in ("world_model", "policy"):
-        (tmp_path / kind).mkdir()
-        save_checkpoint(tmp_path / kind / "checkpoint.pt", {"kind": kind, "step": 1})
+    fake_checkpoints(tmp_path, step=1)
     (tmp_path / "junk.pt").write_text("not a checkpoint")
     data = tmp_path / "data"
     data.mkdir()
@@ -180,7 +189,6 @@ def test_evaluate_refuses_a_given_feature_cache_of_another_store_or_encoder(
     frames) or of another encoder is refused before any work and left as it was
     (evaluating used to encode --data's frames into it, over the other store's latents)."""
     from pijepa_trl.encoders.cache import FeatureCache
-    from pijepa_trl.training.checkpoint import save_checkpoint
 
     cache = tiny_store / "f"
     other = tmp_path / "other"
@@ -189,12 +197,9 @@ def test_evaluate_refuses_a_given_feature_cache_of_another_store_or_encoder(
     learned = tmp_path / "learned_features"  # the tiny store's own cache has random features
     encode = ["encode", "--data", str(tiny_store / "data"), "--encoder", "navworld_learned"]
     assert main([*encode, "--out", str(learned), "--no-progress"]) == 0
-    extras = {"image_encoder": FeatureCache(cache).encoder}
-    for kind in ("world_model", "policy"):
-        (tmp_path / kind).mkdir()
-        save_checkpoint(tmp_path / kind / "checkpoint.pt", {"kind": kind, "extras": extras})
-    args = ["evaluate", "--world-model", str(tmp_path / "world_model")]
-    args += ["--policy", str(tmp_path / "policy"), "--out", str(tmp_path / "e")]
+    models = fake_checkpoints(tmp_path, extras={"image_encoder": FeatureCache(cache).encoder})
+    args = ["evaluate", "--world-model", models["world_model"], "--policy", models["policy"]]
+    args += ["--out", str(tmp_path / "e")]
     before = (cache / "cache.json").read_bytes()
     assert main([*args, "--data", str(other), "--features", str(cache)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -317,12 +322,9 @@ def test_no_command_writes_over_another_commands_folder(
     paths = {"W": str(out), "D": str(tiny_store / "data"), "F": str(tiny_store / "f")}
     args = [paths.get(a, a) for a in command] + ["--out", str(out)]
     if command[0] == "evaluate":
-        from pijepa_trl.training.checkpoint import save_checkpoint
-
+        models = fake_checkpoints(tmp_path, step=1)
         for kind, flag in (("world_model", "--world-model"), ("policy", "--policy")):
-            (tmp_path / kind).mkdir()
-            save_checkpoint(tmp_path / kind / "checkpoint.pt", {"kind": kind, "step": 1})
-            args[args.index(flag) + 1] = str(tmp_path / kind)
+            args[args.index(flag) + 1] = models[kind]
     before = sorted(p.name for p in out.iterdir())
     assert main(args) == 2
     err = capsys.readouterr().err
@@ -363,6 +365,8 @@ def test_generated_and_imported_episodes_never_share_a_store(tiny_store, tmp_pat
 def test_encode_refuses_a_cache_of_another_store_or_encoder_before_loading_one(
     tiny_store, tmp_path, capsys
 ):
+    """A main job's feature cache (no config.json) is checked against the store and the
+    encoder asked before an encoder is loaded: exit 2, the cache untouched (no run.log)."""
     cache = tmp_path / "features"  # as a main job leaves its features/: no config.json
     shutil.copytree(tiny_store / "f", cache)
     (cache / "config.json").unlink()
@@ -399,14 +403,9 @@ def test_plan_and_evaluate_refuse_a_store_too_short_for_their_windows_before_enc
     assert len(err) == 1 and "the world model's training reads windows of 11 frames" in err[0]
     assert "the longest 7 steps" in err[0]
     assert not (out / "features").exists()
-    from pijepa_trl.training.checkpoint import save_checkpoint
-
+    models = fake_checkpoints(tmp_path, model_config={"window": 3})
     args = ["evaluate", "--data", str(store), "--out", str(tmp_path / "e")]
-    for kind in ("world_model", "policy"):
-        (tmp_path / kind).mkdir()
-        state = {"kind": kind, "model_config": {"window": 3}}
-        save_checkpoint(tmp_path / kind / "checkpoint.pt", state)
-        args += [f"--{kind.replace('_', '-')}", str(tmp_path / kind)]
+    args += ["--world-model", models["world_model"], "--policy", models["policy"]]
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "the open-loop evaluation reads windows of 11 frames" in err[0]
