@@ -11,6 +11,7 @@ differ). The two trainings are :class:`~pijepa_trl.evaluation.graph.Task` object
 
 from __future__ import annotations
 
+import json
 import os
 from contextlib import contextmanager
 from pathlib import Path
@@ -224,11 +225,63 @@ def check_run_folder(config: PlanCastConfig, layout: RunLayout) -> None:
         check_generated(layout.store, navworld_generator(config))
     if config.data_format == "store":  # imports are checked once imported
         check_store_windows(config, EpisodeStore(layout.store))
+    check_run_data(config, layout)
     training_done(layout.policy_dir, POLICY, config.policy)
     if (layout.features(config.encoder_name) / "cache.json").is_file():
         training_done(
             layout.world_model_dir, WORLD_MODEL, resolved_world_model_config(config, layout)
         )
+
+
+def _saved_source(layout: RunLayout) -> tuple[str, str | None] | None:
+    """(format, data) of the run the folder holds (None: no saved main-job config)."""
+    try:
+        saved = json.loads(layout.config.read_text()).get("plan")
+    except (OSError, ValueError, AttributeError):
+        return None
+    if not isinstance(saved, dict):
+        return None
+    data = saved.get("data")
+    return saved.get("format") or ("navworld" if data is None else "store"), data
+
+
+def check_run_data(config: PlanCastConfig, layout: RunLayout) -> None:
+    """Raise :class:`~pijepa_trl.configuration.ReuseRefused` when the folder's trainings were
+    made from other data than ``config``'s. Every stage checks its own settings, none the
+    data: the run's features would be encoded again from the new store, its models (trained
+    on the old one) kept, and its results written over with an evaluation of the two mixed.
+
+    Another format, or another CAST / GNM source folder, is other data. An episode store is
+    compared by content (the run's feature caches against its episodes), so a store that
+    moved is still the same one.
+    """
+    trained = [
+        d for d in (layout.world_model_dir, layout.policy_dir) if (d / "checkpoint.pt").is_file()
+    ]
+    if not trained:
+        return  # nothing made from the data yet: its features are encoded again if needed
+    refuse = f"; use another output folder, or delete {layout.root} to run it again on this data"
+    saved = _saved_source(layout)
+    if saved is not None and saved[0] != config.data_format:
+        raise ReuseRefused(
+            f"out: {layout.root} holds a run made from {saved[0]} data "
+            f"({saved[1] or 'generated'}), not {config.data_format}{refuse}"
+        )
+    imported = config.data_format in ("cast", "gnm") and saved is not None and saved[1]
+    if imported and Path(saved[1]).resolve() != Path(config.data).resolve():
+        raise ReuseRefused(f"out: {layout.root} holds a run made from {saved[1]}{refuse}")
+    if config.data_format != "store":
+        return  # a generated store: check_generated compares its settings
+    store = EpisodeStore(layout.store)
+    for name in dict.fromkeys((config.encoder_name, config.policy_encoder_name)):
+        folder = layout.features(name)
+        if (folder / "cache.json").is_file():
+            problem = FeatureCache(folder).misalignment(store)
+            if problem is not None:
+                raise ReuseRefused(
+                    f"out: {layout.root} holds a run trained on another store than "
+                    f"{config.data} (its feature cache {folder}: {problem}){refuse}"
+                )
 
 
 def check_store_windows(config: PlanCastConfig, store: EpisodeStore) -> None:

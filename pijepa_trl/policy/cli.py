@@ -18,7 +18,7 @@ import torch
 from pijepa_trl.configuration import add_arguments, check_reuse, from_namespace
 from pijepa_trl.policy.train import CHECKPOINT_KIND, PolicyTrainingConfig, train_policy
 from pijepa_trl.training.distributed import process_rank, shutdown_distributed
-from pijepa_trl.training.inputs import TrainingInputs
+from pijepa_trl.training.inputs import TrainingInputs, check_same_inputs
 
 
 def register(subparsers) -> None:
@@ -46,6 +46,7 @@ def _build(args: argparse.Namespace):
     )
     # a folder of other settings or of another command: refused with the arguments
     check_reuse(inputs.out, {CHECKPOINT_KIND: config}, what="the training")
+    check_same_inputs(inputs.out, features)
     return store, features, config, inputs.threads
 
 

@@ -36,6 +36,7 @@ from pijepa_trl.policy.loss import DiffusionPolicyLoss
 from pijepa_trl.policy.model import OctoPolicy, OctoPolicyConfig
 from pijepa_trl.policy.module import OctoPolicyModule
 from pijepa_trl.training import Trainer, TrainerConfig, fit_in_run_folder, load_checkpoint
+from pijepa_trl.training.inputs import inputs_digest
 
 PRESETS = ("embedded", "octo-small")
 #: ``kind`` of policy checkpoints.
@@ -267,6 +268,7 @@ def train_policy(
         "normalizer": normalizer.state_dict(),
         "text_encoder": text_encoder.spec() if hasattr(text_encoder, "spec") else None,
         "image_encoder": getattr(cache, "encoder", None),
+        "inputs_digest": inputs_digest(cache),
         "config": to_dict(config),
         "mean_forward_step": mean_forward_step(store, "train"),
         "windows": {k: int(len(v)) for k, v in sampler.pools.items()},

@@ -7,11 +7,15 @@ the training settings themselves come from the training config.
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
-from pijepa_trl.configuration import check_writable
+from pijepa_trl.configuration import ReuseRefused, check_writable
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders.cache import FeatureCache
+from pijepa_trl.training.checkpoint import safe_torch_load
 
 
 @dataclass(kw_only=True)
@@ -39,4 +43,32 @@ class TrainingInputs:
         return store, features
 
 
-__all__ = ["TrainingInputs"]
+def inputs_digest(features: FeatureCache) -> str | None:
+    """sha256 of what a training reads, wherever it lies: the episodes (ids and content
+    fingerprints, as the cache records them) and the encoder that made their latents
+    (None for latents that are not a feature cache's, which record none of it)."""
+    meta = getattr(features, "meta", None)
+    if not isinstance(meta, dict):
+        return None
+    content = {k: meta.get(k) for k in ("episode_ids", "fingerprints", "encoder", "dtype")}
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
+
+
+def check_same_inputs(out: str | Path, features: FeatureCache) -> None:
+    """Raise :class:`~pijepa_trl.configuration.ReuseRefused` when ``out`` holds a training
+    (finished or started) on other inputs than ``features``. Its settings alone match: a
+    finished one would be reported as trained on these, a started one resumed on them."""
+    path = Path(out) / "checkpoint.pt"
+    if not path.is_file():
+        return
+    saved = safe_torch_load(path, map_location="cpu", mmap=True).get("extras", {})
+    saved = saved.get("inputs_digest") if isinstance(saved, dict) else None
+    if saved is not None and saved != inputs_digest(features):  # None: trained before it
+        raise ReuseRefused(
+            f"the training in {out} was trained on other data (another store's episodes or "
+            f"another encoder's latents than {features.root}); use another output folder, or "
+            "delete that one to train again"
+        )
+
+
+__all__ = ["TrainingInputs", "check_same_inputs", "inputs_digest"]

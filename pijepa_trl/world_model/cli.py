@@ -18,7 +18,7 @@ import torch
 
 from pijepa_trl.configuration import add_arguments, check_reuse, from_namespace
 from pijepa_trl.training.distributed import process_rank, shutdown_distributed
-from pijepa_trl.training.inputs import TrainingInputs
+from pijepa_trl.training.inputs import TrainingInputs, check_same_inputs
 from pijepa_trl.world_model.train import (
     CHECKPOINT_KIND,
     WorldModelTrainingConfig,
@@ -65,6 +65,7 @@ def _build(args: argparse.Namespace):
     config = config.resolve(features)
     # a folder of other settings or of another command: refused with the arguments
     check_reuse(inputs.out, {CHECKPOINT_KIND: config}, what="the training")
+    check_same_inputs(inputs.out, features)
     return store, features, config, inputs.threads
 
 

@@ -16,6 +16,7 @@ from pijepa_trl.data.windows import eval_windows, fit_action_normalizer
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.training import Trainer, TrainerConfig, fit_in_run_folder, load_checkpoint
+from pijepa_trl.training.inputs import inputs_digest
 from pijepa_trl.world_model.config import PredictorConfig
 from pijepa_trl.world_model.data import LatentWindows
 from pijepa_trl.world_model.evaluate import rollout_errors, rollout_metrics
@@ -180,6 +181,7 @@ def train_world_model(
         "tokens_shape": list(features.tokens_shape),
         "data": str(Path(store.root).resolve()),
         "features": str(Path(features.root).resolve()),
+        "inputs_digest": inputs_digest(features),
         "config": to_dict(config),
         "train_windows": len(train),
         "val_windows": int(val_batch.batch_size[0]),

@@ -410,3 +410,65 @@ def test_plan_and_evaluate_refuse_a_store_too_short_for_their_windows_before_enc
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "the open-loop evaluation reads windows of 11 frames" in err[0]
     assert "in split 'val'" in err[0] and not (tmp_path / "e").exists()
+
+
+def test_a_run_folder_is_never_rerun_on_other_data(tiny_store, tmp_path, capsys):
+    """A run's trainings were made from its data: another format, or another store's
+    episodes (the same ids, other frames), is refused before any work (the job used to
+    encode the new store over the run's features, keep its models and write its results
+    over the run's); the same store at another path is the same run."""
+    from pijepa_trl.evaluation.pipeline import layout_of
+    from pijepa_trl.evaluation.stages import check_run_data
+
+    run = tmp_path / "run"
+    (run / "world_model").mkdir(parents=True)
+    (run / "world_model" / "checkpoint.pt").write_bytes(b"")  # a training exists
+    shutil.copytree(tiny_store / "f", run / "features" / "navworld")  # the store's own cache
+    store = tiny_store / "data"
+    (run / "config.json").write_text(json.dumps({"plan": {"data": str(store), "format": None}}))
+    moved = tmp_path / "moved"
+    shutil.copytree(store, moved)
+    other = tmp_path / "other"
+    generate = ["navworld", "generate", "--out", str(other), "--episodes", "2", "--seed", "1"]
+    assert main([*generate, "--resolution", "32", "--workers", "1", "--no-progress"]) == 0
+    capsys.readouterr()
+    before = _listing(run)
+    for data in (store, moved):  # the same store, where it was or moved: the same run
+        config = PlanCastConfig.smoke(out=str(run), encoder="navworld", data=str(data))
+        check_run_data(config, layout_of(config))
+    for flags, expected in (
+        ((), "holds a run made from store data"),
+        (("--data", str(other)), "holds a run trained on another store"),
+    ):
+        assert main(["plan", "--smoke", "--out", str(run), "--encoder", "navworld", *flags]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and expected in err[0], err
+    assert _listing(run) == before
+
+
+def test_a_training_folder_is_never_resumed_or_reported_on_other_data(tiny_store, tmp_path, capsys):
+    """train-wm / train-policy into a folder trained on another store (or another encoder's
+    latents) with the same settings: a finished training used to be reported as trained on
+    the new data, a started one resumed on it. Older checkpoints (no digest) pass."""
+    from pijepa_trl.encoders.cache import FeatureCache
+    from pijepa_trl.training.inputs import check_same_inputs, inputs_digest
+
+    other = tmp_path / "other"
+    generate = ["navworld", "generate", "--out", str(other), "--episodes", "2", "--seed", "1"]
+    assert main([*generate, "--resolution", "32", "--workers", "1", "--no-progress"]) == 0
+    encode = ["encode", "--data", str(other), "--out", str(tmp_path / "of"), "--no-progress"]
+    assert main(encode) == 0
+    capsys.readouterr()
+    ours, theirs = FeatureCache(tiny_store / "f"), FeatureCache(tmp_path / "of")
+    assert inputs_digest(ours) != inputs_digest(theirs)
+    models = fake_checkpoints(tmp_path, extras={"inputs_digest": inputs_digest(ours)})
+    for kind in ("world_model", "policy"):
+        check_same_inputs(models[kind], ours)
+        with pytest.raises(ReuseRefused, match="was trained on other data"):
+            check_same_inputs(models[kind], theirs)
+    (tmp_path / "old").mkdir()
+    fake_checkpoints(tmp_path / "old", extras={})
+    check_same_inputs(tmp_path / "old" / "world_model", theirs)
+    command = ["train-wm", "--data", str(other), "--features", str(tmp_path / "of")]
+    assert main([*command, "--out", models["world_model"]]) == 2
+    assert "was trained on other data" in capsys.readouterr().err
