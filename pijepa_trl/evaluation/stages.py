@@ -245,6 +245,15 @@ def _saved_source(layout: RunLayout) -> tuple[str, str | None] | None:
     return saved.get("format") or ("navworld" if data is None else "store"), data
 
 
+def _same_folder(saved: str, asked: str) -> bool:
+    """Whether a run's recorded source folder is ``asked`` (a relative path recorded from
+    another working folder cannot be told apart: it passes)."""
+    a, b = Path(saved), Path(asked)
+    if a.exists() and b.exists():
+        return os.path.samefile(a, b)
+    return a.resolve() == b.resolve() or not a.is_absolute()
+
+
 def check_run_data(config: PlanCastConfig, layout: RunLayout) -> None:
     """Raise :class:`~pijepa_trl.configuration.ReuseRefused` when the folder's trainings were
     made from other data than ``config``'s. Every stage checks its own settings, none the
@@ -268,7 +277,7 @@ def check_run_data(config: PlanCastConfig, layout: RunLayout) -> None:
             f"({saved[1] or 'generated'}), not {config.data_format}{refuse}"
         )
     imported = config.data_format in ("cast", "gnm") and saved is not None and saved[1]
-    if imported and Path(saved[1]).resolve() != Path(config.data).resolve():
+    if imported and not _same_folder(saved[1], config.data):
         raise ReuseRefused(f"out: {layout.root} holds a run made from {saved[1]}{refuse}")
     if config.data_format != "store":
         return  # a generated store: check_generated compares its settings

@@ -444,6 +444,17 @@ def test_a_run_folder_is_never_rerun_on_other_data(tiny_store, tmp_path, capsys)
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and expected in err[0], err
     assert _listing(run) == before
+    from tests.data.datahelpers import write_plain_gnm
+
+    gnm = [write_plain_gnm(tmp_path / f"gnm{i}", trajectories=2, length=12) for i in range(2)]
+    (run / "config.json").write_text(json.dumps({"plan": {"data": str(gnm[0]), "format": "gnm"}}))
+    for data, refused in ((gnm[0], False), (gnm[1], True)):
+        config = PlanCastConfig.smoke(out=str(run), data=str(data), format="gnm")
+        if refused:
+            with pytest.raises(ReuseRefused, match=f"holds a run made from {gnm[0]}"):
+                check_run_data(config, layout_of(config))
+        else:
+            check_run_data(config, layout_of(config))
 
 
 def test_a_training_folder_is_never_resumed_or_reported_on_other_data(tiny_store, tmp_path, capsys):
