@@ -511,3 +511,17 @@ def fit_action_normalizer(
         {"horizon": horizon, "windows": len(windows), "store": str(store.root), "sources": sources}
     )
     return norm
+
+
+def require_windows(
+    store: EpisodeStore, *, split: str, context: int, horizon: int, reader: str
+) -> None:
+    """``ValueError`` (``data: ...``) unless ``split`` of ``store`` holds a window of
+    ``context + horizon`` frames, naming ``reader``, the stage that reads them: a command
+    checks it before any work rather than fail once its store is encoded."""
+    try:
+        WindowSampler(store, split=split, context=context, horizon=horizon)
+    except ValueError as e:
+        raise ValueError(
+            f"data: {reader} reads windows of {context + horizon} frames: {e}"
+        ) from None

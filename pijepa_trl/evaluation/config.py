@@ -18,7 +18,7 @@ from pijepa_trl.configuration import POSITIONAL, RUNTIME, check_device, from_dic
 from pijepa_trl.data.cast import CastConfig
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import GNMConfig
-from pijepa_trl.data.windows import WindowSampler
+from pijepa_trl.data.windows import require_windows
 from pijepa_trl.encoders import available_encoders, check_weights
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
@@ -518,13 +518,13 @@ class EvaluateConfig:
         w = checkpoint_model_config(self.world_model).get("window")
         if not isinstance(w, int):
             return
-        horizon = self.budget.mppi_config().horizon
-        try:
-            WindowSampler(EpisodeStore(self.data), split="val", context=w, horizon=horizon)
-        except ValueError as e:
-            raise ValueError(
-                f"data: the open-loop evaluation reads windows of {w + horizon} frames: {e}"
-            ) from None
+        require_windows(
+            EpisodeStore(self.data),
+            split="val",
+            context=w,
+            horizon=self.budget.mppi_config().horizon,
+            reader="the open-loop evaluation",
+        )
 
     def _check_given_features(self) -> None:
         """A given feature cache is an input: it must be ``data``'s. Evaluating would

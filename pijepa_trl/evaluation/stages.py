@@ -23,7 +23,7 @@ from pijepa_trl.configuration import ReuseRefused, check_reuse
 from pijepa_trl.data.cast import import_cast
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import import_gnm
-from pijepa_trl.data.windows import WindowSampler, fit_action_normalizer
+from pijepa_trl.data.windows import fit_action_normalizer, require_windows
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache, encode_store
 from pijepa_trl.evaluation.config import PlanCastConfig
@@ -264,10 +264,7 @@ def check_run_data(config: PlanCastConfig, layout: RunLayout) -> None:
     compared by content (the run's feature caches against its episodes), so a store that
     moved is still the same one.
     """
-    trained = [
-        d for d in (layout.world_model_dir, layout.policy_dir) if (d / "checkpoint.pt").is_file()
-    ]
-    if not trained:
+    if not (layout.world_model_checkpoint.is_file() or layout.policy_checkpoint.is_file()):
         return  # nothing made from the data yet: its features are encoded again if needed
     refuse = f"; use another output folder, or delete {layout.root} to run it again on this data"
     saved = _saved_source(layout)
@@ -299,15 +296,20 @@ def check_store_windows(config: PlanCastConfig, store: EpisodeStore) -> None:
     windows of w + H. Checked before any work: episodes too short for them would otherwise
     fail the training only after every frame was encoded."""
     w = config.world_model.predictor.window
-    needs = (
-        ("train", config.world_model.loss.rollout_steps, "the world model's training"),
-        ("val", config.budget.mppi_config().horizon, "the open-loop evaluation"),
+    require_windows(
+        store,
+        split="train",
+        context=w,
+        horizon=config.world_model.loss.rollout_steps,
+        reader="the world model's training",
     )
-    for split, horizon, reader in needs:
-        try:
-            WindowSampler(store, split=split, context=w, horizon=horizon)
-        except ValueError as e:
-            raise ValueError(f"data: {reader} reads windows of {w + horizon} frames: {e}") from None
+    require_windows(
+        store,
+        split="val",
+        context=w,
+        horizon=config.budget.mppi_config().horizon,
+        reader="the open-loop evaluation",
+    )
 
 
 def train_stages(config: PlanCastConfig, layout: RunLayout) -> None:

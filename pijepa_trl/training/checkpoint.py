@@ -145,22 +145,33 @@ def check_checkpoint(path: str | os.PathLike, expected_kind: str) -> Path:
     return path
 
 
+def _header(path: str | os.PathLike) -> dict:
+    """A checkpoint's dict with its tensors left on disk (mmap): for its small entries."""
+    state = safe_torch_load(_checkpoint_file(path), map_location="cpu", mmap=True)
+    return state if isinstance(state, dict) else {}
+
+
 def checkpoint_model_config(path: str | os.PathLike) -> dict:
     """The ``model_config`` a checkpoint was saved with, read without loading its tensors."""
-    config = safe_torch_load(_checkpoint_file(path), map_location="cpu", mmap=True).get(
-        "model_config"
-    )
+    config = _header(path).get("model_config")
     return config if isinstance(config, dict) else {}
+
+
+def checkpoint_extras(path: str | os.PathLike) -> dict:
+    """The ``extras`` a checkpoint was saved with, read without loading its tensors."""
+    extras = _header(path).get("extras")
+    return extras if isinstance(extras, dict) else {}
 
 
 def checkpoint_encoder_spec(path: str | os.PathLike) -> dict:
     """``{"name", "weights", "options"}`` of the image encoder a world model or policy
     checkpoint was trained on (stored in its extras), read without loading its tensors."""
-    path = _checkpoint_file(path)
-    extras = safe_torch_load(path, map_location="cpu", mmap=True).get("extras", {})
+    extras = checkpoint_extras(path)
     spec = extras.get("image_encoder", extras.get("encoder"))  # "encoder": before the rename
     if not isinstance(spec, dict) or "name" not in spec:
-        raise ValueError(f"{path}: expected the image encoder's spec in its extras, found none")
+        raise ValueError(
+            f"{_checkpoint_file(path)}: expected the image encoder's spec in its extras, found none"
+        )
     return {
         "name": spec["name"],
         "weights": spec.get("weights"),

@@ -15,7 +15,7 @@ from pathlib import Path
 from pijepa_trl.configuration import ReuseRefused, check_writable
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders.cache import FeatureCache
-from pijepa_trl.training.checkpoint import safe_torch_load
+from pijepa_trl.training.checkpoint import CHECKPOINT_NAME, checkpoint_extras
 
 
 @dataclass(kw_only=True)
@@ -58,11 +58,9 @@ def check_same_inputs(out: str | Path, features: FeatureCache) -> None:
     """Raise :class:`~pijepa_trl.configuration.ReuseRefused` when ``out`` holds a training
     (finished or started) on other inputs than ``features``. Its settings alone match: a
     finished one would be reported as trained on these, a started one resumed on them."""
-    path = Path(out) / "checkpoint.pt"
-    if not path.is_file():
+    if not (Path(out) / CHECKPOINT_NAME).is_file():
         return
-    saved = safe_torch_load(path, map_location="cpu", mmap=True).get("extras", {})
-    saved = saved.get("inputs_digest") if isinstance(saved, dict) else None
+    saved = checkpoint_extras(out).get("inputs_digest")
     if saved is not None and saved != inputs_digest(features):  # None: trained before it
         raise ReuseRefused(
             f"the training in {out} was trained on other data (another store's episodes or "
