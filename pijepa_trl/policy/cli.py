@@ -11,14 +11,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-
-import torch
 
 from pijepa_trl.configuration import add_arguments, check_reuse, from_namespace
 from pijepa_trl.policy.train import CHECKPOINT_KIND, PolicyTrainingConfig, train_policy
-from pijepa_trl.training.distributed import process_rank, shutdown_distributed
-from pijepa_trl.training.inputs import TrainingInputs, check_same_inputs
+from pijepa_trl.training.inputs import (
+    TrainingInputs,
+    check_same_inputs,
+    run_training,
+    training_summary,
+)
 
 
 def register(subparsers) -> None:
@@ -51,23 +52,11 @@ def _build(args: argparse.Namespace):
 
 
 def _run(built) -> int:
+    """Train; print the training's summary as one JSON line (the format of ``train-wm``'s)."""
     store, features, config, threads = built
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
+
+    def train() -> dict:
         _, result = train_policy(store=store, features=features, config=config)
-        rank = process_rank()
-    finally:
-        shutdown_distributed()
-    if rank != 0:  # under torchrun, one summary (rank 0's)
-        return 0
-    summary = {
-        "checkpoint": result["checkpoint"],
-        "step": result["step"],
-        "elapsed_s": round(result["elapsed_s"], 1),
-        "samples_per_s": result["samples_per_s"],
-        "train": result["train"],
-        "eval": result["eval"],
-    }
-    print(json.dumps(summary, indent=2, sort_keys=True))
-    return 0
+        return training_summary(config.trainer.out_dir, result)
+
+    return run_training(train, threads)

@@ -9,13 +9,18 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+import torch
 
 from pijepa_trl.configuration import ReuseRefused, check_writable
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.training.checkpoint import CHECKPOINT_NAME, checkpoint_extras
+from pijepa_trl.training.distributed import process_rank, shutdown_distributed
 
 
 @dataclass(kw_only=True)
@@ -69,4 +74,43 @@ def check_same_inputs(out: str | Path, features: FeatureCache) -> None:
         )
 
 
-__all__ = ["TrainingInputs", "check_same_inputs", "inputs_digest"]
+def training_summary(out: str | Path, result: Mapping[str, Any], **metrics: Any) -> dict:
+    """The one summary both training commands print: where the training is, how far it got
+    (``trained_steps``: this call's; 0 when the folder held a finished training), its
+    throughput, the last step's scalars and the last evaluation, then ``metrics``."""
+    return {
+        "out": str(out),
+        "checkpoint": str(Path(out) / CHECKPOINT_NAME),
+        "step": result["step"],
+        "trained_steps": result["trained_steps"],
+        "elapsed_s": round(result["elapsed_s"], 1),
+        "samples_per_s": result["samples_per_s"],
+        "train": dict(result["train"]),
+        "eval": dict(result["eval"]),
+        **metrics,
+    }
+
+
+def run_training(train: Callable[[], dict], threads: int | None) -> int:
+    """Run a training command's ``train`` (it returns the :func:`training_summary`) on
+    ``threads`` torch threads, end the process group, and print the summary as one JSON
+    line on rank 0 (under torchrun, one line, not one per rank)."""
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        summary = train()
+        rank = process_rank()
+    finally:
+        shutdown_distributed()
+    if rank == 0:
+        print(json.dumps(summary))
+    return 0
+
+
+__all__ = [
+    "TrainingInputs",
+    "check_same_inputs",
+    "inputs_digest",
+    "run_training",
+    "training_summary",
+]

@@ -155,6 +155,8 @@ class Trainer:
         #: Training throughput (global samples per second) of the last fit; None before.
         self.samples_per_s: float | None = None
         self.last_eval: dict[str, float] = {}
+        #: The last optimisation step's scalars (loss, grad_norm, lr), kept across resumes.
+        self.last_train: dict[str, float] = {}
         self.logger = _make_logger(config, self.info)
         if config.resume and self.checkpoint_path is not None and self.checkpoint_path.is_file():
             self.load(self.checkpoint_path)
@@ -201,6 +203,7 @@ class Trainer:
                 "python": random.getstate(),
             },
             "last_eval": self.last_eval,
+            "last_train": self.last_train,
         }
 
     def save(self, path: str | Path | None = None) -> Path | None:
@@ -242,6 +245,7 @@ class Trainer:
         self._restore_torch_rng(state["rng"])
         random.setstate(state["rng"]["python"])
         self.last_eval = dict(state.get("last_eval", {}))
+        self.last_train = dict(state.get("last_train", {}))
         self.samples_per_s = state.get("samples_per_s")
 
     def _restore_torch_rng(self, rng: dict) -> None:
@@ -323,9 +327,11 @@ class Trainer:
         """Train to ``config.steps`` (or ``config.stop_after``), resuming where it stood.
 
         Returns:
-            ``{"step", "train" (last step's scalars), "eval" (last evaluation), "elapsed_s",
-            "samples_per_s"}``: the throughput counts the global batch of every step this
-            call trained, over the time spent in those steps (evaluation and checkpoints excluded).
+            ``{"step", "trained_steps" (this call's), "train" (the last step's scalars),
+            "eval" (the last evaluation), "elapsed_s" (this call's), "samples_per_s"}``: the
+            throughput counts the global batch of every step this call trained, over the time
+            spent in those steps (evaluation and checkpoints excluded); a call that trained no
+            step (a finished run) reports the training's, as its checkpoint recorded it.
         """
         cfg = self.config
         stop = cfg.stop_after or cfg.steps
@@ -358,11 +364,13 @@ class Trainer:
         trained = self.step - first_step
         if trained:
             self.samples_per_s = trained * cfg.batch_size / train_s
+            self.last_train = dict(scalars)
         self.run_evaluation()
         self.save()
         return {
             "step": self.step,
-            "train": scalars,
+            "trained_steps": trained,
+            "train": dict(self.last_train),
             "eval": dict(self.last_eval),
             "elapsed_s": time.perf_counter() - start,
             "samples_per_s": self.samples_per_s,

@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-
-import torch
 
 from pijepa_trl.configuration import add_arguments, check_reuse, from_namespace
-from pijepa_trl.training.distributed import process_rank, shutdown_distributed
-from pijepa_trl.training.inputs import TrainingInputs, check_same_inputs
+from pijepa_trl.training.inputs import (
+    TrainingInputs,
+    check_same_inputs,
+    run_training,
+    training_summary,
+)
 from pijepa_trl.world_model.train import (
     CHECKPOINT_KIND,
     WorldModelTrainingConfig,
@@ -70,33 +71,18 @@ def _build(args: argparse.Namespace):
 
 
 def _run(built) -> int:
-    """Train; print the final validation metrics as JSON (rank 0)."""
+    """Train; print the training's summary and its validation metrics as one JSON line."""
     store, features, config, threads = built
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
-        _, summary = train_world_model(store=store, features=features, config=config)
-        rank = process_rank()
-    finally:
-        shutdown_distributed()
-    if rank != 0:  # under torchrun only rank 0 evaluates: one summary line, not one per rank
-        return 0
-    ev, horizon = summary["eval"], config.eval.horizon
-    print(
-        json.dumps(
-            {
-                "out": config.trainer.out_dir,
-                "step": summary["step"],
-                "elapsed_s": round(summary["elapsed_s"], 1),
-                "samples_per_s": summary["samples_per_s"],
-                "rollout_mse_final": ev.get("rollout_mse_final"),
-                "copy_mse_final": ev.get("copy_mse_final"),
-                "final_ratio_to_copy": ev.get("final_ratio_to_copy"),
-                "rollout_mse_per_step": [
-                    ev.get(f"rollout_mse_h{k}") for k in range(1, horizon + 1)
-                ],
-                "copy_mse_per_step": [ev.get(f"copy_mse_h{k}") for k in range(1, horizon + 1)],
-            }
+
+    def train() -> dict:
+        _, result = train_world_model(store=store, features=features, config=config)
+        ev, horizon = result["eval"], config.eval.horizon
+        return training_summary(
+            config.trainer.out_dir,
+            result,
+            final_ratio_to_copy=ev.get("final_ratio_to_copy"),
+            rollout_mse_per_step=[ev.get(f"rollout_mse_h{k}") for k in range(1, horizon + 1)],
+            copy_mse_per_step=[ev.get(f"copy_mse_h{k}") for k in range(1, horizon + 1)],
         )
-    )
-    return 0
+
+    return run_training(train, threads)

@@ -45,9 +45,14 @@ def test_train_policy_cli(tmp_path, capsys):
         "original": 8,
         "counterfactual": 8,
     }
-    # resuming a finished run is a no-op; a bad path is a clean CLI error
+    # resuming a finished run is a no-op reporting what the checkpoint recorded (the format
+    # of train-wm's summary); a bad path is a clean CLI error
+    assert summary["trained_steps"] == 3 and summary["checkpoint"] == str(out / "checkpoint.pt")
     assert main(args) == 0
-    capsys.readouterr()
+    again = json.loads(capsys.readouterr().out)
+    assert again["trained_steps"] == 0 and "loss" in again["train"]
+    for key in ("step", "samples_per_s", "train", "eval"):
+        assert again[key] == summary[key], key
     assert (
         main(
             [

@@ -74,7 +74,8 @@ def test_train_wm_under_torchrun_checkpoints_once_and_resumes(navworld_cache, tm
     # 1. Two ranks, interrupted (resumably) at step STOP.
     first = _torchrun(_train_args(data, cache, out, "--stop-after", str(STOP)))
     (summary,) = _summaries(first.stdout)  # rank 0 alone prints
-    assert summary["step"] == STOP and summary["rollout_mse_final"] is not None
+    assert summary["step"] == summary["trained_steps"] == STOP
+    assert summary["eval"]["rollout_mse_final"] is not None
     files = _files(out)
     assert [f for f in files if f.endswith(".pt")] == [CHECKPOINT_NAME]
     assert not [f for f in files if ".tmp" in f]

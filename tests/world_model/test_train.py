@@ -167,12 +167,20 @@ def test_cli_train_wm_and_resume(tiny_data, tmp_path, capsys):
     ]
     assert cli_main([*args, "--out", str(tmp_path / "a"), "--steps", "6"]) == 0
     full = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert full["step"] == 6 and len(full["rollout_mse_per_step"]) == 3
+    assert full["step"] == full["trained_steps"] == 6 and len(full["rollout_mse_per_step"]) == 3
+    assert full["checkpoint"] == str(tmp_path / "a" / "checkpoint.pt") and "loss" in full["train"]
     assert cli_main([*args, "--out", str(tmp_path / "b"), "--steps", "6", "--stop-after", "3"]) == 0
     assert cli_main([*args, "--out", str(tmp_path / "b"), "--steps", "6"]) == 0
     resumed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert resumed["step"] == 6
-    assert resumed["rollout_mse_final"] == pytest.approx(full["rollout_mse_final"], rel=1e-5)
+    assert resumed["step"] == 6 and resumed["trained_steps"] == 3
+    final = resumed["eval"]["rollout_mse_final"]
+    assert final == pytest.approx(full["eval"]["rollout_mse_final"], rel=1e-5)
+    # a finished training run again trains nothing and reports what its checkpoint recorded
+    assert cli_main([*args, "--out", str(tmp_path / "b"), "--steps", "6"]) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert again["trained_steps"] == 0
+    for key in ("step", "samples_per_s", "train", "eval", "final_ratio_to_copy"):
+        assert again[key] == resumed[key], key
 
 
 def test_compile_is_a_run_setting_not_a_result_setting(tmp_path):
