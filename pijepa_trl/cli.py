@@ -13,9 +13,11 @@ import importlib.util
 import os
 import sys
 import traceback
+from contextlib import ExitStack
 from pathlib import Path
 
 import pijepa_trl
+from pijepa_trl.folder_lock import folder_lock
 
 #: Modules providing ``register(subparsers)``, in the order ``--help`` lists them.
 COMMAND_MODULES = (
@@ -58,6 +60,17 @@ def _log_file(args: argparse.Namespace, config) -> Path | None:
     return Path(out) / "run.log" if out else None
 
 
+def _claimed_folder(args: argparse.Namespace) -> str | None:
+    """The output folder the command writes, locked for its run (``pijepa_trl.folder_lock``).
+
+    None for a command without one, one whose ``--out`` is a file (``train-encoder``, whose
+    write is one atomic file), and the ranks but the first under torchrun (one job, one lock).
+    """
+    if getattr(args, "out_is_file", False) or os.environ.get("RANK", "0") != "0":
+        return None
+    return getattr(args, "out", None)
+
+
 def _report(error: BaseException, *, log: Path | None, debug: bool, prog: str) -> None:
     """One ``error:`` line on stderr; the traceback to ``log`` (or the terminal with --debug)."""
     text = "".join(traceback.format_exception(error))
@@ -93,10 +106,18 @@ def main(argv: list[str] | None = None, *, prog: str = "pijepa") -> int:
     if handler is None and build is None:
         parser.print_help()
         return 0 if args.command is None else 2
-    sub = getattr(args, "parser", parser)
+    with ExitStack() as held:  # the output folder's lock, released at the very end
+        return _run_command(args, getattr(args, "parser", parser), held, debug=debug)
+
+
+def _run_command(args, sub: argparse.ArgumentParser, held: ExitStack, *, debug: bool) -> int:
+    """Lock the output folder, check the arguments, run; the exit code as :func:`main`'s."""
+    build, handler = getattr(args, "build", None), getattr(args, "handler", None)
     config = None
     try:
         try:
+            if (out := _claimed_folder(args)) is not None:
+                held.enter_context(folder_lock(out))  # before the checks: see folder_lock
             if build is not None:
                 config = build(args)
         except (ValueError, TypeError, FileNotFoundError, FileExistsError) as e:

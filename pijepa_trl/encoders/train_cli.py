@@ -63,7 +63,7 @@ def register(subparsers) -> None:
         ),
     )
     add_arguments(p, TrainEncoderCommand, flatten=("training",))
-    p.set_defaults(build=_build, run=_run, parser=p)
+    p.set_defaults(build=_build, run=_run, parser=p, out_is_file=True)  # no folder to lock
 
 
 def check_out(command: TrainEncoderCommand, store: EpisodeStore) -> None:

@@ -1,0 +1,117 @@
+"""One command at a time per output folder.
+
+Two commands writing one folder at once (the same command started in two
+terminals, or a job array given one ``--out``) both pass the reuse check of
+:func:`~pijepa_trl.configuration.check_reuse` before either has written its
+``config.json``: each then trains, encodes or evaluates into the other's files,
+and the folder ends with one's config over the other's checkpoints, and logs
+holding both. The ``pijepa`` console script therefore holds an exclusive lock
+on its output folder from before its argument checks to its exit; a second
+command on that folder stops at once with :class:`FolderInUse` (exit 2).
+
+Why ``flock`` on the folder itself and not a lock-file library (``filelock``):
+a lock file would be written into the folder, so a command refused for a bad
+argument would still have changed a folder it must leave as it was, and a
+lock file deleted on release lets two commands hold "the" lock (one on the
+old file, one on a new one). The folder's own lock writes nothing and, being
+the kernel's, dies with its process, so a killed command leaves none behind.
+Where ``flock`` is missing (Windows) or refused (some network file systems),
+commands run unlocked, as before, with a warning.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+try:
+    import fcntl
+except ImportError:  # Windows
+    fcntl = None
+
+
+class FolderInUse(FileExistsError):
+    """Another command holds the folder's lock."""
+
+
+def _missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and its ancestors that do not exist yet, deepest first."""
+    missing = []
+    while not folder.exists() and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    return missing
+
+
+def _lock(folder: Path) -> int | None:
+    """An fd holding ``folder``'s exclusive lock (None: locks unavailable here)."""
+    if fcntl is None:
+        return None
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as e:
+        os.close(fd)
+        if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            raise FolderInUse(
+                f"out: {folder} is in use by another pijepa command; wait for that one to "
+                "end, or give another output folder"
+            ) from None
+        warnings.warn(f"{folder}: cannot lock it ({e.strerror}); running unlocked", stacklevel=3)
+        return None
+    return fd
+
+
+@contextmanager
+def folder_lock(folder: str | os.PathLike) -> Iterator[Path]:
+    """Hold ``folder``'s lock for the ``with`` block (the folder is created for it).
+
+    Raises:
+        FolderInUse: another process holds it.
+        FileExistsError: ``folder`` is a file.
+        ValueError: it cannot be created.
+
+    A folder made here that is still empty when the block ends is removed again,
+    with the parents made for it: a command refused for a bad argument leaves no
+    output folder behind.
+
+    Example:
+        >>> import tempfile
+        >>> with folder_lock(Path(tempfile.mkdtemp()) / "run") as run:
+        ...     run.is_dir()
+        True
+    """
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise FileExistsError(f"out: expected a folder, found the file {str(folder)!r}")
+    created = _missing_folders(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # an unwritable parent, a read-only file system
+        raise ValueError(
+            f"out: expected a writable folder, found {str(folder)!r} ({e.strerror or e})"
+        ) from None
+    try:
+        fd = _lock(folder)
+    except FolderInUse:
+        _remove_empty(created)
+        raise
+    try:
+        yield folder
+    finally:
+        _remove_empty(created)  # while still held
+        if fd is not None:
+            os.close(fd)  # releases the lock
+
+
+def _remove_empty(created: list[Path]) -> None:
+    for made in created:
+        if made.is_dir() and not any(made.iterdir()):
+            made.rmdir()
+
+
+__all__ = ["FolderInUse", "folder_lock"]

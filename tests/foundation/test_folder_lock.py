@@ -1,0 +1,102 @@
+"""One pijepa command per output folder: a second one is refused at once and changes nothing."""
+
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from pijepa_trl.cli import main
+from pijepa_trl.data.episodes import EpisodeStore
+from pijepa_trl.folder_lock import FolderInUse, folder_lock
+
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="flock is POSIX")
+
+_HOLD = (
+    "import sys, time\n"
+    "from pijepa_trl.folder_lock import folder_lock\n"
+    "with folder_lock(sys.argv[1]):\n"
+    "    print('held', flush=True)\n"
+    "    time.sleep(120)\n"
+)
+
+
+@pytest.fixture
+def holder():
+    """Start a process that holds a folder's lock (as a running command does); yields it."""
+    procs = []
+
+    def hold(folder) -> subprocess.Popen:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _HOLD, str(folder)], stdout=subprocess.PIPE, text=True
+        )
+        procs.append(proc)
+        assert proc.stdout.readline().strip() == "held"
+        return proc
+
+    yield hold
+    for proc in procs:
+        proc.kill()
+        proc.wait()
+
+
+def _listing(folder) -> dict:
+    return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*")}
+
+
+def test_a_second_command_on_a_folder_in_use_is_refused_and_changes_nothing(
+    tmp_path, holder, capsys
+):
+    out = tmp_path / "store"
+    generate = ["navworld", "generate", "--out", str(out), "--episodes", "2"]
+    generate += ["--resolution", "32", "--workers", "1", "--no-progress"]
+    assert main(generate) == 0
+    before = _listing(out)
+    proc = holder(out)
+    assert main(generate) == 2  # the same command again (a resume) while one runs
+    assert "is in use by another pijepa command" in capsys.readouterr().err
+    assert _listing(out) == before
+    # the lock dies with its process, even killed: the next command runs
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert main(generate) == 0
+    assert len(EpisodeStore(out)) == 2
+
+
+def test_a_refused_argument_leaves_no_output_folder(tmp_path, capsys):
+    out = tmp_path / "new" / "run"
+    assert main(["plan", "--out", str(out), "--windows", "0"]) == 2
+    assert "windows" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()
+
+
+def test_the_lock_in_one_process(tmp_path):
+    with folder_lock(tmp_path / "a") as folder:
+        assert folder.is_dir()
+        # another open of it is another holder, even in this process
+        with pytest.raises(FolderInUse, match="in use"), folder_lock(folder):
+            pass
+        (folder / "x").write_text("kept")
+    assert (tmp_path / "a" / "x").read_text() == "kept"  # a folder with output stays
+    with folder_lock(tmp_path / "a"):  # released
+        pass
+    with folder_lock(tmp_path / "b" / "c"):
+        pass
+    assert not (tmp_path / "b").exists()  # made for the lock alone, removed again
+    (tmp_path / "f").write_text("")
+    with (
+        pytest.raises(FileExistsError, match="expected a folder, found"),
+        folder_lock(tmp_path / "f"),
+    ):
+        pass
+
+
+def test_train_encoder_writes_a_file_and_locks_no_folder(tmp_path, holder, capsys):
+    """``train-encoder --out enc.pt`` writes one file atomically: no folder named enc.pt is
+    made for a lock, and the folder holding it may be in use by another command."""
+    holder(tmp_path)
+    args = ["train-encoder", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "e.pt")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "none" in err and "in use" not in err
+    assert not (tmp_path / "e.pt").exists()
