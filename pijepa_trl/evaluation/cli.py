@@ -13,6 +13,7 @@ are flat (``--windows``), nested configs are dotted
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import torch
@@ -20,8 +21,10 @@ import torch
 from pijepa_trl.configuration import (
     add_arguments,
     check_folder_owner,
+    check_reuse,
     check_writable,
     from_namespace,
+    write_config,
 )
 from pijepa_trl.evaluation.config import EvaluateConfig, PlanCastConfig, PoolConfig
 from pijepa_trl.evaluation.figures import plot_pooled
@@ -129,10 +132,24 @@ instance over NavWorld worlds of several generator seeds:
 """
 
 
+#: Section of ``pijepa pool`` in its output folder's ``config.json``.
+POOL_SECTION = "pool"
+
+
+def _pool_settings(config: PoolConfig) -> dict[str, PoolConfig]:
+    """What a pooled folder records: the runs as absolute paths (the same runs named from
+    another working folder are the same pooling)."""
+    runs = tuple(str(Path(r).resolve()) for r in config.runs)
+    return {POOL_SECTION: dataclasses.replace(config, runs=runs)}
+
+
 def pool_config(args: argparse.Namespace) -> PoolConfig:
+    """``pijepa pool``'s config; its ``--out`` must be a pooled folder of the same runs and
+    settings, or new: another pooling (other runs, metric, seed) or a run folder is refused."""
     config = from_namespace(PoolConfig, args)
     if config.out:
         check_writable(config.out)
+        check_reuse(config.out, _pool_settings(config), what="the pooling")
     return config
 
 
@@ -148,6 +165,7 @@ def run_pool(config: PoolConfig) -> int:
     print(text)
     if config.out:
         out = Path(config.out)
+        write_config(out, _pool_settings(config))
         atomic_write_text(out / "pooled.md", text)
         atomic_write_json(out / "pooled.json", result)
         plot_pooled(out / "pooled.png", result)

@@ -572,7 +572,7 @@ class PoolConfig:
 
     runs: tuple[str, ...] = field(metadata=POSITIONAL)
     """Output folders of main-job runs (for instance one per NavWorld generator seed)."""
-    out: str | None = None
+    out: str | None = field(default=None, metadata=RUNTIME)
     """Folder for pooled.md, pooled.json and pooled.png (none: print the tables only)."""
     reference: str = "PiJEPA"
     """The method compared with every other one."""
@@ -582,7 +582,7 @@ class PoolConfig:
     """Bootstrap resamples of the pooled interval."""
     seed: int = 0
     """Seed of the pooled bootstrap."""
-    mixed_settings: bool = False
+    mixed_settings: bool = field(default=False, metadata=RUNTIME)  # allows, never changes, a result
     """Pool runs whose settings differ in more than their seed, paths and resources (the
     report lists the differences); without it such runs are refused."""
 

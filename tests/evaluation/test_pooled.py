@@ -334,6 +334,29 @@ def test_pool_command_writes_the_report_and_refuses_bad_input(tmp_path, capsys):
     assert "resamples: expected >= 100, found 10" in capsys.readouterr().err
 
 
+def test_a_pooled_folder_is_never_written_over_by_another_pooling(tmp_path, capsys, monkeypatch):
+    """``--out`` holding the pooling of other runs (or of another metric or seed), or a run
+    folder, is refused before any work and left as it was; the same runs named from another
+    working folder are the same pooling."""
+    runs = [str(write_run(tmp_path / f"s{s}", seed=s)) for s in range(3)]
+    out = tmp_path / "pooled"
+    assert main(["pool", *runs[:2], "--out", str(out), "--resamples", "200"]) == 0
+    capsys.readouterr()
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    for extra in ([runs[2]], ["--seed", "1"], ["--metric", "ate_xy_rmse"]):
+        assert main(["pool", *runs[:2], *extra, "--out", str(out), "--resamples", "200"]) == 2
+        assert "the pooling in" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    plan = json.loads((tmp_path / "s0" / "config.json").read_text())
+    assert main(["pool", *runs[1:], "--out", runs[0], "--resamples", "200"]) == 2
+    assert "holds the output of another command (plan" in capsys.readouterr().err
+    assert json.loads((tmp_path / "s0" / "config.json").read_text()) == plan
+    assert not (tmp_path / "s0" / "pooled.md").exists()
+    monkeypatch.chdir(tmp_path)  # relative names of the same runs: the same pooling
+    assert main(["pool", "s0", "s1", "--out", "pooled", "--resamples", "200"]) == 0
+    assert (out / "pooled.md").read_bytes() == before["pooled.md"]
+
+
 def test_runs_of_other_settings_are_named_and_per_run_ones_ignored(tmp_path):
     a, b = plan_config(tmp_path / "s0", 0), plan_config(tmp_path / "s1", 1)
     b["plan"]["threads"], b["plan"]["weights"] = 2, "/elsewhere/enc.pt"
