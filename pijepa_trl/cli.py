@@ -17,7 +17,7 @@ from contextlib import ExitStack
 from pathlib import Path
 
 import pijepa_trl
-from pijepa_trl.folder_lock import folder_lock
+from pijepa_trl.folder_lock import folder_lock, input_lock
 
 #: Modules providing ``register(subparsers)``, in the order ``--help`` lists them.
 COMMAND_MODULES = (
@@ -60,15 +60,28 @@ def _log_file(args: argparse.Namespace, config) -> Path | None:
     return Path(out) / "run.log" if out else None
 
 
-def _claimed_folder(args: argparse.Namespace) -> str | None:
-    """The output folder the command writes, locked for its run (``pijepa_trl.folder_lock``).
+#: Arguments naming folders a command reads: shared-locked for its run.
+INPUT_FOLDERS = ("data", "features")
 
-    None for a command without one, one whose ``--out`` is a file (``train-encoder``, whose
-    write is one atomic file), and the ranks but the first under torchrun (one job, one lock).
+
+def _lock_folders(args: argparse.Namespace, held: ExitStack) -> None:
+    """Lock the output folder the command writes, and share the locks of the store and
+    feature cache it reads, for its whole run (``pijepa_trl.folder_lock``).
+
+    Not for a ``--out`` that is a file (``train-encoder``: one atomic write), nor on the
+    ranks but the first under torchrun (one job, one lock).
     """
-    if getattr(args, "out_is_file", False) or os.environ.get("RANK", "0") != "0":
-        return None
-    return getattr(args, "out", None)
+    if os.environ.get("RANK", "0") != "0":
+        return
+    out = None if getattr(args, "out_is_file", False) else getattr(args, "out", None)
+    if out is not None:
+        held.enter_context(folder_lock(out))
+    for name in INPUT_FOLDERS:
+        folder = getattr(args, name, None)
+        if isinstance(folder, str) and (
+            out is None or Path(folder).resolve() != Path(out).resolve()
+        ):
+            held.enter_context(input_lock(folder, name))
 
 
 def _report(error: BaseException, *, log: Path | None, debug: bool, prog: str) -> None:
@@ -116,8 +129,7 @@ def _run_command(args, sub: argparse.ArgumentParser, held: ExitStack, *, debug: 
     config = None
     try:
         try:
-            if (out := _claimed_folder(args)) is not None:
-                held.enter_context(folder_lock(out))  # before the checks: see folder_lock
+            _lock_folders(args, held)  # before the checks: see pijepa_trl.folder_lock
             if build is not None:
                 config = build(args)
         except (ValueError, TypeError, FileNotFoundError, FileExistsError) as e:

@@ -7,7 +7,10 @@ terminals, or a job array given one ``--out``) both pass the reuse check of
 and the folder ends with one's config over the other's checkpoints, and logs
 holding both. The ``pijepa`` console script therefore holds an exclusive lock
 on its output folder from before its argument checks to its exit; a second
-command on that folder stops at once with :class:`FolderInUse` (exit 2).
+command on that folder stops at once with :class:`FolderInUse` (exit 2). It
+also holds a shared lock on the folders it reads (``--data``, ``--features``):
+readers share them, but a store or cache being written cannot be read, and
+one being read cannot be written (:func:`input_lock`).
 
 Why ``flock`` on the folder itself and not a lock-file library (``filelock``):
 a lock file would be written into the folder, so a command refused for a bad
@@ -47,19 +50,24 @@ def _missing_folders(folder: Path) -> list[Path]:
     return missing
 
 
-def _lock(folder: Path) -> int | None:
-    """An fd holding ``folder``'s exclusive lock (None: locks unavailable here)."""
+def _lock(folder: Path, *, shared: bool = False, name: str = "out") -> int | None:
+    """An fd holding ``folder``'s exclusive (or shared) lock (None: locks unavailable here)."""
     if fcntl is None:
         return None
     fd = os.open(folder, os.O_RDONLY)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
     except OSError as e:
         os.close(fd)
         if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            if shared:
+                raise FolderInUse(
+                    f"{name}: {folder} is being written by another pijepa command; wait for "
+                    "that one to end"
+                ) from None
             raise FolderInUse(
-                f"out: {folder} is in use by another pijepa command; wait for that one to "
-                "end, or give another output folder"
+                f"{name}: {folder} is in use by another pijepa command; wait for that one "
+                "to end, or give another output folder"
             ) from None
         warnings.warn(f"{folder}: cannot lock it ({e.strerror}); running unlocked", stacklevel=3)
         return None
@@ -108,10 +116,25 @@ def folder_lock(folder: str | os.PathLike) -> Iterator[Path]:
             os.close(fd)  # releases the lock
 
 
+@contextmanager
+def input_lock(folder: str | os.PathLike, name: str) -> Iterator[None]:
+    """Hold a shared lock on the input folder ``folder`` (argument ``name``) for the block.
+
+    Raises :class:`FolderInUse` when a command writes it (holds its exclusive lock).
+    A missing folder, or a file, is not locked: the command's own checks report it.
+    """
+    fd = _lock(Path(folder), shared=True, name=name) if Path(folder).is_dir() else None
+    try:
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
 def _remove_empty(created: list[Path]) -> None:
     for made in created:
         if made.is_dir() and not any(made.iterdir()):
             made.rmdir()
 
 
-__all__ = ["FolderInUse", "folder_lock"]
+__all__ = ["FolderInUse", "folder_lock", "input_lock"]

@@ -14,8 +14,9 @@ pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="flock is POSIX"
 
 _HOLD = (
     "import sys, time\n"
-    "from pijepa_trl.folder_lock import folder_lock\n"
-    "with folder_lock(sys.argv[1]):\n"
+    "from pijepa_trl.folder_lock import folder_lock, input_lock\n"
+    "lock = input_lock(sys.argv[1], 'data') if sys.argv[2] == 'read' else folder_lock(sys.argv[1])\n"
+    "with lock:\n"
     "    print('held', flush=True)\n"
     "    time.sleep(120)\n"
 )
@@ -26,9 +27,9 @@ def holder():
     """Start a process that holds a folder's lock (as a running command does); yields it."""
     procs = []
 
-    def hold(folder) -> subprocess.Popen:
+    def hold(folder, how: str = "write") -> subprocess.Popen:
         proc = subprocess.Popen(
-            [sys.executable, "-c", _HOLD, str(folder)], stdout=subprocess.PIPE, text=True
+            [sys.executable, "-c", _HOLD, str(folder), how], stdout=subprocess.PIPE, text=True
         )
         procs.append(proc)
         assert proc.stdout.readline().strip() == "held"
@@ -61,6 +62,26 @@ def test_a_second_command_on_a_folder_in_use_is_refused_and_changes_nothing(
     proc.wait()
     assert main(generate) == 0
     assert len(EpisodeStore(out)) == 2
+
+
+def test_a_folder_being_written_is_not_read_and_one_being_read_is_not_written(
+    tmp_path, holder, capsys
+):
+    store = tmp_path / "store"
+    generate = ["navworld", "generate", "--out", str(store), "--episodes", "2"]
+    generate += ["--resolution", "32", "--workers", "1", "--no-progress"]
+    assert main(generate) == 0
+    encode = ["encode", "--data", str(store), "--out", str(tmp_path / "f"), "--no-progress"]
+    writer = holder(store)  # e.g. an import or a generation still running into it
+    assert main(encode) == 2
+    assert "data: " in (err := capsys.readouterr().err) and "is being written" in err
+    assert not (tmp_path / "f").exists()
+    writer.kill()
+    writer.wait()
+    holder(store, "read")  # another command reads it: reading too is fine, writing is not
+    assert main(encode) == 0
+    assert main(generate) == 2
+    assert "is in use by another pijepa command" in capsys.readouterr().err
 
 
 def test_a_refused_argument_leaves_no_output_folder(tmp_path, capsys):
