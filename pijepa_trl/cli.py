@@ -60,13 +60,14 @@ def _log_file(args: argparse.Namespace, config) -> Path | None:
     return Path(out) / "run.log" if out else None
 
 
-#: Arguments naming folders a command reads: shared-locked for its run.
-INPUT_FOLDERS = ("data", "features")
+#: Arguments naming folders a command reads (the store, the feature cache, the trainings
+#: ``evaluate`` scores, the runs ``pool`` pools): shared-locked for its run.
+INPUT_FOLDERS = ("data", "features", "world_model", "policy", "runs")
 
 
 def _lock_folders(args: argparse.Namespace, held: ExitStack) -> None:
-    """Lock the output folder the command writes, and share the locks of the store and
-    feature cache it reads, for its whole run (``pijepa_trl.folder_lock``).
+    """Lock the output folder the command writes, and share the locks of the folders it
+    reads (:data:`INPUT_FOLDERS`), for its whole run (``pijepa_trl.folder_lock``).
 
     Not for a ``--out`` that is a file (``train-encoder``: one atomic write), nor on the
     ranks but the first under torchrun (one job, one lock).
@@ -77,11 +78,12 @@ def _lock_folders(args: argparse.Namespace, held: ExitStack) -> None:
     if out is not None:
         held.enter_context(folder_lock(out))
     for name in INPUT_FOLDERS:
-        folder = getattr(args, name, None)
-        if isinstance(folder, str) and (
-            out is None or Path(folder).resolve() != Path(out).resolve()
-        ):
-            held.enter_context(input_lock(folder, name))
+        given = getattr(args, name, None)
+        for folder in [given] if isinstance(given, str) else given or ():
+            if not isinstance(folder, str):  # a nested config's namespace, not a path
+                continue
+            if out is None or Path(folder).resolve() != Path(out).resolve():
+                held.enter_context(input_lock(folder, name))
 
 
 def _report(error: BaseException, *, log: Path | None, debug: bool, prog: str) -> None:
@@ -119,12 +121,12 @@ def main(argv: list[str] | None = None, *, prog: str = "pijepa") -> int:
     if handler is None and build is None:
         parser.print_help()
         return 0 if args.command is None else 2
-    with ExitStack() as held:  # the output folder's lock, released at the very end
+    with ExitStack() as held:  # the folders' locks, released at the very end
         return _run_command(args, getattr(args, "parser", parser), held, debug=debug)
 
 
 def _run_command(args, sub: argparse.ArgumentParser, held: ExitStack, *, debug: bool) -> int:
-    """Lock the output folder, check the arguments, run; the exit code as :func:`main`'s."""
+    """Lock the folders, check the arguments, run; the exit code as :func:`main`'s."""
     build, handler = getattr(args, "build", None), getattr(args, "handler", None)
     config = None
     try:

@@ -84,6 +84,19 @@ def test_a_folder_being_written_is_not_read_and_one_being_read_is_not_written(
     assert "is in use by another pijepa command" in capsys.readouterr().err
 
 
+def test_pool_and_evaluate_do_not_read_folders_being_written(tmp_path, holder, capsys):
+    """The runs of ``pool``, the trainings of ``evaluate``: inputs, read only when no command
+    writes them (a main job still running, a training still training)."""
+    run = tmp_path / "run"
+    holder(run)
+    assert main(["pool", str(run), str(tmp_path / "other")]) == 2
+    assert "runs: " in (err := capsys.readouterr().err) and "is being written" in err
+    args = ["evaluate", "--world-model", str(run), "--policy", str(run), "--data", str(run)]
+    assert main([*args, "--out", str(tmp_path / "eval")]) == 2
+    assert "is being written" in capsys.readouterr().err
+    assert not (tmp_path / "eval").exists()
+
+
 def test_a_refused_argument_leaves_no_output_folder(tmp_path, capsys):
     out = tmp_path / "new" / "run"
     assert main(["plan", "--out", str(out), "--windows", "0"]) == 2
