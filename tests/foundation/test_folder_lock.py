@@ -45,13 +45,20 @@ def _listing(folder) -> dict:
     return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*")}
 
 
-def test_a_second_command_on_a_folder_in_use_is_refused_and_changes_nothing(
-    tmp_path, holder, capsys
-):
-    out = tmp_path / "store"
-    generate = ["navworld", "generate", "--out", str(out), "--episodes", "2"]
+@pytest.fixture
+def generated(tmp_path):
+    """(store folder, the command that generated it): a tiny NavWorld store."""
+    store = tmp_path / "store"
+    generate = ["navworld", "generate", "--out", str(store), "--episodes", "2"]
     generate += ["--resolution", "32", "--workers", "1", "--no-progress"]
     assert main(generate) == 0
+    return store, generate
+
+
+def test_a_second_command_on_a_folder_in_use_is_refused_and_changes_nothing(
+    generated, holder, capsys
+):
+    out, generate = generated
     before = _listing(out)
     proc = holder(out)
     assert main(generate) == 2  # the same command again (a resume) while one runs
@@ -65,12 +72,9 @@ def test_a_second_command_on_a_folder_in_use_is_refused_and_changes_nothing(
 
 
 def test_a_folder_being_written_is_not_read_and_one_being_read_is_not_written(
-    tmp_path, holder, capsys
+    generated, tmp_path, holder, capsys
 ):
-    store = tmp_path / "store"
-    generate = ["navworld", "generate", "--out", str(store), "--episodes", "2"]
-    generate += ["--resolution", "32", "--workers", "1", "--no-progress"]
-    assert main(generate) == 0
+    store, generate = generated
     encode = ["encode", "--data", str(store), "--out", str(tmp_path / "f"), "--no-progress"]
     writer = holder(store)  # e.g. an import or a generation still running into it
     assert main(encode) == 2
