@@ -35,6 +35,7 @@ import argparse
 import dataclasses
 import json
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 
 import torch
@@ -46,6 +47,7 @@ from pijepa_trl.evaluation.closed_loop import run_closed_loop
 from pijepa_trl.evaluation.jobs import CLOSED_LOOP_ROUND, EvaluationContext
 from pijepa_trl.evaluation.methods import DEFAULT_MPPI, build_methods
 from pijepa_trl.evaluation.pipeline import PlanCastConfig, setup_of
+from pijepa_trl.folder_lock import hold_for_script
 from pijepa_trl.geometry import actions_to_poses, wrap_angle
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.navworld import NavWorldEnv
@@ -261,6 +263,11 @@ def check_exploring_gate(a: argparse.Namespace, budget) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    with ExitStack() as held:  # the run folder's lock, held to the end (folder_lock)
+        return _main(argv, held)
+
+
+def _main(argv: list[str] | None, held: ExitStack) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -322,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--closed-loop-mppi: expected a JSON object, found {a.closed_loop_mppi!r}")
     if not (out / "summary.json").is_file():
         p.error(f"{out} holds no finished run: run examples/plan_cast.py --out {out} first")
+    hold_for_script(p, out, held)  # a run still being written is not read
     try:
         check_exploring_gate(a, PlanCastConfig.from_run(out).budget)
     except ValueError as err:

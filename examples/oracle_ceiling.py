@@ -27,6 +27,7 @@ import argparse
 import dataclasses
 import json
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,7 @@ from pijepa_trl.configuration import check_output_file
 from pijepa_trl.evaluation.jobs import EvaluationContext
 from pijepa_trl.evaluation.open_loop import plan_to_poses
 from pijepa_trl.evaluation.pipeline import PlanCastConfig, setup_of
+from pijepa_trl.folder_lock import hold_for_script
 from pijepa_trl.geometry import rotate
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.metrics import trajectory_errors
@@ -212,6 +214,11 @@ def _errors(poses: torch.Tensor, gt: torch.Tensor) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    with ExitStack() as held:  # the run folder's lock, held to the end (folder_lock)
+        return _main(argv, held)
+
+
+def _main(argv: list[str] | None, held: ExitStack) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -234,6 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out)
     if not (out / "summary.json").is_file():
         p.error(f"{out} holds no trained world model: run examples/plan_cast.py --out {out} first")
+    hold_for_script(p, out, held)  # a run still being written is not read
     for name in ("windows", "threads"):
         if getattr(a, name) < 1:
             p.error(f"--{name}: expected >= 1, found {getattr(a, name)}")

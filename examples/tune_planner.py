@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 
 import torch
@@ -39,6 +40,7 @@ from pijepa_trl.evaluation.tuning import (
     tuning_store,
 )
 from pijepa_trl.evaluation.windows import instructed_eval_windows
+from pijepa_trl.folder_lock import hold_for_script
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.policy.diffusion import VARIANCES
@@ -160,6 +162,11 @@ def run(
 
 
 def main(argv: list[str] | None = None) -> int:
+    with ExitStack() as held:  # the run folder's lock, held to the end (folder_lock)
+        return _main(argv, held)
+
+
+def _main(argv: list[str] | None, held: ExitStack) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -190,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     a = p.parse_args(argv)
     out = check_tuning_run(p, a)
+    hold_for_script(p, out, held)  # a run still being written is not read
     if a.windows < 1:
         p.error(f"--windows: expected >= 1, found {a.windows}")
     if len(set(a.seeds)) != len(a.seeds):  # a seed twice would count its windows twice

@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import math
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 
 import torch
@@ -35,6 +36,7 @@ from pijepa_trl.evaluation.tuning import (
     tuning_run_config,
     tuning_store,
 )
+from pijepa_trl.folder_lock import hold_for_script
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.policy.diffusion import VARIANCES
 from pijepa_trl.policy.module import OctoPolicyModule
@@ -111,6 +113,11 @@ def _policy_arg(text: str) -> tuple[str, Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    with ExitStack() as held:  # the run folder's lock, held to the end (folder_lock)
+        return _main(argv, held)
+
+
+def _main(argv: list[str] | None, held: ExitStack) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -143,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
     a = p.parse_args(argv)
     out = check_tuning_run(p, a)
+    hold_for_script(p, out, held)  # a run still being written is not read
     if any(not math.isfinite(w) or w < 0 for w in a.guidance):
         p.error(f"--guidance: expected finite weights >= 0, found {a.guidance}")
     config = tuning_run_config(p, a)

@@ -24,11 +24,12 @@ commands run unlocked, as before, with a warning.
 
 from __future__ import annotations
 
+import argparse
 import errno
 import os
 import warnings
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 try:
@@ -131,10 +132,20 @@ def input_lock(folder: str | os.PathLike, name: str) -> Iterator[None]:
             os.close(fd)
 
 
+def hold_for_script(parser: argparse.ArgumentParser, folder: str | os.PathLike, held: ExitStack):
+    """For the example scripts, which read a finished run and write into it (tuning stores,
+    ceilings): hold the run folder's lock in ``held``; a folder in use is ``parser.error``
+    (one line, exit 2), so a main job still running is neither read nor written."""
+    try:
+        held.enter_context(folder_lock(folder))
+    except (FolderInUse, FileExistsError, ValueError) as e:
+        parser.error(str(e))
+
+
 def _remove_empty(created: list[Path]) -> None:
     for made in created:
         if made.is_dir() and not any(made.iterdir()):
             made.rmdir()
 
 
-__all__ = ["FolderInUse", "folder_lock", "input_lock"]
+__all__ = ["FolderInUse", "folder_lock", "hold_for_script", "input_lock"]

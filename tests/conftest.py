@@ -5,6 +5,8 @@ of the scripts) and the modules in :data:`SLOW_MODULES` are marked ``slow``;
 CI runs the full suite.
 """
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -33,3 +35,32 @@ def pytest_collection_modifyitems(config, items):
         test = f"{rel}::{item.originalname}"
         if rel.split("/", 1)[0] in SLOW_FOLDERS or rel in SLOW_MODULES or test in SLOW_MODULES:
             item.add_marker(pytest.mark.slow)
+
+
+_HOLD = (
+    "import sys, time\n"
+    "from pijepa_trl.folder_lock import folder_lock, input_lock\n"
+    "lock = input_lock(sys.argv[1], 'data') if sys.argv[2] == 'read' else folder_lock(sys.argv[1])\n"
+    "with lock:\n"
+    "    print('held', flush=True)\n"
+    "    time.sleep(120)\n"
+)
+
+
+@pytest.fixture
+def holder():
+    """Start a process that holds a folder's lock (as a running command does); yields it."""
+    procs = []
+
+    def hold(folder, how: str = "write") -> subprocess.Popen:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _HOLD, str(folder), how], stdout=subprocess.PIPE, text=True
+        )
+        procs.append(proc)
+        assert proc.stdout.readline().strip() == "held"
+        return proc
+
+    yield hold
+    for proc in procs:
+        proc.kill()
+        proc.wait()

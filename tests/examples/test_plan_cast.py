@@ -284,3 +284,19 @@ def test_oracle_ceiling_checks_its_arguments_against_the_run(smoke_run):
         )
         assert run.returncode == 2 and expected in run.stderr, run.stderr[-2000:]
         assert "Traceback" not in run.stderr
+
+
+def test_the_examples_do_not_read_a_run_that_a_command_writes(smoke_run, holder):
+    """A main job still running into the folder (its lock held): the scripts that read a
+    run and write into it stop at once (exit 2), before reading a half-written run."""
+    out, _ = smoke_run
+    holder(out)
+    for name in ("oracle_ceiling.py", "tune_planner.py"):
+        run = subprocess.run(
+            [sys.executable, str(ROOT / "examples" / name), "--out", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert run.returncode == 2, run.stderr[-2000:]
+        assert "is in use by another pijepa command" in run.stderr

@@ -1,7 +1,6 @@
 """One pijepa command per output folder: a second one is refused at once and changes nothing."""
 
 import signal
-import subprocess
 import sys
 
 import pytest
@@ -11,34 +10,6 @@ from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.folder_lock import FolderInUse, folder_lock
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="flock is POSIX")
-
-_HOLD = (
-    "import sys, time\n"
-    "from pijepa_trl.folder_lock import folder_lock, input_lock\n"
-    "lock = input_lock(sys.argv[1], 'data') if sys.argv[2] == 'read' else folder_lock(sys.argv[1])\n"
-    "with lock:\n"
-    "    print('held', flush=True)\n"
-    "    time.sleep(120)\n"
-)
-
-
-@pytest.fixture
-def holder():
-    """Start a process that holds a folder's lock (as a running command does); yields it."""
-    procs = []
-
-    def hold(folder, how: str = "write") -> subprocess.Popen:
-        proc = subprocess.Popen(
-            [sys.executable, "-c", _HOLD, str(folder), how], stdout=subprocess.PIPE, text=True
-        )
-        procs.append(proc)
-        assert proc.stdout.readline().strip() == "held"
-        return proc
-
-    yield hold
-    for proc in procs:
-        proc.kill()
-        proc.wait()
 
 
 def _listing(folder) -> dict:
