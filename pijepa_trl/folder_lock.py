@@ -8,9 +8,11 @@ and the folder ends with one's config over the other's checkpoints, and logs
 holding both. The ``pijepa`` console script therefore holds an exclusive lock
 on its output folder from before its argument checks to its exit; a second
 command on that folder stops at once with :class:`FolderInUse` (exit 2). It
-also holds a shared lock on the folders it reads (``--data``, ``--features``):
-readers share them, but a store or cache being written cannot be read, and
-one being read cannot be written (:func:`input_lock`).
+also holds a shared lock on the folders it reads (``--data``, ``--features``,
+the trainings ``evaluate`` scores, the runs ``pool`` pools): readers share
+them, but a folder being written cannot be read, and one being read cannot be
+written (:func:`input_lock`). The example scripts that read a finished run and
+write into it hold its lock the same way (:func:`hold_for_script`).
 
 Why ``flock`` on the folder itself and not a lock-file library (``filelock``):
 a lock file would be written into the folder, so a command refused for a bad
@@ -18,8 +20,8 @@ argument would still have changed a folder it must leave as it was, and a
 lock file deleted on release lets two commands hold "the" lock (one on the
 old file, one on a new one). The folder's own lock writes nothing and, being
 the kernel's, dies with its process, so a killed command leaves none behind.
-Where ``flock`` is missing (Windows) or refused (some network file systems),
-commands run unlocked, as before, with a warning.
+Where ``flock`` is missing (Windows), commands run unlocked, as before; where a
+file system refuses it (some network ones), they do too, with a warning.
 """
 
 from __future__ import annotations
@@ -55,7 +57,10 @@ def _lock(folder: Path, *, shared: bool = False, name: str = "out") -> int | Non
     """An fd holding ``folder``'s exclusive (or shared) lock (None: locks unavailable here)."""
     if fcntl is None:
         return None
-    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # unreadable: the command's own checks say so, in their words
+        return None
     try:
         fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
     except OSError as e:
