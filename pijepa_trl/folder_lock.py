@@ -143,7 +143,7 @@ def hold_for_script(parser: argparse.ArgumentParser, folder: str | os.PathLike, 
     (one line, exit 2), so a main job still running is neither read nor written."""
     try:
         held.enter_context(folder_lock(folder))
-    except (FolderInUse, FileExistsError, ValueError) as e:
+    except (FileExistsError, ValueError) as e:  # FolderInUse is a FileExistsError
         parser.error(str(e))
 
 

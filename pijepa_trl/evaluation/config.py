@@ -455,6 +455,19 @@ class PlanCastConfig:
         return dataclasses.replace(base, image_size=size)
 
 
+def require_open_loop_windows(store: EpisodeStore, *, context: int, budget: Budget) -> None:
+    """``ValueError`` unless ``store``'s val split holds an open-loop window: w + H frames
+    (w: the world model's context, H: the planners' horizon). The main job and ``pijepa
+    evaluate`` check it before any work."""
+    require_windows(
+        store,
+        split="val",
+        context=context,
+        horizon=budget.mppi_config().horizon,
+        reader="the open-loop evaluation",
+    )
+
+
 @dataclass
 class EvaluateConfig:
     """``pijepa evaluate``: score existing checkpoints on an episode store, same reports."""
@@ -518,13 +531,7 @@ class EvaluateConfig:
         w = checkpoint_model_config(self.world_model).get("window")
         if not isinstance(w, int):
             return
-        require_windows(
-            EpisodeStore(self.data),
-            split="val",
-            context=w,
-            horizon=self.budget.mppi_config().horizon,
-            reader="the open-loop evaluation",
-        )
+        require_open_loop_windows(EpisodeStore(self.data), context=w, budget=self.budget)
 
     def _check_given_features(self) -> None:
         """A given feature cache is an input: it must be ``data``'s. Evaluating would

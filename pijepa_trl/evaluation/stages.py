@@ -26,7 +26,7 @@ from pijepa_trl.data.gnm import import_gnm
 from pijepa_trl.data.windows import fit_action_normalizer, require_windows
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache, encode_store
-from pijepa_trl.evaluation.config import PlanCastConfig
+from pijepa_trl.evaluation.config import PlanCastConfig, require_open_loop_windows
 from pijepa_trl.evaluation.graph import Task, run_graph
 from pijepa_trl.evaluation.layout import RunLayout
 from pijepa_trl.navworld import GeneratorConfig, check_generated, generate_dataset
@@ -303,13 +303,7 @@ def check_store_windows(config: PlanCastConfig, store: EpisodeStore) -> None:
         horizon=config.world_model.loss.rollout_steps,
         reader="the world model's training",
     )
-    require_windows(
-        store,
-        split="val",
-        context=w,
-        horizon=config.budget.mppi_config().horizon,
-        reader="the open-loop evaluation",
-    )
+    require_open_loop_windows(store, context=w, budget=config.budget)
 
 
 def train_stages(config: PlanCastConfig, layout: RunLayout) -> None:

@@ -109,3 +109,9 @@ def test_train_encoder_writes_a_file_and_locks_no_folder(tmp_path, holder, capsy
     err = capsys.readouterr().err
     assert "none" in err and "in use" not in err
     assert not (tmp_path / "e.pt").exists()
+    # a held lock on the path itself: a command that locked --out as a folder would stop there
+    holder(tmp_path / "f.pt")
+    args[-1] = str(tmp_path / "f.pt")
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "none" in err and "in use" not in err
