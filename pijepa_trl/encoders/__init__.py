@@ -8,7 +8,12 @@ from pijepa_trl.encoders.frozen import (
     freeze_module,
 )
 from pijepa_trl.encoders.navworld_encoder import NavWorldEncoderConfig, RandomConvBackbone
-from pijepa_trl.encoders.registry import available_encoders, check_weights, load_encoder
+from pijepa_trl.encoders.registry import (
+    DEFAULT_ENCODER,
+    available_encoders,
+    check_weights,
+    load_encoder,
+)
 from pijepa_trl.encoders.text import (
     HashedTextConfig,
     HashedTextEncoder,
@@ -28,6 +33,7 @@ __all__ = [
     "RandomConvBackbone",
     "T5TextEncoder",
     "TextEncoder",
+    "DEFAULT_ENCODER",
     "available_encoders",
     "check_weights",
     "encode_store",

@@ -42,7 +42,12 @@ from pijepa_trl.encoders.cache import (
     check_cache_folder,
     encode_store,
 )
-from pijepa_trl.encoders.registry import available_encoders, check_weights, load_encoder
+from pijepa_trl.encoders.registry import (
+    DEFAULT_ENCODER,
+    available_encoders,
+    check_weights,
+    load_encoder,
+)
 
 #: Section name of the command in ``<out>/config.json``.
 SECTION = "encode"
@@ -56,8 +61,9 @@ class EncodeCommand:
     """Episode store folder."""
     out: str = field(metadata=RUNTIME)
     """Feature cache folder (created; running again resumes)."""
-    encoder: str = "navworld"
-    """Encoder name (navworld, navworld_learned, dinov2_vits14, vjepa2_vitl...)."""
+    encoder: str = DEFAULT_ENCODER
+    """Encoder name (navworld_learned, the main job's; navworld, random features;
+    dinov2_vits14, vjepa2_vitl...)."""
     weights: str | None = None
     """Checkpoint file or Hugging Face folder (None: the encoder needs none, or its shipped ones)."""
     batch_size: int = field(default=DEFAULT_BATCH_SIZE, metadata=RUNTIME)

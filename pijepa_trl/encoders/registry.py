@@ -47,6 +47,11 @@ def _jsonable(value):
     return value
 
 
+#: The encoder of the main job and of ``pijepa encode`` when none is named: the embedded
+#: self-supervised one (the random-feature ``navworld`` stays available by name).
+DEFAULT_ENCODER = "navworld_learned"
+
+
 def available_encoders() -> list[str]:
     """The names :func:`load_encoder` accepts."""
     return ["navworld", "navworld_learned", *DINOV2_ARCHS, *VJEPA2_ARCHS]

@@ -19,7 +19,7 @@ from pijepa_trl.data.cast import CastConfig
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import GNMConfig
 from pijepa_trl.data.windows import require_windows
-from pijepa_trl.encoders import available_encoders, check_weights
+from pijepa_trl.encoders import DEFAULT_ENCODER, available_encoders, check_weights
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
@@ -303,7 +303,7 @@ class PlanCastConfig:
     """Dataset folder (CAST root, GNM root or an episode store); None generates NavWorld."""
     format: str | None = None
     """``navworld``, ``cast``, ``gnm`` or ``store`` (None: navworld without --data, else store)."""
-    encoder: str = "navworld_learned"
+    encoder: str = DEFAULT_ENCODER
     """World-model encoder: ``navworld_learned`` (embedded, self-supervised), ``navworld``
     (embedded random features), ``dinov2``, ``vjepa2`` (or a full registry name)."""
     weights: str | None = None

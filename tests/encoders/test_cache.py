@@ -165,6 +165,7 @@ def test_cli(tiny_store, tmp_path, capsys):
     assert pijepa_main([*args, "--batch-size", "3"]) == 0
     capsys.readouterr()
     other = ["encode", "--data", str(tiny_store), "--out", str(out), "--no-progress"]
+    other += ["--encoder", "navworld"]
     assert pijepa_main(other) == 2
     err = capsys.readouterr().err
     assert "encode.dtype: saved='float32' asked='float16'" in err and "encode.options" in err
@@ -180,6 +181,7 @@ def test_cli(tiny_store, tmp_path, capsys):
 def test_torchrun_two_cpu_ranks(tiny_store, tmp_path):
     out = tmp_path / "cache"
     args = ["-m", "pijepa_trl.cli", "encode", "--data", str(tiny_store), "--out", str(out)]
+    args += ["--encoder", "navworld"]
     args += ["--no-progress", "--options", '{"grid": [2, 2], "dim": 8}', "--device", "cpu"]
     res = run_torchrun(args, timeout=120)
     assert "5/5 episodes" in res.stdout

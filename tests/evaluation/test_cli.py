@@ -178,6 +178,7 @@ def tiny_store(tmp_path_factory):
     args = ["navworld", "generate", "--out", str(root / "data"), "--episodes", "2"]
     assert main([*args, "--resolution", "32", "--workers", "1", "--no-progress"]) == 0
     encode = ["encode", "--data", str(root / "data"), "--out", str(root / "f"), "--no-progress"]
+    encode += ["--encoder", "navworld"]
     assert main(encode) == 0
     return root
 
@@ -468,6 +469,7 @@ def test_a_training_folder_is_never_resumed_or_reported_on_other_data(tiny_store
     generate = ["navworld", "generate", "--out", str(other), "--episodes", "2", "--seed", "1"]
     assert main([*generate, "--resolution", "32", "--workers", "1", "--no-progress"]) == 0
     encode = ["encode", "--data", str(other), "--out", str(tmp_path / "of"), "--no-progress"]
+    encode += ["--encoder", "navworld"]
     assert main(encode) == 0
     capsys.readouterr()
     ours, theirs = FeatureCache(tiny_store / "f"), FeatureCache(tmp_path / "of")

@@ -19,11 +19,13 @@ from pijepa_trl.configuration import field_docs, from_namespace
 from pijepa_trl.data.cast import CastConfig
 from pijepa_trl.data.cli import SHARED, ImportCommand, InfoCommand
 from pijepa_trl.data.gnm import GNMConfig
+from pijepa_trl.encoders import DEFAULT_ENCODER
 from pijepa_trl.encoders.cache import DEFAULT_BATCH_SIZE, DEFAULT_DTYPE
 from pijepa_trl.encoders.cli import EncodeCommand
 from pijepa_trl.encoders.learned_encoder import LearnedEncoderConfig
 from pijepa_trl.encoders.self_supervised import EncoderTrainingConfig
 from pijepa_trl.encoders.train_cli import TrainEncoderCommand
+from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.navworld.cli import GenerateCommand
 from pijepa_trl.navworld.generator import GeneratorConfig
 from pijepa_trl.policy.train import PolicyTrainingConfig
@@ -104,6 +106,8 @@ def test_defaults_are_the_librarys_own(tmp_path):
     encode = from_namespace(EncodeCommand, _parse("encode", ["--data", "d", "--out", "x"]))
     assert (encode.batch_size, encode.dtype) == (DEFAULT_BATCH_SIZE, DEFAULT_DTYPE)
     assert encode.encoder_options() == {}  # the cache records only the options given
+    # a pipeline built by hand from the commands encodes like the main job
+    assert encode.encoder == PlanCastConfig().encoder == DEFAULT_ENCODER == "navworld_learned"
     info = from_namespace(InfoCommand, _parse("data info", ["d"]))
     assert info == InfoCommand(dir="d", json=False, actions=True)
     inputs = ["--data", "d", "--features", "f", "--out", "x"]

@@ -47,6 +47,7 @@ def test_a_folder_being_written_is_not_read_and_one_being_read_is_not_written(
 ):
     store, generate = generated
     encode = ["encode", "--data", str(store), "--out", str(tmp_path / "f"), "--no-progress"]
+    encode += ["--encoder", "navworld"]
     writer = holder(store)  # e.g. an import or a generation still running into it
     assert main(encode) == 2
     assert "data: " in (err := capsys.readouterr().err) and "is being written" in err

@@ -45,6 +45,7 @@ def navworld_cache(tmp_path_factory):
     generate += ["--resolution", "32", "--val-fraction", "0.25", "--workers", "1", "--no-progress"]
     assert cli_main(generate) == 0
     encode = ["encode", "--data", str(data), "--out", str(cache), "--no-progress"]
+    encode += ["--encoder", "navworld"]
     encode += ["--options", '{"grid": [2, 2], "dim": 8}', "--device", "cpu"]
     assert cli_main(encode) == 0
     return data, cache
