@@ -13,6 +13,7 @@ from pijepa_trl.encoders.registry import (
     available_encoders,
     check_weights,
     load_encoder,
+    verify_weights,
 )
 from pijepa_trl.encoders.text import (
     HashedTextConfig,
@@ -36,6 +37,7 @@ __all__ = [
     "DEFAULT_ENCODER",
     "available_encoders",
     "check_weights",
+    "verify_weights",
     "encode_store",
     "freeze_module",
     "load_encoder",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pickle
 from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import fields
@@ -16,7 +17,9 @@ from torch import nn
 _NESTING_KEYS = ("state_dict", "model", "teacher", "module")
 
 
-def read_state_dict(path: str | os.PathLike, *, key: str | None = None) -> dict[str, torch.Tensor]:
+def read_state_dict(
+    path: str | os.PathLike, *, key: str | None = None, mmap: bool = False
+) -> dict[str, torch.Tensor]:
     """Tensors of a ``.pt``/``.pth``/``.safetensors`` checkpoint file, on the CPU.
 
     Args:
@@ -24,19 +27,30 @@ def read_state_dict(path: str | os.PathLike, *, key: str | None = None) -> dict[
         key: take the state dict under this top-level key (``"encoder"`` for
             V-JEPA 2's ``vitl.pt``). Without it, a dict holding only a known
             wrapper (``state_dict``, ``model``, ``teacher``) is unwrapped.
+        mmap: map the file instead of reading it (tensors are read when used), so
+            checking a checkpoint's keys and shapes costs no read of its weights.
 
     Raises:
-        FileNotFoundError: no such file. ValueError: ``key`` absent, or not a state dict.
+        FileNotFoundError: no such file. ValueError: not a checkpoint, ``key``
+        absent, or not a state dict.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint file not found")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file  # optional (the hf extra)
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file  # optional (the hf extra)
 
-        obj = load_file(str(path))
-    else:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+            obj = load_file(str(path))
+        else:
+            obj = _torch_load(path, mmap=mmap)
+    except (ImportError, MemoryError):
+        raise
+    except Exception as e:  # a truncated file, another format, a pickle that is not data
+        raise ValueError(
+            f"{path}: expected a PyTorch or safetensors checkpoint, found a file that does "
+            f"not load ({load_error(e)})"
+        ) from e
     if key is not None:
         if not isinstance(obj, Mapping) or key not in obj:
             found = sorted(obj)[:10] if isinstance(obj, Mapping) else type(obj).__name__
@@ -78,6 +92,26 @@ def strip_prefixes(
     return out
 
 
+def load_error(e: BaseException) -> str:
+    """``Type: first line`` of an error of ``torch.load`` (whose messages run to a page)."""
+    if isinstance(e, pickle.UnpicklingError):  # torch's first line is about weights_only
+        return (
+            "UnpicklingError: not a PyTorch file, or one holding more than tensors and plain data"
+        )
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0][:200] if text else ''}"
+
+
+def _torch_load(path: Path, *, mmap: bool):
+    if mmap:
+        try:
+            return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        except RuntimeError as e:  # files of the legacy (pre-zip) format cannot be mapped
+            if "mmap" not in str(e):
+                raise
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
 def load_exact(
     module: nn.Module, state: Mapping[str, torch.Tensor], *, source: str, ignore: Iterable[str] = ()
 ) -> None:
@@ -88,6 +122,21 @@ def load_exact(
         state: the tensors to load.
         source: what ``state`` came from, for the message (a path and the architecture).
         ignore: checkpoint keys that are expected and deliberately unused.
+
+    Raises:
+        ValueError: see :func:`check_fits`.
+    """
+    module.load_state_dict(check_fits(module, state, source=source, ignore=ignore), strict=True)
+
+
+def check_fits(
+    module: nn.Module, state: Mapping[str, torch.Tensor], *, source: str, ignore: Iterable[str] = ()
+) -> dict[str, torch.Tensor]:
+    """``state`` without the ``ignore`` keys, once it has ``module``'s keys and shapes.
+
+    Only shapes are compared, so ``module`` may live on the meta device and ``state``
+    be memory-mapped: a checkpoint is checked against an architecture without
+    building its weights or reading the file's.
 
     Raises:
         ValueError: naming the missing keys, the unexpected keys and the keys of
@@ -120,7 +169,7 @@ def load_exact(
             + "; ".join(problems)
             + ". Check the encoder name/size options against the checkpoint."
         )
-    module.load_state_dict(state, strict=True)
+    return state
 
 
 @contextmanager

@@ -33,6 +33,7 @@ from torch import nn
 
 from pijepa_trl.encoders.checkpoints import (
     arch_config,
+    check_fits,
     check_hf_fields,
     join_fused,
     load_exact,
@@ -323,6 +324,33 @@ def build_dinov2(
     Hugging Face folder. ``options`` override :class:`DINOv2Config` fields (tests
     build tiny models this way).
     """
+    config, state = _checkpoint(name, weights, options, mmap=False)
+    model = DINOv2ViT(config=config)
+    load_exact(model, state, source=f"{weights} (as {name})")
+    return model.eval(), (224, 224)
+
+
+def check_dinov2_weights(name: str, weights: str | os.PathLike | None, **options) -> None:
+    """Raise what :func:`build_dinov2` would, without building the model or reading weights.
+
+    A file's keys and shapes are compared with the architecture built on the meta
+    device (the file memory-mapped); a Hugging Face folder's ``config.json`` with the
+    architecture (its tensors are read by ``transformers`` only when loading).
+    """
+    if weights is not None and Path(weights).is_dir():
+        _checkpoint(name, weights, options, mmap=True, read_hf_tensors=False)
+        return
+    config, state = _checkpoint(name, weights, options, mmap=True)
+    with torch.device("meta"):
+        model = DINOv2ViT(config=config)
+    check_fits(model, state, source=f"{weights} (as {name})")
+
+
+def _checkpoint(
+    name: str, weights, options: dict, *, mmap: bool, read_hf_tensors: bool = True
+) -> tuple[DINOv2Config, dict[str, torch.Tensor]]:
+    """The architecture of ``name`` (with ``options``) fitted to ``weights``, and their tensors
+    in the official layout (none for a folder when not ``read_hf_tensors``)."""
     if weights is None:
         raise ValueError(
             f"encoder {name!r} needs weights: the official checkpoint file (e.g. dinov2_vits14_pretrain.pth) "
@@ -334,14 +362,13 @@ def build_dinov2(
         if not (path / "config.json").exists():
             raise FileNotFoundError(f"{path}: expected a Hugging Face folder with config.json")
         config, model_type = _hf_config(path, config, name)
-        state = hf_to_official(load_hf_state(path, model_type))
-    else:
-        state = _official_keys(read_state_dict(path))
-        grid = state.get("pos_embed")
-        if grid is not None and "pos_grid" not in options:
-            side = math.isqrt(grid.shape[1] - 1)
-            if side * side == grid.shape[1] - 1:
-                config = DINOv2Config(**{**config.__dict__, "pos_grid": side})
-    model = DINOv2ViT(config=config)
-    load_exact(model, state, source=f"{path} (as {name})")
-    return model.eval(), (224, 224)
+        if not read_hf_tensors:
+            return config, {}
+        return config, hf_to_official(load_hf_state(path, model_type))
+    state = _official_keys(read_state_dict(path, mmap=mmap))
+    grid = state.get("pos_embed")
+    if grid is not None and "pos_grid" not in options:
+        side = math.isqrt(grid.shape[1] - 1)
+        if side * side == grid.shape[1] - 1:
+            config = DINOv2Config(**{**config.__dict__, "pos_grid": side})
+    return config, state

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pijepa_trl.encoders.checkpoints import load_error
 from pijepa_trl.io import atomic_torch_save
 
 #: The shipped weights (reproduced by the command in their ``metadata``).
@@ -156,10 +157,15 @@ def load_backbone(path: str | Path) -> tuple[LearnedConvBackbone, dict]:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # a corrupt file or a pickle that is not plain data
         raise ValueError(
-            f"{path}: not a learned-encoder checkpoint ({type(e).__name__}: {e})"
+            f"{path}: expected a learned-encoder checkpoint (pijepa train-encoder), found a "
+            f"file that does not load ({load_error(e)})"
         ) from e
     if not isinstance(state, dict) or state.get("format") != "pijepa_trl.learned_encoder/1":
-        raise ValueError(f"{path}: expected format 'pijepa_trl.learned_encoder/1'")
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise ValueError(
+            f"{path}: expected a learned-encoder checkpoint (format "
+            f"'pijepa_trl.learned_encoder/1', written by pijepa train-encoder), found {found!r}"
+        )
     backbone = LearnedConvBackbone(config=LearnedEncoderConfig(**state["config"]))
     backbone.load_state_dict(state["state_dict"])
     return backbone, dict(state.get("metadata", {}))

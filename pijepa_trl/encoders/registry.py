@@ -28,11 +28,11 @@ import os
 import torch
 
 from pijepa_trl.data.resize import check_image_size
-from pijepa_trl.encoders.dinov2 import DINOV2_ARCHS, build_dinov2
+from pijepa_trl.encoders.dinov2 import DINOV2_ARCHS, build_dinov2, check_dinov2_weights
 from pijepa_trl.encoders.frozen import EncoderSpec, FrozenEncoder, FrozenEncoderConfig
 from pijepa_trl.encoders.learned_encoder import SHIPPED_WEIGHTS, load_backbone
 from pijepa_trl.encoders.navworld_encoder import NavWorldEncoderConfig, RandomConvBackbone
-from pijepa_trl.encoders.vjepa2 import VJEPA2_ARCHS, build_vjepa2
+from pijepa_trl.encoders.vjepa2 import VJEPA2_ARCHS, build_vjepa2, check_vjepa2_weights
 from pijepa_trl.io import file_digest
 
 _FROZEN_FIELDS = {f.name for f in dataclasses.fields(FrozenEncoderConfig)} - {"out_dtype"}
@@ -71,6 +71,35 @@ def check_weights(field_name: str, name: str, weights: str | os.PathLike | None)
         raise FileNotFoundError(
             f"{field_name}: expected an existing weights file or folder, found {str(weights)!r}"
         )
+
+
+def verify_weights(
+    field_name: str, name: str, weights: str | os.PathLike | None, **options
+) -> None:
+    """Raise before any work if encoder ``name`` cannot be built from ``weights``: the
+    checks of :func:`check_weights`, then the file itself (a learned-encoder checkpoint
+    for ``navworld_learned``; for DINOv2 and V-JEPA 2, a checkpoint whose keys and shapes
+    fit the architecture, compared without reading its weights). The message starts
+    with ``field_name``."""
+    check_weights(field_name, name, weights)
+    if weights is None:
+        return
+    backbone_options = {k: v for k, v in options.items() if k not in _FROZEN_FIELDS}
+    backbone_options.pop("device", None)
+    backbone_options.pop("dtype", None)
+    try:
+        if name == "navworld":
+            raise ValueError(
+                f"encoder 'navworld' is embedded and takes no weights, found {weights!r}"
+            )
+        if name == "navworld_learned":
+            load_backbone(weights)
+        elif name.startswith("dinov2_"):
+            check_dinov2_weights(name, weights, **backbone_options)
+        elif name.startswith("vjepa2_"):
+            check_vjepa2_weights(name, weights, **backbone_options)
+    except (ValueError, FileNotFoundError) as e:
+        raise ValueError(f"{field_name}: {e}") from e
 
 
 def load_encoder(name: str, weights: str | os.PathLike | None = None, **options) -> FrozenEncoder:

@@ -36,6 +36,7 @@ from torch import nn
 
 from pijepa_trl.encoders.checkpoints import (
     arch_config,
+    check_fits,
     check_hf_fields,
     join_fused,
     load_exact,
@@ -242,6 +243,42 @@ def build_vjepa2(
     ``weights``: the official checkpoint (``vitl.pt``) or a Hugging Face
     ``VJEPA2Model`` folder. ``options`` override :class:`VJEPA2Config` fields.
     """
+    config, path = _checked_source(name, weights, options)
+    if path.is_dir():
+        try:
+            from transformers import VJEPA2Model
+        except ImportError as e:  # pragma: no cover - depends on the install
+            raise ImportError(
+                "loading a Hugging Face folder needs transformers: pip install 'pijepa-trl[hf]'"
+            ) from e
+        with quiet_transformers():
+            hf = VJEPA2Model.from_pretrained(path, local_files_only=True, dtype=torch.float32)
+        state, ignore = hf_to_official(hf.state_dict()), ()
+    else:
+        state, ignore = _official_state(path, config, mmap=False), _UNUSED_OFFICIAL_KEYS
+    model = VJEPA2ViT(config=config)
+    load_exact(model, state, source=f"{path} (as {name})", ignore=ignore)
+    return model.eval(), (256, 256)
+
+
+def check_vjepa2_weights(name: str, weights: str | os.PathLike | None, **options) -> None:
+    """Raise what :func:`build_vjepa2` would, without building the model or reading weights
+    (a file's keys and shapes against the architecture on the meta device; a Hugging Face
+    folder's ``config.json``)."""
+    config, path = _checked_source(name, weights, options)
+    if path.is_dir():
+        return
+    state = _official_state(path, config, mmap=True)
+    with torch.device("meta"):
+        model = VJEPA2ViT(config=config)
+    check_fits(model, state, source=f"{path} (as {name})", ignore=_UNUSED_OFFICIAL_KEYS)
+
+
+#: Keys of the official checkpoints that the model recomputes (sin-cos positions).
+_UNUSED_OFFICIAL_KEYS = ("pos_embed",)
+
+
+def _checked_source(name: str, weights, options: dict) -> tuple[VJEPA2Config, Path]:
     if weights is None:
         raise ValueError(
             f"encoder {name!r} needs weights: the official checkpoint (e.g. vitl.pt) "
@@ -253,20 +290,9 @@ def build_vjepa2(
         if not (path / "config.json").exists():
             raise FileNotFoundError(f"{path}: expected a Hugging Face folder with config.json")
         _check_hf_config(path, config, name)
-        try:
-            from transformers import VJEPA2Model
-        except ImportError as e:  # pragma: no cover - depends on the install
-            raise ImportError(
-                "loading a Hugging Face folder needs transformers: pip install 'pijepa-trl[hf]'"
-            ) from e
-        with quiet_transformers():
-            hf = VJEPA2Model.from_pretrained(path, local_files_only=True, dtype=torch.float32)
-        state, ignore = hf_to_official(hf.state_dict()), ()
-    else:
-        state = strip_prefixes(
-            read_state_dict(path, key=config.checkpoint_key), ["module.", "backbone."]
-        )
-        ignore = ("pos_embed",)
-    model = VJEPA2ViT(config=config)
-    load_exact(model, state, source=f"{path} (as {name})", ignore=ignore)
-    return model.eval(), (256, 256)
+    return config, path
+
+
+def _official_state(path: Path, config: VJEPA2Config, *, mmap: bool) -> dict[str, torch.Tensor]:
+    state = read_state_dict(path, key=config.checkpoint_key, mmap=mmap)
+    return strip_prefixes(state, ["module.", "backbone."])

@@ -26,6 +26,7 @@ from pijepa_trl.configuration import (
     from_namespace,
     write_config,
 )
+from pijepa_trl.encoders import verify_weights
 from pijepa_trl.evaluation.config import EvaluateConfig, PlanCastConfig, PoolConfig
 from pijepa_trl.evaluation.figures import plot_pooled
 from pijepa_trl.evaluation.pipeline import evaluate_checkpoints, layout_of, run_plan_cast
@@ -91,6 +92,10 @@ def plan_config(args: argparse.Namespace) -> PlanCastConfig:
     """The config of ``pijepa plan`` from its parsed flags (validated; ``ValueError`` if not)."""
     base = PlanCastConfig.smoke() if getattr(args, "smoke", False) else PlanCastConfig()
     config = from_namespace(PlanCastConfig, args, default=base)
+    # the weights files themselves, before a dataset is imported or generated for them
+    verify_weights("weights", config.encoder_name, config.weights)
+    if config.cross_encoder:
+        verify_weights("policy_weights", config.policy_encoder_name, config.policy_weights)
     check_writable(config.out)
     check_folder_owner(config.out, "plan", what="out")  # e.g. a `pijepa evaluate` folder
     check_run_folder(config, layout_of(config))  # a folder of other settings: refused now

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pijepa_trl.encoders import load_encoder
+from pijepa_trl.encoders import load_encoder, verify_weights
 from pijepa_trl.encoders.dinov2 import DINOv2Config, DINOv2ViT
 
 transformers = pytest.importorskip("transformers")
@@ -190,3 +190,38 @@ def test_wrong_checkpoints_name_the_keys(hf_plain, tmp_path):
         load_encoder("dinov2_vits14")
     with pytest.raises(FileNotFoundError):
         load_encoder("dinov2_vits14", tmp_path / "nope.pth", **TINY)
+
+
+def test_weights_are_checked_without_building_the_model(hf_plain, tmp_path, monkeypatch):
+    """``verify_weights`` (the commands' check before any work) refuses what loading would,
+    from the checkpoint's keys and shapes alone: the model it compares with is on the meta
+    device, so no weights are built or read."""
+    model, folder = hf_plain
+    official = to_official(model.state_dict())
+    torch.save(official, tmp_path / "ok.pth")
+    bad = dict(official)
+    del bad["blocks.1.ls2.gamma"]
+    torch.save(bad, tmp_path / "bad.pth")
+    devices = []
+    real_init = DINOv2ViT.__init__
+
+    def recording_init(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        devices.append(self.pos_embed.device.type)
+
+    monkeypatch.setattr(DINOv2ViT, "__init__", recording_init)
+    verify_weights("weights", "dinov2_vits14", tmp_path / "ok.pth", **TINY)
+    verify_weights("weights", "dinov2_vits14", folder, **TINY)  # its config.json fits
+    for path, options, expected in (
+        ("bad.pth", TINY, r"missing keys: blocks\.1\.ls2\.gamma"),
+        (
+            "ok.pth",
+            {**TINY, "dim": 48},
+            r"wrong shapes: .*checkpoint \(32, 32\) vs model \(48, 48\)",
+        ),
+    ):
+        with pytest.raises(ValueError, match=r"^weights: .*" + expected):
+            verify_weights("weights", "dinov2_vits14", tmp_path / path, **options)
+    with pytest.raises(ValueError, match=r"^weights: .*dim: folder 32 vs dinov2_vits14 384"):
+        verify_weights("weights", "dinov2_vits14", folder)
+    assert devices and set(devices) == {"meta"}

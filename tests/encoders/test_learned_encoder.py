@@ -141,7 +141,10 @@ def test_a_store_of_several_image_sizes_trains(tmp_path):
 def test_weights_file_that_is_not_plain_data_is_refused(tmp_path):
     path = tmp_path / "bad.pt"
     torch.save({"format": "x", "obj": object}, path)
-    with pytest.raises(ValueError, match="not a learned-encoder checkpoint|expected format"):
+    with pytest.raises(ValueError, match="expected a learned-encoder checkpoint.*does not load"):
+        load_backbone(path)
+    torch.save({"format": "pijepa_trl.checkpoint/1"}, path)  # another command's checkpoint
+    with pytest.raises(ValueError, match="found 'pijepa_trl.checkpoint/1'"):
         load_backbone(path)
     save_backbone(tmp_path / "ok.pt", LearnedConvBackbone(), {"note": "test"})
     assert load_backbone(tmp_path / "ok.pt")[1] == {"note": "test"}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pijepa_trl.encoders import load_encoder
+from pijepa_trl.encoders import load_encoder, verify_weights
 from pijepa_trl.encoders.vjepa2 import VJEPA2Config, VJEPA2ViT
 
 transformers = pytest.importorskip("transformers")
@@ -142,3 +142,33 @@ def test_wrong_checkpoints_name_the_keys(hf_model, tmp_path):
         ValueError, match="does not match 'vjepa2_vitl'.*depth: folder 2 vs vjepa2_vitl 24"
     ):
         load_encoder("vjepa2_vitl", folder, dim=48, heads=2)
+
+
+def test_weights_are_checked_without_building_the_model(hf_model, tmp_path, monkeypatch):
+    """``verify_weights`` refuses what loading would, comparing keys and shapes with the
+    architecture on the meta device (no weights built or read)."""
+    model, folder = hf_model
+    enc_state = to_official(model.state_dict())
+    torch.save({"encoder": enc_state}, tmp_path / "ok.pt")
+    torch.save({"target_encoder": enc_state}, tmp_path / "no_encoder.pt")
+    devices = []
+    real_init = VJEPA2ViT.__init__
+
+    def recording_init(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        devices.append(next(self.parameters()).device.type)
+
+    monkeypatch.setattr(VJEPA2ViT, "__init__", recording_init)
+    verify_weights("weights", "vjepa2_vitl", tmp_path / "ok.pt", **TINY)
+    verify_weights("weights", "vjepa2_vitl", folder, **TINY)
+    for path, options, expected in (
+        ("no_encoder.pt", TINY, r"top-level key 'encoder'.*target_encoder"),
+        (
+            "ok.pt",
+            {**TINY, "mlp_ratio": 2.0},
+            r"wrong shapes: .*checkpoint \(192, 48\) vs model \(96, 48\)",
+        ),
+    ):
+        with pytest.raises(ValueError, match=r"^weights: .*" + expected):
+            verify_weights("weights", "vjepa2_vitl", tmp_path / path, **options)
+    assert devices and set(devices) == {"meta"}

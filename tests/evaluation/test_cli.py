@@ -11,6 +11,7 @@ import torch
 
 from pijepa_trl.cli import main
 from pijepa_trl.configuration import ReuseRefused, write_config
+from pijepa_trl.encoders.learned_encoder import SHIPPED_WEIGHTS
 from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.evaluation.stages import training_done
 
@@ -46,6 +47,23 @@ ROOT = Path(__file__).resolve().parents[2]
         (["--encoder", "dinov2"], "weights: encoder 'dinov2_vits14' needs weights"),
         (["--policy-encoder", "vjepa2"], "policy_weights: encoder 'vjepa2_vitl' needs weights"),
         (["--weights", "/no/such/weights.pt"], "weights: expected an existing weights file"),
+        # the weights files themselves, before a dataset is generated or imported for them
+        (
+            ["--weights", str(Path(__file__))],
+            "weights: " + str(Path(__file__)) + ": expected a learned-encoder checkpoint "
+            "(pijepa train-encoder), found a file that does not load (UnpicklingError: not a "
+            "PyTorch file",
+        ),
+        (["--encoder", "navworld", "--weights", str(SHIPPED_WEIGHTS)], "takes no weights"),
+        (
+            ["--encoder", "dinov2", "--weights", str(SHIPPED_WEIGHTS)],
+            "(as dinov2_vits14): the checkpoint does not fit the architecture; missing keys",
+        ),
+        (
+            ["--policy-encoder", "vjepa2", "--policy-weights", str(SHIPPED_WEIGHTS)],
+            "policy_weights: " + str(SHIPPED_WEIGHTS) + ": expected a checkpoint with "
+            "top-level key 'encoder'",
+        ),
     ],
 )
 def test_plan_rejects_bad_arguments_before_any_work(tmp_path, capsys, flags, expected):
@@ -361,6 +379,26 @@ def test_generated_and_imported_episodes_never_share_a_store(tiny_store, tmp_pat
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "(seed: saved=0 asked=3)" in err[0], err
     assert {f: _listing(f) for f in (generated, imported)} == before
+
+
+def test_encode_checks_its_weights_file_before_any_work(tiny_store, tmp_path, capsys):
+    """Another command's checkpoint given as the encoder's weights: one line, exit 2, no cache."""
+    other = tmp_path / "checkpoint.pt"
+    torch.save({"format": "pijepa_trl.checkpoint/1", "model": {}}, other)
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(SHIPPED_WEIGHTS.read_bytes()[:1000])  # a copy cut short
+    for encoder, weights, expected in (
+        ("navworld_learned", other, "found 'pijepa_trl.checkpoint/1'"),
+        ("navworld_learned", corrupt, "found a file that does not load (RuntimeError:"),
+        ("dinov2_vits14", corrupt, "expected a PyTorch or safetensors checkpoint"),
+    ):
+        out = tmp_path / f"f_{encoder}_{weights.stem}"
+        args = ["encode", "--data", str(tiny_store / "data"), "--out", str(out)]
+        assert main([*args, "--encoder", encoder, "--weights", str(weights)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("pijepa encode: error: weights: "), err
+        assert expected in err[0], err
+        assert not out.exists()
 
 
 def test_encode_refuses_a_cache_of_another_store_or_encoder_before_loading_one(
