@@ -45,6 +45,7 @@ from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import GNMConfig, import_gnm
 from pijepa_trl.data.info import format_summary, store_summary
 from pijepa_trl.data.resize import DEFAULT_RESIZE
+from pijepa_trl.data.sources import check_import_source
 from pijepa_trl.navworld.generator import is_generated_store
 
 #: Importer fields set from the command's own (shared by both formats).
@@ -115,6 +116,7 @@ def _build_import(args: argparse.Namespace) -> ImportCommand:
     splits = command.gnm.splits if command.format == "gnm" else None
     if splits is not None and not Path(splits).is_dir():
         raise FileNotFoundError(f"splits: expected a folder of split files, found {splits!r}")
+    check_import_source(command.format, command.src, datasets=command.datasets)
     check_writable(command.out)
     # an import records itself in the store (import.json), never in a config.json: a folder
     # with one holds another command's output (a main-job run, a training, a NavWorld store)

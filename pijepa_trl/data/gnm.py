@@ -334,6 +334,22 @@ def iter_gnm_episodes(
             yield ep
 
 
+def require_gnm_trajectories(root: str | os.PathLike) -> list[str]:
+    """The trajectory names under ``root``; ``ValueError`` when there is none (naming the
+    subfolders that hold some, when ``root`` is one level too high)."""
+    if not Path(root).is_dir():
+        raise FileNotFoundError(f"{root}: expected a GNM dataset folder, found no such folder")
+    names = trajectory_names(root)
+    if not names:
+        nested = sorted(p.name for p in Path(root).iterdir() if p.is_dir() and trajectory_names(p))
+        hint = f"; these subfolders hold trajectories: {nested[:5]}, import one" if nested else ""
+        raise ValueError(
+            f"{root}: no GNM trajectory found (expected <root>/<traj_name>/traj_data.pkl "
+            f"beside 0.jpg, 1.jpg, ...){hint}"
+        )
+    return names
+
+
 def import_gnm(
     root: str | os.PathLike,
     out: str | os.PathLike,
@@ -352,14 +368,7 @@ def import_gnm(
     """
     config = config or GNMConfig()
     splits_dir = config.splits if splits_dir is None else splits_dir
-    names = trajectory_names(root)
-    if not names:
-        nested = sorted(p.name for p in Path(root).iterdir() if p.is_dir() and trajectory_names(p))
-        hint = f"; these subfolders hold trajectories: {nested[:5]}, import one" if nested else ""
-        raise ValueError(
-            f"{root}: no GNM trajectory found (expected <root>/<traj_name>/traj_data.pkl "
-            f"beside 0.jpg, 1.jpg, ...){hint}"
-        )
+    names = require_gnm_trajectories(root)
     split_of, note = gnm_splits(root, config=config, splits_dir=splits_dir)
     if note and progress:
         print(f"[import gnm] {note}", file=sys.stderr, flush=True)

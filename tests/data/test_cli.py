@@ -99,3 +99,31 @@ def test_data_import_gnm_options_and_bad_values(tmp_path, capsys):
     assert main(["data", "info", str(tmp_path / "s2"), "--json", "--no-actions"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["splits"]["train"]["instructions"] == 0
+
+
+def test_a_source_without_the_dataset_asked_is_refused_before_any_work(tmp_path, capsys):
+    """`data import` and the main job read the source's listing first: a folder of the
+    other format, an empty one, or dataset names it lacks give one line and exit 2, and
+    no output folder is made (before, an exit 1 with a run.log in a new folder)."""
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "README.txt").write_text("not a dataset")
+    cast_mini = cast_mini_dir()
+    cases = [
+        (["--format", "cast"], notes, [], "no TFDS dataset (dataset_info.json)"),
+        (["--format", "gnm"], notes, [], "no GNM trajectory found"),
+        (["--format", "gnm"], cast_mini, [], "no GNM trajectory found"),
+        (["--format", "cast"], cast_mini, ["--datasets", "nope"], "datasets ['nope'] not found"),
+    ]
+    for k, (fmt, src, extra, expected) in enumerate(cases):
+        store = tmp_path / f"store{k}"
+        assert main(["data", "import", *fmt, str(src), "--out", str(store), *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and expected in err[0], err
+        assert not store.exists()
+        if not extra:  # the main job imports every dataset of its --data
+            run = tmp_path / f"run{k}"
+            assert main(["plan", *fmt, "--data", str(src), "--out", str(run)]) == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and expected in err[0], err
+            assert not run.exists()
