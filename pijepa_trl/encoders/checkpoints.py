@@ -92,6 +92,20 @@ def strip_prefixes(
     return out
 
 
+def weights_path(name: str, weights, *, official: str, hf_model: str) -> Path:
+    """``weights`` as a path: an official checkpoint file (e.g. ``official``) or a Hugging
+    Face ``hf_model`` folder with its ``config.json``; raises naming both when none is given."""
+    if weights is None:
+        raise ValueError(
+            f"encoder {name!r} needs weights: the official checkpoint file (e.g. {official}) "
+            f"or a Hugging Face {hf_model} folder; nothing is downloaded"
+        )
+    path = Path(weights)
+    if path.is_dir() and not (path / "config.json").exists():
+        raise FileNotFoundError(f"{path}: expected a Hugging Face folder with config.json")
+    return path
+
+
 def load_error(e: BaseException) -> str:
     """``Type: first line`` of an error of ``torch.load`` (whose messages run to a page)."""
     if isinstance(e, pickle.UnpicklingError):  # torch's first line is about weights_only

@@ -40,6 +40,7 @@ from pijepa_trl.encoders.checkpoints import (
     quiet_transformers,
     read_state_dict,
     strip_prefixes,
+    weights_path,
 )
 from pijepa_trl.encoders.vit_layers import Block
 
@@ -351,16 +352,11 @@ def _checkpoint(
 ) -> tuple[DINOv2Config, dict[str, torch.Tensor]]:
     """The architecture of ``name`` (with ``options``) fitted to ``weights``, and their tensors
     in the official layout (none for a folder when not ``read_hf_tensors``)."""
-    if weights is None:
-        raise ValueError(
-            f"encoder {name!r} needs weights: the official checkpoint file (e.g. dinov2_vits14_pretrain.pth) "
-            "or a Hugging Face Dinov2Model folder; nothing is downloaded"
-        )
+    path = weights_path(
+        name, weights, official="dinov2_vits14_pretrain.pth", hf_model="Dinov2Model"
+    )
     config = _config_for(name, options)
-    path = Path(weights)
     if path.is_dir():
-        if not (path / "config.json").exists():
-            raise FileNotFoundError(f"{path}: expected a Hugging Face folder with config.json")
         config, model_type = _hf_config(path, config, name)
         if not read_hf_tensors:
             return config, {}

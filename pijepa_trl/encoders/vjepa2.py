@@ -43,6 +43,7 @@ from pijepa_trl.encoders.checkpoints import (
     quiet_transformers,
     read_state_dict,
     strip_prefixes,
+    weights_path,
 )
 from pijepa_trl.encoders.vit_layers import Block
 
@@ -279,16 +280,9 @@ _UNUSED_OFFICIAL_KEYS = ("pos_embed",)
 
 
 def _checked_source(name: str, weights, options: dict) -> tuple[VJEPA2Config, Path]:
-    if weights is None:
-        raise ValueError(
-            f"encoder {name!r} needs weights: the official checkpoint (e.g. vitl.pt) "
-            "or a Hugging Face VJEPA2Model folder; nothing is downloaded"
-        )
+    path = weights_path(name, weights, official="vitl.pt", hf_model="VJEPA2Model")
     config = _config_for(name, options)
-    path = Path(weights)
     if path.is_dir():
-        if not (path / "config.json").exists():
-            raise FileNotFoundError(f"{path}: expected a Hugging Face folder with config.json")
         _check_hf_config(path, config, name)
     return config, path
 

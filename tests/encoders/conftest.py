@@ -33,3 +33,22 @@ def make_store(root, *, episodes=5, length=7, hw=(32, 40), seed=0, placeholder_t
 @pytest.fixture
 def tiny_store(tmp_path):
     return make_store(tmp_path / "data")
+
+
+@pytest.fixture
+def construction_devices(monkeypatch):
+    """``watch(cls)``: a list that collects the device type of every ``cls`` module built
+    from then on (its first parameter's), e.g. to see that a check builds on ``meta``."""
+
+    def watch(cls) -> list[str]:
+        devices: list[str] = []
+        real_init = cls.__init__
+
+        def recording_init(self, *args, **kwargs):
+            real_init(self, *args, **kwargs)
+            devices.append(next(self.parameters()).device.type)
+
+        monkeypatch.setattr(cls, "__init__", recording_init)
+        return devices
+
+    return watch

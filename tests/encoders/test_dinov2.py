@@ -192,7 +192,7 @@ def test_wrong_checkpoints_name_the_keys(hf_plain, tmp_path):
         load_encoder("dinov2_vits14", tmp_path / "nope.pth", **TINY)
 
 
-def test_weights_are_checked_without_building_the_model(hf_plain, tmp_path, monkeypatch):
+def test_weights_are_checked_without_building_the_model(hf_plain, tmp_path, construction_devices):
     """``verify_weights`` (the commands' check before any work) refuses what loading would,
     from the checkpoint's keys and shapes alone: the model it compares with is on the meta
     device, so no weights are built or read."""
@@ -202,14 +202,7 @@ def test_weights_are_checked_without_building_the_model(hf_plain, tmp_path, monk
     bad = dict(official)
     del bad["blocks.1.ls2.gamma"]
     torch.save(bad, tmp_path / "bad.pth")
-    devices = []
-    real_init = DINOv2ViT.__init__
-
-    def recording_init(self, *args, **kwargs):
-        real_init(self, *args, **kwargs)
-        devices.append(self.pos_embed.device.type)
-
-    monkeypatch.setattr(DINOv2ViT, "__init__", recording_init)
+    devices = construction_devices(DINOv2ViT)
     verify_weights("weights", "dinov2_vits14", tmp_path / "ok.pth", **TINY)
     verify_weights("weights", "dinov2_vits14", folder, **TINY)  # its config.json fits
     for path, options, expected in (

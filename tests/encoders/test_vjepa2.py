@@ -144,21 +144,14 @@ def test_wrong_checkpoints_name_the_keys(hf_model, tmp_path):
         load_encoder("vjepa2_vitl", folder, dim=48, heads=2)
 
 
-def test_weights_are_checked_without_building_the_model(hf_model, tmp_path, monkeypatch):
+def test_weights_are_checked_without_building_the_model(hf_model, tmp_path, construction_devices):
     """``verify_weights`` refuses what loading would, comparing keys and shapes with the
     architecture on the meta device (no weights built or read)."""
     model, folder = hf_model
     enc_state = to_official(model.state_dict())
     torch.save({"encoder": enc_state}, tmp_path / "ok.pt")
     torch.save({"target_encoder": enc_state}, tmp_path / "no_encoder.pt")
-    devices = []
-    real_init = VJEPA2ViT.__init__
-
-    def recording_init(self, *args, **kwargs):
-        real_init(self, *args, **kwargs)
-        devices.append(next(self.parameters()).device.type)
-
-    monkeypatch.setattr(VJEPA2ViT, "__init__", recording_init)
+    devices = construction_devices(VJEPA2ViT)
     verify_weights("weights", "vjepa2_vitl", tmp_path / "ok.pt", **TINY)
     verify_weights("weights", "vjepa2_vitl", folder, **TINY)
     for path, options, expected in (
