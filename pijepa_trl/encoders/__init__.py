@@ -13,7 +13,7 @@ from pijepa_trl.encoders.registry import (
     available_encoders,
     check_weights,
     load_encoder,
-    verify_weights,
+    verify_encoder,
 )
 from pijepa_trl.encoders.text import (
     HashedTextConfig,
@@ -37,7 +37,7 @@ __all__ = [
     "DEFAULT_ENCODER",
     "available_encoders",
     "check_weights",
-    "verify_weights",
+    "verify_encoder",
     "encode_store",
     "freeze_module",
     "load_encoder",

@@ -47,7 +47,7 @@ from pijepa_trl.encoders.registry import (
     available_encoders,
     check_weights,
     load_encoder,
-    verify_weights,
+    verify_encoder,
 )
 
 #: Section name of the command in ``<out>/config.json``.
@@ -105,7 +105,7 @@ def check_encode_args(args: argparse.Namespace) -> EncodeCommand:
     """``pijepa encode``'s command, validated before any work (``ValueError`` names the bad one)."""
     command = from_namespace(EncodeCommand, args)
     store = EpisodeStore(command.data)  # "not an episode store" otherwise
-    verify_weights("weights", command.encoder, command.weights, **command.encoder_options())
+    verify_encoder(None, command.encoder, command.weights, **command.encoder_options())
     check_reuse(command.out, {SECTION: command}, what="the encoding")
     check_cache_folder(command.out, store, encoder=command.encoder, dtype=command.dtype)
     check_writable(command.out)

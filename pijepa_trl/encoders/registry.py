@@ -73,33 +73,30 @@ def check_weights(field_name: str, name: str, weights: str | os.PathLike | None)
         )
 
 
-def verify_weights(
-    field_name: str, name: str, weights: str | os.PathLike | None, **options
+def verify_encoder(
+    field_name: str | None, name: str, weights: str | os.PathLike | None, **options
 ) -> None:
-    """Raise before any work if encoder ``name`` cannot be built from ``weights``: the
-    checks of :func:`check_weights`, then the file itself (a learned-encoder checkpoint
-    for ``navworld_learned``; for DINOv2 and V-JEPA 2, a checkpoint whose keys and shapes
-    fit the architecture, compared without reading its weights). The message starts
-    with ``field_name``."""
-    check_weights(field_name, name, weights)
-    if weights is None:
-        return
-    backbone_options = {k: v for k, v in options.items() if k not in _FROZEN_FIELDS}
-    backbone_options.pop("device", None)
-    backbone_options.pop("dtype", None)
+    """Raise before any work if encoder ``name`` cannot be built from ``weights`` and
+    ``options``: the checks of :func:`check_weights`, then the options and the file
+    itself. The embedded encoders are built (milliseconds: random features, or a
+    checkpoint of a few MB); for DINOv2 and V-JEPA 2 the options are checked and the
+    checkpoint's keys and shapes compared with the architecture, without reading its
+    weights. The message starts with ``field_name`` when one is given (the messages
+    themselves name the file, or the options, at fault)."""
+    check_weights(field_name or "weights", name, weights)
+    options = {k: v for k, v in options.items() if k != "device"}
     try:
-        if name == "navworld":
-            raise ValueError(
-                f"encoder 'navworld' is embedded and takes no weights, found {weights!r}"
-            )
-        if name == "navworld_learned":
-            load_backbone(weights)
-        elif name.startswith("dinov2_"):
-            check_dinov2_weights(name, weights, **backbone_options)
-        elif name.startswith("vjepa2_"):
-            check_vjepa2_weights(name, weights, **backbone_options)
-    except (ValueError, FileNotFoundError) as e:
-        raise ValueError(f"{field_name}: {e}") from e
+        if name not in ("navworld", "navworld_learned") and name in available_encoders():
+            dtype_name = options.pop("dtype", "float32")
+            if dtype_name not in _DTYPES:
+                raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, found {dtype_name!r}")
+            FrozenEncoderConfig(**{k: options.pop(k) for k in list(options) if k in _FROZEN_FIELDS})
+            check = check_dinov2_weights if name.startswith("dinov2_") else check_vjepa2_weights
+            check(name, weights, **options)
+        else:
+            load_encoder(name, weights, **options)
+    except (ValueError, TypeError, FileNotFoundError) as e:
+        raise ValueError(f"{field_name}: {e}" if field_name else str(e)) from e
 
 
 def load_encoder(name: str, weights: str | os.PathLike | None = None, **options) -> FrozenEncoder:

@@ -26,7 +26,7 @@ from pijepa_trl.configuration import (
     from_namespace,
     write_config,
 )
-from pijepa_trl.encoders import verify_weights
+from pijepa_trl.encoders import verify_encoder
 from pijepa_trl.evaluation.config import EvaluateConfig, PlanCastConfig, PoolConfig
 from pijepa_trl.evaluation.figures import plot_pooled
 from pijepa_trl.evaluation.pipeline import evaluate_checkpoints, layout_of, run_plan_cast
@@ -93,9 +93,9 @@ def plan_config(args: argparse.Namespace) -> PlanCastConfig:
     base = PlanCastConfig.smoke() if getattr(args, "smoke", False) else PlanCastConfig()
     config = from_namespace(PlanCastConfig, args, default=base)
     # the weights files themselves, before a dataset is imported or generated for them
-    verify_weights("weights", config.encoder_name, config.weights)
+    verify_encoder("weights", config.encoder_name, config.weights)
     if config.cross_encoder:
-        verify_weights("policy_weights", config.policy_encoder_name, config.policy_weights)
+        verify_encoder("policy_weights", config.policy_encoder_name, config.policy_weights)
     check_writable(config.out)
     check_folder_owner(config.out, "plan", what="out")  # e.g. a `pijepa evaluate` folder
     check_run_folder(config, layout_of(config))  # a folder of other settings: refused now

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pijepa_trl.encoders import load_encoder, verify_weights
+from pijepa_trl.encoders import load_encoder, verify_encoder
 from pijepa_trl.encoders.dinov2 import DINOv2Config, DINOv2ViT
 
 transformers = pytest.importorskip("transformers")
@@ -193,7 +193,7 @@ def test_wrong_checkpoints_name_the_keys(hf_plain, tmp_path):
 
 
 def test_weights_are_checked_without_building_the_model(hf_plain, tmp_path, construction_devices):
-    """``verify_weights`` (the commands' check before any work) refuses what loading would,
+    """``verify_encoder`` (the commands' check before any work) refuses what loading would,
     from the checkpoint's keys and shapes alone: the model it compares with is on the meta
     device, so no weights are built or read."""
     model, folder = hf_plain
@@ -203,8 +203,8 @@ def test_weights_are_checked_without_building_the_model(hf_plain, tmp_path, cons
     del bad["blocks.1.ls2.gamma"]
     torch.save(bad, tmp_path / "bad.pth")
     devices = construction_devices(DINOv2ViT)
-    verify_weights("weights", "dinov2_vits14", tmp_path / "ok.pth", **TINY)
-    verify_weights("weights", "dinov2_vits14", folder, **TINY)  # its config.json fits
+    verify_encoder("weights", "dinov2_vits14", tmp_path / "ok.pth", **TINY)
+    verify_encoder("weights", "dinov2_vits14", folder, **TINY)  # its config.json fits
     for path, options, expected in (
         ("bad.pth", TINY, r"missing keys: blocks\.1\.ls2\.gamma"),
         (
@@ -214,7 +214,7 @@ def test_weights_are_checked_without_building_the_model(hf_plain, tmp_path, cons
         ),
     ):
         with pytest.raises(ValueError, match=r"^weights: .*" + expected):
-            verify_weights("weights", "dinov2_vits14", tmp_path / path, **options)
+            verify_encoder("weights", "dinov2_vits14", tmp_path / path, **options)
     with pytest.raises(ValueError, match=r"^weights: .*dim: folder 32 vs dinov2_vits14 384"):
-        verify_weights("weights", "dinov2_vits14", folder)
+        verify_encoder("weights", "dinov2_vits14", folder)
     assert devices and set(devices) == {"meta"}

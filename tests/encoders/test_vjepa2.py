@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pijepa_trl.encoders import load_encoder, verify_weights
+from pijepa_trl.encoders import load_encoder, verify_encoder
 from pijepa_trl.encoders.vjepa2 import VJEPA2Config, VJEPA2ViT
 
 transformers = pytest.importorskip("transformers")
@@ -145,15 +145,15 @@ def test_wrong_checkpoints_name_the_keys(hf_model, tmp_path):
 
 
 def test_weights_are_checked_without_building_the_model(hf_model, tmp_path, construction_devices):
-    """``verify_weights`` refuses what loading would, comparing keys and shapes with the
+    """``verify_encoder`` refuses what loading would, comparing keys and shapes with the
     architecture on the meta device (no weights built or read)."""
     model, folder = hf_model
     enc_state = to_official(model.state_dict())
     torch.save({"encoder": enc_state}, tmp_path / "ok.pt")
     torch.save({"target_encoder": enc_state}, tmp_path / "no_encoder.pt")
     devices = construction_devices(VJEPA2ViT)
-    verify_weights("weights", "vjepa2_vitl", tmp_path / "ok.pt", **TINY)
-    verify_weights("weights", "vjepa2_vitl", folder, **TINY)
+    verify_encoder("weights", "vjepa2_vitl", tmp_path / "ok.pt", **TINY)
+    verify_encoder("weights", "vjepa2_vitl", folder, **TINY)
     for path, options, expected in (
         ("no_encoder.pt", TINY, r"top-level key 'encoder'.*target_encoder"),
         (
@@ -163,5 +163,5 @@ def test_weights_are_checked_without_building_the_model(hf_model, tmp_path, cons
         ),
     ):
         with pytest.raises(ValueError, match=r"^weights: .*" + expected):
-            verify_weights("weights", "vjepa2_vitl", tmp_path / path, **options)
+            verify_encoder("weights", "vjepa2_vitl", tmp_path / path, **options)
     assert devices and set(devices) == {"meta"}

@@ -381,8 +381,9 @@ def test_generated_and_imported_episodes_never_share_a_store(tiny_store, tmp_pat
     assert {f: _listing(f) for f in (generated, imported)} == before
 
 
-def test_encode_checks_its_weights_file_before_any_work(tiny_store, tmp_path, capsys):
-    """Another command's checkpoint given as the encoder's weights: one line, exit 2, no cache."""
+def test_encode_checks_its_weights_and_options_before_any_work(tiny_store, tmp_path, capsys):
+    """Another command's checkpoint given as the encoder's weights, or options it does not
+    take: one line, exit 2, no cache."""
     other = tmp_path / "checkpoint.pt"
     torch.save({"format": "pijepa_trl.checkpoint/1", "model": {}}, other)
     corrupt = tmp_path / "corrupt.pt"
@@ -396,9 +397,19 @@ def test_encode_checks_its_weights_file_before_any_work(tiny_store, tmp_path, ca
         args = ["encode", "--data", str(tiny_store / "data"), "--out", str(out)]
         assert main([*args, "--encoder", encoder, "--weights", str(weights)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("pijepa encode: error: weights: "), err
+        assert len(err) == 1 and err[0].startswith(f"pijepa encode: error: {weights}: "), err
         assert expected in err[0], err
         assert not out.exists()
+    # options the encoder does not take, likewise (before: exit 1, a run.log in a new cache)
+    out = tmp_path / "f_options"
+    args = ["encode", "--data", str(tiny_store / "data"), "--out", str(out)]
+    assert main([*args, "--options", '{"grid": [2, 2]}']) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "encoder 'navworld_learned': unknown options ['grid']" in err[0], err
+    assert main([*args, "--encoder", "navworld", "--options", '{"image_size": -4}']) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "image_size" in err[0], err
+    assert not out.exists()
 
 
 def test_encode_refuses_a_cache_of_another_store_or_encoder_before_loading_one(
