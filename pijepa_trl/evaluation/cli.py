@@ -33,6 +33,7 @@ from pijepa_trl.evaluation.pipeline import evaluate_checkpoints, layout_of, run_
 from pijepa_trl.evaluation.pooled import load_run, pool_runs, pooled_markdown
 from pijepa_trl.evaluation.stages import check_run_folder
 from pijepa_trl.io import atomic_write_json, atomic_write_text
+from pijepa_trl.training.checkpoint import checkpoint_encoder_spec
 
 #: Fields the job sets itself (from --seed, --device, --out, --image-size, the cache, the window).
 PLAN_EXCLUDE = (
@@ -92,13 +93,13 @@ def plan_config(args: argparse.Namespace) -> PlanCastConfig:
     """The config of ``pijepa plan`` from its parsed flags (validated; ``ValueError`` if not)."""
     base = PlanCastConfig.smoke() if getattr(args, "smoke", False) else PlanCastConfig()
     config = from_namespace(PlanCastConfig, args, default=base)
+    check_writable(config.out)
+    check_folder_owner(config.out, "plan", what="out")  # e.g. a `pijepa evaluate` folder
+    check_run_folder(config, layout_of(config))  # a folder of other settings: refused now
     # the weights files themselves, before a dataset is imported or generated for them
     verify_encoder("weights", config.encoder_name, config.weights)
     if config.cross_encoder:
         verify_encoder("policy_weights", config.policy_encoder_name, config.policy_weights)
-    check_writable(config.out)
-    check_folder_owner(config.out, "plan", what="out")  # e.g. a `pijepa evaluate` folder
-    check_run_folder(config, layout_of(config))  # a folder of other settings: refused now
     return config
 
 
@@ -117,6 +118,12 @@ def evaluate_config(args: argparse.Namespace) -> EvaluateConfig:
     config = from_namespace(EvaluateConfig, args)
     check_writable(config.out)
     check_folder_owner(config.out, "evaluate", what="out")  # e.g. a main-job run's folder
+    # the encoders the checkpoints recorded, where their frames are to be encoded: weights
+    # moved or replaced since the training are reported now, not after loading the models
+    for role, given in (("world_model", config.features), ("policy", config.policy_features)):
+        if given is None:
+            spec = checkpoint_encoder_spec(getattr(config, role))
+            verify_encoder(f"{role}'s encoder", spec["name"], spec["weights"], **spec["options"])
     return config
 
 

@@ -108,6 +108,34 @@ def test_evaluate_checks_its_paths(tmp_path, capsys):
     assert "world_model: expected a path" in capsys.readouterr().err
 
 
+def test_evaluate_checks_the_recorded_encoders_before_any_work(tiny_store, tmp_path, capsys):
+    """Where evaluate encodes the frames itself (no --features), the encoder each checkpoint
+    recorded must still load: weights moved away, or the shipped ones replaced since the
+    training, are one line and exit 2 before a model is loaded or a frame encoded."""
+    for k, (spec, expected) in enumerate(
+        (
+            (
+                {"name": "dinov2_vits14", "weights": "/moved/dinov2.pth", "options": {}},
+                "world_model's encoder: expected an existing weights file or folder, found "
+                "'/moved/dinov2.pth'",
+            ),
+            (
+                {"name": "navworld_learned", "options": {"weights_sha256": "0" * 64}},
+                "world_model's encoder: encoder 'navworld_learned':",
+            ),
+        )
+    ):
+        folder = tmp_path / f"c{k}"
+        folder.mkdir()
+        models = fake_checkpoints(folder, extras={"image_encoder": spec})
+        out = tmp_path / f"e{k}"
+        args = ["evaluate", "--world-model", models["world_model"], "--policy", models["policy"]]
+        assert main([*args, "--data", str(tiny_store / "data"), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and expected in err[0], err
+        assert not out.exists()
+
+
 def test_evaluate_checks_what_each_checkpoint_holds(tmp_path, capsys):
     """Swapped checkpoints, a file that is not one, a folder without one: exit 2, nothing done."""
     fake_checkpoints(tmp_path, step=1)
