@@ -11,6 +11,7 @@ import torch
 
 from pijepa_trl.cli import main
 from pijepa_trl.configuration import ReuseRefused, write_config
+from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.encoders.learned_encoder import SHIPPED_WEIGHTS
 from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.evaluation.stages import training_done
@@ -134,6 +135,16 @@ def test_evaluate_checks_the_recorded_encoders_before_any_work(tiny_store, tmp_p
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and expected in err[0], err
         assert not out.exists()
+    # given the world model's cache, the policy of the same encoder reads it too: nothing
+    # is encoded, so neither recorded encoder is loaded or checked
+    spec = {**FeatureCache(tiny_store / "f").encoder, "weights": "/moved/weights.pt"}
+    folder = tmp_path / "shared"
+    folder.mkdir()
+    models = fake_checkpoints(folder, extras={"image_encoder": spec})
+    args = ["evaluate", "--world-model", models["world_model"], "--policy", models["policy"]]
+    args += ["--data", str(tiny_store / "data"), "--features", str(tiny_store / "f")]
+    main([*args, "--out", str(tmp_path / "e_shared")])
+    assert "encoder:" not in capsys.readouterr().err
 
 
 def test_evaluate_checks_what_each_checkpoint_holds(tmp_path, capsys):
