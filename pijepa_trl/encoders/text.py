@@ -17,6 +17,7 @@ Both are frozen (no parameters, eval mode forced) and run on the module's device
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -256,6 +257,32 @@ def load_text_encoder(
     return enc.to(device) if device is not None else enc
 
 
+def _check_t5_folder(folder: Path) -> None:
+    """What ``save_pretrained`` leaves in a T5 folder, read before the model is: its
+    ``config.json`` of a T5 model and a tokenizer file."""
+    config = folder / "config.json"
+    try:
+        model_type = json.loads(config.read_text()).get("model_type")
+    except (OSError, ValueError, AttributeError) as e:
+        raise ValueError(
+            f"text encoder 't5': expected a folder written by save_pretrained, found {folder} "
+            f"without a readable config.json ({type(e).__name__})"
+        ) from None
+    if not isinstance(model_type, str) or "t5" not in model_type:
+        raise ValueError(
+            f"text encoder 't5': expected a T5 model in {folder}, found model_type {model_type!r}"
+        )
+    if not any((folder / name).is_file() for name in _T5_TOKENIZER_FILES):
+        raise ValueError(
+            f"text encoder 't5': expected a tokenizer in {folder} (one of "
+            f"{list(_T5_TOKENIZER_FILES)}), found none"
+        )
+
+
+#: Files of a saved T5 tokenizer (the fast one's, or the SentencePiece model).
+_T5_TOKENIZER_FILES = ("tokenizer.json", "spiece.model")
+
+
 def check_text_encoder(name: str, weights: str | os.PathLike | None) -> None:
     """Raise ``ValueError`` unless ``name`` and ``weights`` can build a text encoder: the
     embedded one takes no weights, T5 needs an existing local folder (nothing is downloaded)."""
@@ -273,6 +300,7 @@ def check_text_encoder(name: str, weights: str | os.PathLike | None) -> None:
             raise ValueError(
                 f"text encoder 't5': expected its weights in an existing folder, found {str(weights)!r}"
             )
+        _check_t5_folder(Path(weights))
     else:
         raise ValueError(f"unknown text encoder {name!r}; expected 'navworld' or 't5'")
 

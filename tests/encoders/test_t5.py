@@ -78,5 +78,38 @@ def test_frozen_and_hidden_from_parents(t5_folder):
 
 
 def test_missing_folder(tmp_path):
-    with pytest.raises(FileNotFoundError, match="config.json"):
+    with pytest.raises(ValueError, match="without a readable config.json"):
         load_text_encoder("t5", weights=tmp_path)
+
+
+def test_the_folder_is_checked_before_any_work(t5_folder, tmp_path, capsys):
+    """``check_text_encoder`` (the commands' check) reads the folder's config.json and
+    tokenizer file: an empty folder, another model's folder or one without a tokenizer
+    are refused with what was expected; ``train-policy`` exits 2 with one line."""
+    import json
+    import shutil
+
+    from pijepa_trl.cli import main
+    from pijepa_trl.encoders.text import check_text_encoder
+
+    folder = t5_folder[0]
+    check_text_encoder("t5", folder)
+    other = tmp_path / "bert"
+    shutil.copytree(folder, other)
+    (other / "config.json").write_text(json.dumps({"model_type": "bert"}))
+    no_tokenizer = tmp_path / "no_tokenizer"
+    no_tokenizer.mkdir()
+    shutil.copy(folder / "config.json", no_tokenizer)
+    for bad, expected in (
+        (tmp_path / "empty", "without a readable config.json"),
+        (other, "expected a T5 model in"),
+        (no_tokenizer, "expected a tokenizer in"),
+    ):
+        bad.mkdir(exist_ok=True)
+        with pytest.raises(ValueError, match=expected):
+            check_text_encoder("t5", bad)
+    args = ["train-policy", "--data", "D", "--features", "F", "--out", str(tmp_path / "p")]
+    assert main([*args, "--text-encoder", "t5", "--text-weights", str(other)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "expected a T5 model in" in err[0], err
+    assert not (tmp_path / "p").exists()
