@@ -351,6 +351,12 @@ class PlanCastConfig:
             raise ValueError(f"format: expected one of {FORMATS}, found {fmt!r}")
         if fmt != "navworld" and self.data is None:
             raise ValueError(f"format={fmt!r} needs --data PATH, found no --data")
+        if fmt == "navworld" and self.data is not None:  # it would be left unread
+            raise ValueError(
+                f"format='navworld' generates its episodes into the run folder, found --data "
+                f"{self.data}; to run on a store already generated, leave --format out (or "
+                "give --format store)"
+            )
         if self.data is not None and not Path(self.data).exists():
             raise FileNotFoundError(f"data: expected an existing folder, found {self.data!r}")
         if fmt != "navworld" and self.navworld != NavWorldCamera():

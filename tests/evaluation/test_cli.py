@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
         (["--closed-loop-methods", "Octo", "Octo"], "closed_loop_methods: expected distinct"),
         (["--encoder", "nope"], "encoder: expected one of navworld, dinov2, vjepa2"),
         (["--data", "/no/such/folder"], "data: expected an existing folder"),
+        (["--format", "navworld", "--data", "/"], "format='navworld' generates its episodes"),
         (["--image-size", "0"], "image_size: expected none or >= 1, found 0"),
         (["--image-size", "-3"], "image_size: expected none or >= 1, found -3"),
         (["--windows", "abc"], "expected int, found 'abc'"),
