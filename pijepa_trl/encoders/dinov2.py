@@ -338,10 +338,9 @@ def check_dinov2_weights(name: str, weights: str | os.PathLike | None, **options
     device (the file memory-mapped); a Hugging Face folder's ``config.json`` with the
     architecture (its tensors are read by ``transformers`` only when loading).
     """
-    if weights is not None and Path(weights).is_dir():
-        _checkpoint(name, weights, options, mmap=True, read_hf_tensors=False)
+    config, state = _checkpoint(name, weights, options, mmap=True, read_hf_tensors=False)
+    if Path(weights).is_dir():
         return
-    config, state = _checkpoint(name, weights, options, mmap=True)
     with torch.device("meta"):
         model = DINOv2ViT(config=config)
     check_fits(model, state, source=f"{weights} (as {name})")

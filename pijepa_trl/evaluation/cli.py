@@ -29,15 +29,11 @@ from pijepa_trl.configuration import (
 from pijepa_trl.encoders import verify_encoder
 from pijepa_trl.evaluation.config import EvaluateConfig, PlanCastConfig, PoolConfig
 from pijepa_trl.evaluation.figures import plot_pooled
-from pijepa_trl.evaluation.pipeline import (
-    checkpoint_encoders,
-    evaluate_checkpoints,
-    layout_of,
-    run_plan_cast,
-)
+from pijepa_trl.evaluation.pipeline import evaluate_checkpoints, layout_of, run_plan_cast
 from pijepa_trl.evaluation.pooled import load_run, pool_runs, pooled_markdown
 from pijepa_trl.evaluation.stages import check_run_folder
 from pijepa_trl.io import atomic_write_json, atomic_write_text
+from pijepa_trl.training.checkpoint import checkpoint_encoder_spec
 
 #: Fields the job sets itself (from --seed, --device, --out, --image-size, the cache, the window).
 PLAN_EXCLUDE = (
@@ -122,12 +118,12 @@ def evaluate_config(args: argparse.Namespace) -> EvaluateConfig:
     config = from_namespace(EvaluateConfig, args)
     check_writable(config.out)
     check_folder_owner(config.out, "evaluate", what="out")  # e.g. a main-job run's folder
-    # the encoders the checkpoints recorded, where their frames are to be encoded: weights
-    # moved or replaced since the training are reported now, not after loading the models
-    specs, given = checkpoint_encoders(config)
-    for role, spec in specs.items():
-        if given[role] is None:
-            verify_encoder(f"{role}'s encoder", spec["name"], spec["weights"], **spec["options"])
+    # the encoders the checkpoints recorded (evaluate runs them, on the store's frames or
+    # the closed loop's, even with --features): weights moved or replaced since the
+    # training are reported now, not after loading the models
+    for role in ("world_model", "policy"):
+        spec = checkpoint_encoder_spec(getattr(config, role))
+        verify_encoder(f"{role}'s encoder", spec["name"], spec["weights"], **spec["options"])
     return config
 
 

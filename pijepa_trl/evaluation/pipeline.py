@@ -147,21 +147,6 @@ def run_plan_cast(config: PlanCastConfig) -> dict:
     )
 
 
-def checkpoint_encoders(config: EvaluateConfig) -> tuple[dict, dict]:
-    """``({role: encoder spec}, {role: the feature cache given, or None})`` for the roles
-    ``world_model`` and ``policy``: the encoders the checkpoints recorded, and the caches
-    their frames are read from (the world model's serves the policy when their encoders
-    are the same). A role without a cache has its frames encoded into ``config.out``."""
-    specs = {
-        "world_model": checkpoint_encoder_spec(config.world_model),
-        "policy": checkpoint_encoder_spec(config.policy),
-    }
-    given = {"world_model": config.features, "policy": config.policy_features}
-    if given["policy"] is None and specs["policy"] == specs["world_model"]:
-        given["policy"] = given["world_model"]
-    return specs, given
-
-
 def evaluate_checkpoints(config: EvaluateConfig) -> dict:
     """Score existing world-model and policy checkpoints on ``config.data``; the same reports.
 
@@ -175,7 +160,13 @@ def evaluate_checkpoints(config: EvaluateConfig) -> dict:
     store = EpisodeStore(config.data)
     root = Path(config.out)
     root.mkdir(parents=True, exist_ok=True)
-    specs, given = checkpoint_encoders(config)
+    specs = {
+        "world_model": checkpoint_encoder_spec(config.world_model),
+        "policy": checkpoint_encoder_spec(config.policy),
+    }
+    given = {"world_model": config.features, "policy": config.policy_features}
+    if given["policy"] is None and specs["policy"] == specs["world_model"]:
+        given["policy"] = given["world_model"]
     names = {role: spec["name"] for role, spec in specs.items()}
     if specs["policy"] != specs["world_model"] and names["policy"] == names["world_model"]:
         names["policy"] += "-policy"  # same architecture, other weights: its own cache

@@ -136,16 +136,22 @@ def test_evaluate_checks_the_recorded_encoders_before_any_work(tiny_store, tmp_p
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and expected in err[0], err
         assert not out.exists()
-    # given the world model's cache, the policy of the same encoder reads it too: nothing
-    # is encoded, so neither recorded encoder is loaded or checked
+    # with --features given too: evaluate still runs the encoders (the closed loop encodes
+    # its rendered frames), so a recorded encoder that cannot load is refused as well
     spec = {**FeatureCache(tiny_store / "f").encoder, "weights": "/moved/weights.pt"}
     folder = tmp_path / "shared"
     folder.mkdir()
     models = fake_checkpoints(folder, extras={"image_encoder": spec})
     args = ["evaluate", "--world-model", models["world_model"], "--policy", models["policy"]]
     args += ["--data", str(tiny_store / "data"), "--features", str(tiny_store / "f")]
-    main([*args, "--out", str(tmp_path / "e_shared")])
-    assert "encoder:" not in capsys.readouterr().err
+    out = tmp_path / "e_shared"
+    before = (tiny_store / "f" / "cache.json").read_bytes()
+    assert main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "world_model's encoder: expected an existing weights file" in err[0], (
+        err
+    )
+    assert not out.exists() and (tiny_store / "f" / "cache.json").read_bytes() == before
 
 
 def test_evaluate_checks_what_each_checkpoint_holds(tmp_path, capsys):
