@@ -296,6 +296,27 @@ def check_device(device: str) -> None:
         raise ValueError(f"device: {device!r} asked, but this machine has no CUDA device")
 
 
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity masks (macOS, Windows)
+        return os.cpu_count() or 1
+
+
+def check_threads(threads: int | None, name: str = "threads") -> None:
+    """Raise ``ValueError`` unless ``threads`` is None or 1 to :func:`usable_cpus`: more
+    intra-op threads than CPUs only make them wait for each other (5000 on 2 cores
+    stalled a training for minutes before its first step)."""
+    if threads is None:
+        return
+    cpus = usable_cpus()
+    if not 1 <= threads <= cpus:
+        raise ValueError(
+            f"{name}: expected none or 1 to {cpus} (the CPUs this process may use), found {threads}"
+        )
+
+
 def check_writable(folder: str | Path, name: str = "out") -> None:
     """Raise ``ValueError`` (one line) when ``folder`` cannot be created or written."""
     path = Path(folder)
@@ -440,15 +461,37 @@ class ReuseRefused(ValueError):
     """A finished (or started) stage was run with settings that change its result."""
 
 
-def check_folder_owner(folder: str | Path, section: str | Iterable[str], *, what: str) -> None:
-    """Refuse ``folder`` when its ``config.json`` belongs to another command.
+#: Files that mark a folder as data another command reads: an episode store (``pijepa
+#: navworld generate``, ``pijepa data import``) and a feature cache (``pijepa encode``).
+#: Neither need have a ``config.json`` (the main job's ``data/`` and ``features/`` have
+#: none), so these are looked for on their own.
+DATA_MARKERS = {"store.json": "an episode store", "cache.json": "a feature cache"}
+
+
+def check_folder_owner(
+    folder: str | Path,
+    section: str | Iterable[str],
+    *,
+    what: str,
+    writes: str | None = None,
+) -> None:
+    """Refuse ``folder`` when it holds another command's output or data.
 
     Each command records its settings in its output folder under its own section
     (``plan``, ``evaluate``, ``world_model``, ``policy``, ``encode``...). Writing one
     command's results over another's (``pijepa evaluate --out`` a main-job run, ``pijepa
-    plan --out`` a training folder) would lose them: raises :class:`ReuseRefused` naming
-    what the folder holds. A folder without ``config.json``, or of the same command, passes.
+    plan --out`` a training folder) would lose them, and writing them into an episode
+    store or a feature cache (``pijepa train-wm --out`` the ``--data`` folder) would mix
+    them with the data: raises :class:`ReuseRefused` naming what the folder holds.
+    ``writes`` is the marker of :data:`DATA_MARKERS` the command itself writes (a store's
+    ``store.json`` for the commands that make one). A new folder, or one of the same
+    command, passes.
     """
+    for marker, holds in DATA_MARKERS.items():
+        if marker != writes and (Path(folder) / marker).is_file():
+            raise ReuseRefused(
+                f"{what}: {folder} holds {holds} ({marker}); use another output folder"
+            )
     path = Path(folder) / CONFIG_NAME
     if not path.is_file():
         return
@@ -462,18 +505,25 @@ def check_folder_owner(folder: str | Path, section: str | Iterable[str], *, what
         )
 
 
-def check_reuse(folder: str | Path, sections: Mapping[str, Any], *, what: str) -> bool:
+def check_reuse(
+    folder: str | Path,
+    sections: Mapping[str, Any],
+    *,
+    what: str,
+    writes: str | None = None,
+) -> bool:
     """Whether ``folder`` holds a run of exactly these settings (the one rule for reuse).
 
     Returns False when ``folder`` has no saved config (nothing to reuse: run the
     stage), True when its saved config matches ``sections`` in every field that
     can change the result. Raises :class:`ReuseRefused` naming the fields that
-    differ otherwise: a finished run is never rewritten with other settings.
+    differ otherwise: a finished run is never rewritten with other settings, and
+    (:func:`check_folder_owner`, ``writes`` its marker) never into another command's folder.
     """
+    check_folder_owner(folder, sections, what=what, writes=writes)
     path = Path(folder) / CONFIG_NAME
     if not path.is_file():
         return False
-    check_folder_owner(folder, sections, what=what)
     saved = json.loads(path.read_text())
     differ = config_diff(saved, sections)
     if differ:
@@ -486,6 +536,7 @@ def check_reuse(folder: str | Path, sections: Mapping[str, Any], *, what: str) -
 
 __all__ = [
     "CONFIG_NAME",
+    "DATA_MARKERS",
     "POSITIONAL",
     "RUNTIME",
     "ReuseRefused",
@@ -494,6 +545,7 @@ __all__ = [
     "check_folder_owner",
     "check_output_file",
     "check_reuse",
+    "check_threads",
     "check_writable",
     "config_diff",
     "field_docs",
@@ -502,5 +554,6 @@ __all__ = [
     "from_namespace",
     "result_fields",
     "to_dict",
+    "usable_cpus",
     "write_config",
 ]

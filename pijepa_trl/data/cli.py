@@ -116,15 +116,15 @@ def _build_import(args: argparse.Namespace) -> ImportCommand:
     splits = command.gnm.splits if command.format == "gnm" else None
     if splits is not None and not Path(splits).is_dir():
         raise FileNotFoundError(f"splits: expected a folder of split files, found {splits!r}")
-    check_writable(command.out)
     # an import records itself in the store (import.json), never in a config.json: a folder
     # with one holds another command's output (a main-job run, a training, a NavWorld store)
-    check_folder_owner(command.out, (), what="out")
+    check_folder_owner(command.out, (), what="out", writes="store.json")
     if is_generated_store(command.out):  # e.g. a main-job run's data/, which has no config.json
         raise ReuseRefused(
             f"out: {command.out} holds a generated NavWorld store; imported episodes go into a "
             "store of their own: use another output folder"
         )
+    check_writable(command.out)
     check_import_source(command.format, command.src, datasets=command.datasets)
     return command
 

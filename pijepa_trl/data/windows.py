@@ -36,9 +36,9 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -513,15 +513,36 @@ def fit_action_normalizer(
     return norm
 
 
-def require_windows(
-    store: EpisodeStore, *, split: str, context: int, horizon: int, reader: str
-) -> None:
-    """``ValueError`` (``data: ...``) unless ``split`` of ``store`` holds a window of
-    ``context + horizon`` frames, naming ``reader``, the stage that reads them: a command
-    checks it before any work rather than fail once its store is encoded."""
-    try:
-        WindowSampler(store, split=split, context=context, horizon=horizon)
-    except ValueError as e:
-        raise ValueError(
-            f"data: {reader} reads windows of {context + horizon} frames: {e}"
-        ) from None
+class WindowNeed(NamedTuple):
+    """Windows a stage reads: ``context + horizon`` frames of ``split`` (``reader`` names
+    the stage in errors)."""
+
+    reader: str
+    split: str
+    context: int
+    horizon: int
+    image_frames: ImageFrames = "all"
+
+    @property
+    def length(self) -> int:
+        """Frames per window."""
+        return self.context + self.horizon
+
+
+def require_windows(store: EpisodeStore, needs: Iterable[WindowNeed]) -> None:
+    """``ValueError`` (``data: ...``) unless ``store`` holds a window of every need, naming
+    the stage that reads it: a command checks it before any work rather than fail once
+    its store is encoded or its training has started."""
+    for need in needs:
+        try:
+            WindowSampler(
+                store,
+                split=need.split,
+                context=need.context,
+                horizon=need.horizon,
+                image_frames=need.image_frames,
+            )
+        except ValueError as e:
+            raise ValueError(
+                f"data: {need.reader} reads windows of {need.length} frames: {e}"
+            ) from None

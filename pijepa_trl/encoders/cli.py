@@ -106,7 +106,7 @@ def check_encode_args(args: argparse.Namespace) -> EncodeCommand:
     command = from_namespace(EncodeCommand, args)
     store = EpisodeStore(command.data)  # "not an episode store" otherwise
     verify_encoder(None, command.encoder, command.weights, **command.encoder_options())
-    check_reuse(command.out, {SECTION: command}, what="the encoding")
+    check_reuse(command.out, {SECTION: command}, what="the encoding", writes="cache.json")
     check_cache_folder(command.out, store, encoder=command.encoder, dtype=command.dtype)
     check_writable(command.out)
     return command

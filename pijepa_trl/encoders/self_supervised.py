@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pijepa_trl.configuration import RUNTIME
+from pijepa_trl.configuration import RUNTIME, check_threads
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders.frozen import IMAGENET_MEAN, IMAGENET_STD
 from pijepa_trl.encoders.learned_encoder import (
@@ -95,8 +95,7 @@ class EncoderTrainingConfig:
             raise ValueError(
                 f"exploration_length: expected >= 2 frames, found {self.exploration_length}"
             )
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"threads: expected None or >= 1, found {self.threads}")
+        check_threads(self.threads)
 
 
 def pair_distances(tokens: torch.Tensor) -> torch.Tensor:

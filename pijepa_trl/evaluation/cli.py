@@ -93,8 +93,8 @@ def plan_config(args: argparse.Namespace) -> PlanCastConfig:
     """The config of ``pijepa plan`` from its parsed flags (validated; ``ValueError`` if not)."""
     base = PlanCastConfig.smoke() if getattr(args, "smoke", False) else PlanCastConfig()
     config = from_namespace(PlanCastConfig, args, default=base)
-    check_writable(config.out)
     check_folder_owner(config.out, "plan", what="out")  # e.g. a `pijepa evaluate` folder
+    check_writable(config.out)
     check_run_folder(config, layout_of(config))  # a folder of other settings: refused now
     # the weights files themselves, before a dataset is imported or generated for them
     verify_encoder("weights", config.encoder_name, config.weights)
@@ -116,8 +116,8 @@ def run_plan(config: PlanCastConfig) -> int:
 
 def evaluate_config(args: argparse.Namespace) -> EvaluateConfig:
     config = from_namespace(EvaluateConfig, args)
-    check_writable(config.out)
     check_folder_owner(config.out, "evaluate", what="out")  # e.g. a main-job run's folder
+    check_writable(config.out)
     # the encoders the checkpoints recorded (evaluate runs them, on the store's frames or
     # the closed loop's, even with --features): weights moved or replaced since the
     # training are reported now, not after loading the models
@@ -160,8 +160,8 @@ def pool_config(args: argparse.Namespace) -> PoolConfig:
     settings, or new: another pooling (other runs, metric, seed) or a run folder is refused."""
     config = from_namespace(PoolConfig, args)
     if config.out:
-        check_writable(config.out)
         check_reuse(config.out, _pool_settings(config), what="the pooling")
+        check_writable(config.out)
     return config
 
 

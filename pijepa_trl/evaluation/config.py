@@ -14,11 +14,11 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pijepa_trl.configuration import POSITIONAL, RUNTIME, check_device, from_dict
+from pijepa_trl.configuration import POSITIONAL, RUNTIME, check_device, check_threads, from_dict
 from pijepa_trl.data.cast import CastConfig
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import GNMConfig
-from pijepa_trl.data.windows import require_windows
+from pijepa_trl.data.windows import WindowNeed, require_windows
 from pijepa_trl.encoders import DEFAULT_ENCODER, available_encoders, check_weights
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
@@ -364,8 +364,7 @@ class PlanCastConfig:
                 f"navworld: the camera options apply to generated NavWorld data, found them "
                 f"with format={fmt!r} (a store keeps the camera it was made with)"
             )
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"threads: expected none or >= 1, found {self.threads}")
+        check_threads(self.threads)
         if self.image_size is not None and self.image_size < 1:
             raise ValueError(f"image_size: expected none or >= 1, found {self.image_size}")
         check_encoder_name("encoder", self.encoder_name)
@@ -454,6 +453,15 @@ class PlanCastConfig:
             self.policy_encoder is not None and self.policy_weights != self.weights
         )
 
+    def windows_read(self) -> tuple[WindowNeed, ...]:
+        """Every window the stages read: the two trainings' and the open loop's."""
+        w = self.world_model.predictor.window
+        return (
+            *self.world_model.windows_read(),
+            *self.policy.windows_read(),
+            open_loop_windows(context=w, budget=self.budget),
+        )
+
     def import_config(self) -> CastConfig | GNMConfig:
         """The importer's config, with ``image_size`` set from :attr:`image_size`."""
         size = (self.image_size, self.image_size) if self.image_size else None
@@ -465,13 +473,12 @@ def require_open_loop_windows(store: EpisodeStore, *, context: int, budget: Budg
     """``ValueError`` unless ``store``'s val split holds an open-loop window: w + H frames
     (w: the world model's context, H: the planners' horizon). The main job and ``pijepa
     evaluate`` check it before any work."""
-    require_windows(
-        store,
-        split="val",
-        context=context,
-        horizon=budget.mppi_config().horizon,
-        reader="the open-loop evaluation",
-    )
+    require_windows(store, [open_loop_windows(context=context, budget=budget)])
+
+
+def open_loop_windows(*, context: int, budget: Budget) -> WindowNeed:
+    """The windows the open loop plans on: val windows of w + H frames."""
+    return WindowNeed("the open-loop evaluation", "val", context, budget.mppi_config().horizon)
 
 
 @dataclass
@@ -525,19 +532,17 @@ class EvaluateConfig:
                 )
         self._check_given_features()
         self._check_windows()
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"threads: expected none or >= 1, found {self.threads}")
+        check_threads(self.threads)
         check_device(self.device)
 
     def _check_windows(self) -> None:
         """The open loop plans on ``data``'s val windows of w + H frames (w: the world
         model's context): a store without one would fail only after it was encoded."""
-        if not (Path(self.data) / "store.json").is_file():
-            return  # EpisodeStore's own error, where the data is first read
+        store = EpisodeStore(self.data)  # "not an episode store" before any work
         w = checkpoint_model_config(self.world_model).get("window")
         if not isinstance(w, int):
             return
-        require_open_loop_windows(EpisodeStore(self.data), context=w, budget=self.budget)
+        require_open_loop_windows(store, context=w, budget=self.budget)
 
     def _check_given_features(self) -> None:
         """A given feature cache is an input: it must be ``data``'s. Evaluating would

@@ -27,7 +27,7 @@ from pijepa_trl.data.sources import check_import_source
 from pijepa_trl.data.windows import fit_action_normalizer, require_windows
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache, encode_store
-from pijepa_trl.evaluation.config import PlanCastConfig, require_open_loop_windows
+from pijepa_trl.evaluation.config import PlanCastConfig
 from pijepa_trl.evaluation.graph import Task, run_graph
 from pijepa_trl.evaluation.layout import RunLayout
 from pijepa_trl.navworld import GeneratorConfig, check_generated, generate_dataset
@@ -224,6 +224,7 @@ def check_run_folder(config: PlanCastConfig, layout: RunLayout) -> None:
     """
     if config.data_format == "navworld":
         check_generated(layout.store, navworld_generator(config))
+        check_generated_windows(config)
     if config.data_format in ("cast", "gnm"):  # the source's listing, before importing it
         check_import_source(config.data_format, config.data)
     if config.data_format == "store":  # imports are checked once imported
@@ -294,19 +295,24 @@ def check_run_data(config: PlanCastConfig, layout: RunLayout) -> None:
 
 
 def check_store_windows(config: PlanCastConfig, store: EpisodeStore) -> None:
-    """``ValueError`` unless ``store`` holds windows as long as the stages read: the world
-    model trains on train windows of w + rollout steps frames, the open loop plans on val
-    windows of w + H. Checked before any work: episodes too short for them would otherwise
-    fail the training only after every frame was encoded."""
-    w = config.world_model.predictor.window
-    require_windows(
-        store,
-        split="train",
-        context=w,
-        horizon=config.world_model.loss.rollout_steps,
-        reader="the world model's training",
-    )
-    require_open_loop_windows(store, context=w, budget=config.budget)
+    """``ValueError`` unless ``store`` holds windows as long as the stages read
+    (:meth:`PlanCastConfig.windows_read`). Checked before any work: episodes too short
+    for them would otherwise fail the training only after every frame was encoded."""
+    require_windows(store, config.windows_read())
+
+
+def check_generated_windows(config: PlanCastConfig) -> None:
+    """``ValueError`` unless the NavWorld episodes the main job generates are as long as the
+    windows its stages read: every episode has the generator's ``episode_frames``, known
+    before a frame is rendered."""
+    frames = navworld_generator(config).episode_frames
+    for need in config.windows_read():
+        if need.length > frames:
+            raise ValueError(
+                f"{need.reader} reads windows of {need.length} frames (context "
+                f"{need.context} + {need.horizon} steps), found generated NavWorld episodes "
+                f"of {frames} frames; ask for shorter windows"
+            )
 
 
 def train_stages(config: PlanCastConfig, layout: RunLayout) -> None:

@@ -21,6 +21,7 @@ from pijepa_trl.configuration import (
     RUNTIME,
     add_arguments,
     check_reuse,
+    check_threads,
     check_writable,
     from_namespace,
     write_config,
@@ -51,13 +52,14 @@ class GenerateCommand:
     def __post_init__(self) -> None:
         if not self.out:
             raise ValueError("out: expected a folder, found none")
-        if self.workers is not None and self.workers < 1:
-            raise ValueError(f"workers: expected none or >= 1, found {self.workers}")
+        check_threads(self.workers, "workers")  # processes, one CPU each
 
 
 def _build(args: argparse.Namespace) -> GenerateCommand:
     command = from_namespace(GenerateCommand, args)
-    check_reuse(command.out, {SECTION: command}, what="the NavWorld generation")
+    check_reuse(
+        command.out, {SECTION: command}, what="the NavWorld generation", writes="store.json"
+    )
     check_generation_folder(command.out, command.generator)  # also a store without config.json
     check_writable(command.out)
     return command

@@ -124,6 +124,11 @@ class GeneratorConfig:
         return {"train": self.episodes - n_val, "val": n_val}
 
     @property
+    def episode_frames(self) -> int:
+        """Frames of every episode: the prefix's, then the instructed segment's and its end."""
+        return self.expert.prefix_steps + self.expert.segment_steps + 1
+
+    @property
     def episodes_per_world(self) -> int:
         """Episodes each world holds (the last world of a split may hold fewer)."""
         return self.group_size * self.groups_per_world

@@ -19,7 +19,7 @@ import torch
 
 from pijepa_trl.configuration import RUNTIME, to_dict
 from pijepa_trl.data.episodes import EpisodeStore
-from pijepa_trl.data.windows import fit_action_normalizer
+from pijepa_trl.data.windows import WindowNeed, fit_action_normalizer
 from pijepa_trl.encoders import load_text_encoder
 from pijepa_trl.encoders.text import check_text_encoder
 from pijepa_trl.normalization import BoundsNormalizer
@@ -115,6 +115,11 @@ class PolicyTrainingConfig:
         if self.original_weight + self.counterfactual_weight <= 0:
             raise ValueError("original_weight + counterfactual_weight must be > 0")
         check_text_encoder(self.text_encoder, self.text_weights)
+
+    def windows_read(self) -> tuple[WindowNeed, ...]:
+        """The windows this training reads: a chunk of ``horizon`` actions after a start
+        with an image, on the train split (checked before any work)."""
+        return (WindowNeed("the policy's training", "train", 1, self.horizon, "context"),)
 
     def model_config(
         self, *, latent_tokens: int, latent_dim: int, text_dim: int, text_tokens: int

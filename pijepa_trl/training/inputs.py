@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from pijepa_trl.configuration import ReuseRefused, check_writable
+from pijepa_trl.configuration import ReuseRefused, check_threads, check_writable
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.training.checkpoint import CHECKPOINT_NAME, checkpoint_extras
@@ -37,15 +37,18 @@ class TrainingInputs:
     """Torch CPU threads (None: torch's); 1 is much faster on a busy 2-core machine."""
 
     def __post_init__(self) -> None:
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"threads: expected none or >= 1, found {self.threads}")
+        check_threads(self.threads)
 
     def open(self) -> tuple[EpisodeStore, FeatureCache]:
-        """(store, feature cache), checked, and ``out`` writable (``ValueError`` / ``FileNotFoundError``)."""
+        """(store, feature cache), checked (``ValueError`` / ``FileNotFoundError``); ``out``
+        is left alone: a command creates it with :meth:`check_out` after its other checks."""
         store = EpisodeStore(self.data)
         features = FeatureCache(self.features, store=store)
-        check_writable(self.out)
         return store, features
+
+    def check_out(self) -> None:
+        """Create ``out`` when it is missing; ``ValueError`` unless it can be written."""
+        check_writable(self.out)
 
 
 def inputs_digest(features: FeatureCache) -> str | None:

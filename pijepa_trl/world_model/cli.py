@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 
 from pijepa_trl.configuration import add_arguments, check_reuse, from_namespace
+from pijepa_trl.data.windows import require_windows
 from pijepa_trl.training.inputs import (
     TrainingInputs,
     check_same_inputs,
@@ -67,6 +68,8 @@ def _build(args: argparse.Namespace):
     # a folder of other settings or of another command: refused with the arguments
     check_reuse(inputs.out, {CHECKPOINT_KIND: config}, what="the training")
     check_same_inputs(inputs.out, features)
+    require_windows(store, config.windows_read())
+    inputs.check_out()
     return store, features, config, inputs.threads
 
 

@@ -12,7 +12,7 @@ from tensordict import TensorDict
 
 from pijepa_trl.configuration import RUNTIME, to_dict
 from pijepa_trl.data.episodes import EpisodeStore
-from pijepa_trl.data.windows import eval_windows, fit_action_normalizer
+from pijepa_trl.data.windows import WindowNeed, eval_windows, fit_action_normalizer
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.training import Trainer, TrainerConfig, fit_in_run_folder, load_checkpoint
@@ -121,6 +121,15 @@ class WorldModelTrainingConfig:
     def __post_init__(self) -> None:
         if self.loss.context != self.predictor.window:
             self.loss = dataclasses.replace(self.loss, context=self.predictor.window)
+
+    def windows_read(self) -> tuple[WindowNeed, ...]:
+        """The windows this training reads: train windows of w + rollout steps frames,
+        validation windows of w + eval horizon (checked before any work)."""
+        w = self.predictor.window
+        return (
+            WindowNeed("the world model's training", "train", w, self.loss.rollout_steps),
+            WindowNeed("the world model's validation", self.eval.split, w, self.eval.horizon),
+        )
 
     def resolve(self, features: FeatureCache) -> WorldModelTrainingConfig:
         """This config with the predictor's token shape taken from ``features``."""

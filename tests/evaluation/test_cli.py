@@ -11,6 +11,7 @@ import torch
 
 from pijepa_trl.cli import main
 from pijepa_trl.configuration import ReuseRefused, write_config
+from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.encoders.learned_encoder import SHIPPED_WEIGHTS
 from pijepa_trl.evaluation.config import PlanCastConfig
@@ -29,6 +30,15 @@ ROOT = Path(__file__).resolve().parents[2]
         (["--data", "/no/such/folder"], "data: expected an existing folder"),
         (["--format", "navworld", "--data", "/"], "format='navworld' generates its episodes"),
         (["--image-size", "0"], "image_size: expected none or >= 1, found 0"),
+        (["--threads", "100000"], "threads: expected none or 1 to"),
+        # windows longer than the episodes NavWorld will generate: known before generating
+        (
+            ["--world-model.loss.rollout-steps", "30"],
+            "the world model's training reads windows of 33 frames (context 3 + 30 steps), "
+            "found generated NavWorld episodes of 20 frames",
+        ),
+        (["--world-model.eval.horizon", "18"], "the world model's validation reads windows of 21"),
+        (["--policy.horizon", "20"], "the policy's training reads windows of 21 frames"),
         (["--image-size", "-3"], "image_size: expected none or >= 1, found -3"),
         (["--windows", "abc"], "expected int, found 'abc'"),
         (["--navworld.fov-deg", "200"], "fov_deg: expected in [20, 170] degrees, found 200.0"),
@@ -108,6 +118,13 @@ def fake_checkpoints(folder, **state) -> dict[str, str]:
 def test_evaluate_checks_its_paths(tmp_path, capsys):
     assert main(["evaluate", "--out", str(tmp_path / "e")]) == 2
     assert "world_model: expected a path" in capsys.readouterr().err
+    # --data a folder that is no store (a feature cache, say): once exit 1 and a run.log
+    models = fake_checkpoints(tmp_path, model_config={"window": 3})
+    args = ["evaluate", "--world-model", models["world_model"], "--policy", models["policy"]]
+    assert main([*args, "--data", str(tmp_path), "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{tmp_path}: not an episode store (no store.json)" in err[0], err
+    assert not (tmp_path / "e").exists()
 
 
 def test_evaluate_checks_the_recorded_encoders_before_any_work(tiny_store, tmp_path, capsys):
@@ -396,6 +413,45 @@ def test_no_command_writes_over_another_commands_folder(
     assert f"holds the output of another command ({owner} in its config.json)" in err
     assert sorted(p.name for p in out.iterdir()) == before
     assert json.loads((out / "config.json").read_text()) == {owner: {"seed": 0}}
+
+
+@pytest.mark.parametrize("into", ["data", "f"])
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["evaluate", "--world-model", "W", "--policy", "P", "--data", "D"],
+        ["plan"],
+        ["encode", "--data", "D"],
+        ["navworld", "generate", "--episodes", "2"],
+        ["train-wm", "--data", "D", "--features", "F"],
+        ["train-policy", "--data", "D", "--features", "F"],
+        ["data", "import", "--format", "gnm", "D"],
+    ],
+    ids=lambda c: c[0] if c[0] != "navworld" else "generate",
+)
+def test_no_command_writes_into_an_episode_store_or_a_feature_cache(
+    tiny_store, tmp_path, capsys, command, into
+):
+    """A store or a cache need have no config.json (a main-job run's data/ and features/
+    have none): each is known by its own marker, and every command but the one that makes
+    it refuses it as --out, exit 2, the folder as it was. (`pijepa encode --out` the store
+    once wrote its cache.json into it; `pijepa train-wm` trained a world model there.)"""
+    own = {"data": ("navworld", "data"), "f": ("encode",)}[into]
+    if command[0] in own:
+        pytest.skip("the command that makes this folder: its own reuse checks apply")
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_store, copy)
+    EpisodeStore(copy / "data")  # re-indexes the copy (its index records inodes) once
+    out = copy / into
+    models = fake_checkpoints(tmp_path, step=1)
+    paths = {"D": str(copy / "data"), "F": str(copy / "f")}
+    paths |= {"W": models["world_model"], "P": models["policy"]}
+    before = _listing(copy)
+    assert main([*(paths.get(a, a) for a in command), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    holds = "an episode store (store.json)" if into == "data" else "a feature cache (cache.json)"
+    assert len(err) == 1 and f"{out} holds {holds}" in err[0], err
+    assert _listing(copy) == before
 
 
 def _listing(folder) -> dict:

@@ -12,11 +12,13 @@ from pijepa_trl.configuration import (
     ReuseRefused,
     add_arguments,
     check_reuse,
+    check_threads,
     config_diff,
     field_docs,
     from_dict,
     from_namespace,
     to_dict,
+    usable_cpus,
     write_config,
 )
 
@@ -119,6 +121,28 @@ def test_round_trip_and_the_reuse_rule(tmp_path):
     wider = Outer(seeds=(5,), inner=Inner(ratio=0.5, width=16))
     with pytest.raises(ReuseRefused, match="stage.inner.width: saved='<absent>' asked=16"):
         check_reuse(tmp_path / "old", {"stage": wider}, what="the stage")
+
+
+@pytest.mark.parametrize(
+    "marker, holds", [("store.json", "an episode store"), ("cache.json", "a feature cache")]
+)
+def test_a_store_or_a_cache_is_refused_by_all_but_the_command_writing_it(tmp_path, marker, holds):
+    (tmp_path / marker).write_text("{}")  # no config.json: a main-job run's data/ or features/
+    config = Outer()
+    with pytest.raises(ReuseRefused, match=f"the stage: .* holds {holds} \\({marker}\\)"):
+        check_reuse(tmp_path, {"stage": config}, what="the stage")
+    assert not check_reuse(tmp_path, {"stage": config}, what="the stage", writes=marker)
+
+
+def test_threads_are_bounded_by_the_cpus_this_process_may_use():
+    cpus = usable_cpus()
+    for ok in (None, 1, cpus):
+        check_threads(ok)
+    for bad in (0, cpus + 1):
+        with pytest.raises(
+            ValueError, match=f"threads: expected none or 1 to {cpus} .*found {bad}"
+        ):
+            check_threads(bad)
 
 
 def to_dict_section(config):

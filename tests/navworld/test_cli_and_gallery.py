@@ -48,7 +48,7 @@ def test_cli_bad_arguments(tmp_path, capsys):
     for flags, expected in [
         (["--episodes", "0"], "episodes: expected an int >= 1, found 0"),
         (["--episodes", "2", "--resolution", "65"], "resolution: expected one of"),
-        (["--workers", "0"], "workers: expected none or >= 1, found 0"),
+        (["--workers", "0"], "workers: expected none or 1 to"),
     ]:
         assert main([*out, *flags]) == 2
         err = capsys.readouterr().err.strip().splitlines()

@@ -43,6 +43,10 @@ def test_round_trip(small):
         assert ep.instructions and all(isinstance(t, str) for t in ep.instructions)
         s = ep.metadata["instruction_start"]
         assert follows_instruction(info, ep.pose[s], ep.pose[s + 1 :])
+    # every episode has the length the main job checks its windows against before generating
+    assert {store.info(i)["length"] for i in range(len(store))} == {
+        GeneratorConfig().episode_frames
+    }
     train_worlds = {store.info(i)["metadata"]["world_seed"] for i in store.indices("train")}
     val_worlds = {store.info(i)["metadata"]["world_seed"] for i in store.indices("val")}
     assert val_worlds and not train_worlds & val_worlds

@@ -68,3 +68,13 @@ def test_train_policy_cli(tmp_path, capsys):
         == 2
     )
     assert "not an episode store" in capsys.readouterr().err
+    # chunks longer than the episodes, or --out the store itself: refused before any work
+    base = ["train-policy", "--data", str(data), "--features", str(feats), "--no-progress"]
+    assert main([*base, "--out", str(tmp_path / "long"), "--horizon", "12"]) == 2
+    err = capsys.readouterr().err
+    assert "the policy's training reads windows of 13 frames" in err and "longest 12" in err
+    assert not (tmp_path / "long").exists()
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in data.iterdir())
+    assert main([*base, "--out", str(data)]) == 2
+    assert f"{data} holds an episode store (store.json)" in capsys.readouterr().err
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in data.iterdir()) == before

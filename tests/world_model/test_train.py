@@ -192,3 +192,43 @@ def test_compile_is_a_run_setting_not_a_result_setting(tmp_path):
     assert check_reuse(
         tmp_path, {CHECKPOINT_KIND: WorldModelTrainingConfig(compile=True)}, what="t"
     )
+
+
+def _tree(folder):
+    """{relative path: (size, mtime)} of every file under ``folder``."""
+    return {
+        str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns)
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.mark.parametrize("into", ["data", "cache"])
+def test_cli_refuses_to_train_into_the_store_or_its_cache(tiny_data, into, capsys):
+    # `--out` the --data folder once trained a world model into the episode store
+    folder = tiny_data / into
+    before = _tree(folder)
+    argv = ["train-wm", "--data", str(tiny_data / "data"), "--features", str(tiny_data / "cache")]
+    assert cli_main([*argv, "--out", str(folder), "--steps", "2", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    holds = "an episode store (store.json)" if into == "data" else "a feature cache (cache.json)"
+    assert len(err) == 1 and f"{folder} holds {holds}" in err[0], err
+    assert _tree(folder) == before
+
+
+@pytest.mark.parametrize(
+    "flags, reader",
+    [
+        (["--rollout-steps", "20"], "the world model's training reads windows of 22 frames"),
+        (["--eval.horizon", "11"], "the world model's validation reads windows of 13 frames"),
+    ],
+)
+def test_cli_refuses_windows_longer_than_the_episodes_before_any_work(
+    tiny_data, tmp_path, flags, reader, capsys
+):
+    argv = ["train-wm", "--data", str(tiny_data / "data"), "--features", str(tiny_data / "cache")]
+    argv += ["--window", "2", "--out", str(tmp_path / "wm"), "--no-progress", *flags]
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and reader in err[0] and "the longest 12 steps" in err[0], err
+    assert not (tmp_path / "wm").exists()
