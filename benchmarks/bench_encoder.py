@@ -34,7 +34,8 @@ import time
 import numpy as np
 import torch
 
-from pijepa_trl.encoders import load_encoder
+from pijepa_trl.configuration import check_output_file, check_threads
+from pijepa_trl.encoders import load_encoder, verify_encoder
 from pijepa_trl.encoders.pose_metric import (
     PoseMetricConfig,
     random_pose_spearman,
@@ -87,6 +88,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-dyaw", type=float, default=90.0, help="degrees, random-pose test")
     parser.add_argument("--json", default=None, help="also write the results here")
     args = parser.parse_args(argv)
+    for name in ("resolution", "batch", "repeats", "worlds", "pairs_per_world"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')}: expected >= 1, found {getattr(args, name)}")
+    try:
+        check_threads(args.threads, "--threads")
+        check_output_file(args.json, "--json")
+        verify_encoder("--weights", args.encoder, args.weights)
+    except (ValueError, FileNotFoundError) as e:
+        parser.error(str(e))
 
     torch.set_num_threads(args.threads)
     encoder = load_encoder(args.encoder, args.weights)

@@ -71,6 +71,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from torchrl.modules import MPPIPlanner
 
 from pijepa_trl import keys
+from pijepa_trl.configuration import check_device, check_output_file, check_threads
 from pijepa_trl.io import atomic_write_json
 from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.planners import GaussianPrior, MPPIConfig, PolicyPrior, PolicyPriorMPPIPlanner
@@ -585,6 +586,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--gemm-size: expected a positive int, found {args.gemm_size}")
     if args.repeats < 1 or args.warmup < 0 or args.context < 1 or args.episodes < 1:
         parser.error("expected --repeats >= 1, --warmup >= 0, --context >= 1, --episodes >= 1")
+    try:
+        check_threads(args.threads, "--threads")
+        check_device(args.device)
+        check_output_file(args.json, "--json")
+    except ValueError as e:
+        parser.error(str(e))
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     result = run(args)

@@ -24,6 +24,8 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from pijepa_trl.configuration import check_output_file  # noqa: E402
+
 
 def pin_one_core() -> int | None:
     """Pin this process to one CPU core (Linux); returns the core or None."""
@@ -91,6 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fov", type=float, default=90.0)
     parser.add_argument("--json", default=None, help="also write the results as JSON to this path")
     args = parser.parse_args(argv)
+    if args.resolution < 1 or args.batch < 1 or not args.seconds > 0:
+        parser.error("expected --resolution >= 1, --batch >= 1 and --seconds > 0")
+    try:
+        check_output_file(args.json, "--json")
+    except ValueError as e:
+        parser.error(str(e))
     core = pin_one_core()
     one_thread_libraries()
     results = [measure(args.resolution, args.batch, args.seconds, fov=args.fov)]

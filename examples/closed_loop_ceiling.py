@@ -42,7 +42,7 @@ import torch
 from tensordict import TensorDict
 
 from pijepa_trl import keys
-from pijepa_trl.configuration import check_output_file
+from pijepa_trl.configuration import check_output_file, check_threads
 from pijepa_trl.evaluation.closed_loop import run_closed_loop
 from pijepa_trl.evaluation.jobs import CLOSED_LOOP_ROUND, EvaluationContext
 from pijepa_trl.evaluation.methods import DEFAULT_MPPI, build_methods
@@ -313,8 +313,8 @@ def _main(argv: list[str] | None, held: ExitStack) -> int:
     p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
     out = Path(a.out)
-    if a.tasks < 1 or a.threads < 1 or min(a.samples) < 1:
-        p.error("--tasks, --threads and --samples: expected positive values")
+    if a.tasks < 1 or min(a.samples) < 1:
+        p.error(f"--tasks and --samples: expected positive values, found {a.tasks}, {a.samples}")
     if a.dataset_seed < 0:
         p.error(f"--dataset-seed: expected a generator seed >= 0, found {a.dataset_seed}")
     for name in ("samples", "behaviours", "pijepa", "default_mppi"):
@@ -322,6 +322,7 @@ def _main(argv: list[str] | None, held: ExitStack) -> int:
         if len(set(values)) != len(values):  # the same rows twice, computed twice
             p.error(f"--{name.replace('_', '-')}: expected distinct values, found {values}")
     try:
+        check_threads(a.threads, "--threads")
         check_output_file(a.json, "--json")
     except ValueError as e:
         p.error(str(e))

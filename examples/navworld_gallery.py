@@ -25,6 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from pijepa_trl.configuration import check_not_data_folder  # noqa: E402
 from pijepa_trl.io import atomic_path  # noqa: E402
 from pijepa_trl.navworld import GeneratorConfig, Renderer, RendererConfig, make_world  # noqa: E402
 from pijepa_trl.navworld.generator import plan_world, world_seed  # noqa: E402
@@ -158,6 +159,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.worlds < 1 or args.groups < 1:
         parser.error("--worlds and --groups must be >= 1")
     out = Path(args.out)
+    try:  # PNGs beside a store's episodes or a cache's latents would mix with that data
+        check_not_data_folder(out, what="--out")
+    except ValueError as e:
+        parser.error(str(e))
     out.mkdir(parents=True, exist_ok=True)
     config = GeneratorConfig(
         seed=args.seed, resolution=args.resolution, group_size=3, groups_per_world=args.groups

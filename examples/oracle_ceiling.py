@@ -35,7 +35,7 @@ import torch
 from tensordict import TensorDict
 
 from pijepa_trl import keys
-from pijepa_trl.configuration import check_output_file
+from pijepa_trl.configuration import check_output_file, check_threads
 from pijepa_trl.evaluation.jobs import EvaluationContext
 from pijepa_trl.evaluation.open_loop import plan_to_poses
 from pijepa_trl.evaluation.pipeline import PlanCastConfig, setup_of
@@ -242,12 +242,12 @@ def _main(argv: list[str] | None, held: ExitStack) -> int:
     if not (out / "summary.json").is_file():
         p.error(f"{out} holds no trained world model: run examples/plan_cast.py --out {out} first")
     hold_for_script(p, out, held)  # a run still being written is not read
-    for name in ("windows", "threads"):
-        if getattr(a, name) < 1:
-            p.error(f"--{name}: expected >= 1, found {getattr(a, name)}")
+    if a.windows < 1:
+        p.error(f"--windows: expected >= 1, found {a.windows}")
     if len(set(a.seeds)) != len(a.seeds):
         p.error(f"--seeds: expected distinct seeds, found {a.seeds}")
     try:
+        check_threads(a.threads, "--threads")
         check_output_file(a.json, "--json")
     except ValueError as e:
         p.error(str(e))

@@ -165,7 +165,7 @@ def _main(argv: list[str] | None, held: ExitStack) -> int:
     variance = a.variance or config.budget.policy_variance
     try:
         variants = load_variants(policies, variance=variance, guidances=a.guidance)
-    except ValueError as e:
+    except (ValueError, FileNotFoundError) as e:  # e.g. a folder without checkpoint.pt
         p.error(str(e))
     torch.set_num_threads(a.threads)
     root = tuning_store(

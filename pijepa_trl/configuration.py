@@ -339,7 +339,17 @@ def check_output_file(path: str | Path | None, name: str) -> None:
         return
     if Path(path).is_dir():
         raise ValueError(f"{name}: expected a file path, found the folder {str(path)!r}")
-    check_writable(Path(path).parent, name)
+    parent = Path(path).parent
+    if parent.is_dir():
+        check_writable(parent, name)
+        return
+    # the folder is made when the file is written: a command refused later leaves none
+    ancestor = next(p for p in parent.parents if p.exists())
+    if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ValueError(
+            f"{name}: expected a file path in a folder that can be created, found "
+            f"{str(path)!r} ({str(ancestor)!r} is not a writable folder)"
+        )
 
 
 # --------------------------------------------------------------------------- saved configs
@@ -468,6 +478,17 @@ class ReuseRefused(ValueError):
 DATA_MARKERS = {"store.json": "an episode store", "cache.json": "a feature cache"}
 
 
+def check_not_data_folder(folder: str | Path, *, what: str, writes: str | None = None) -> None:
+    """Raise :class:`ReuseRefused` when ``folder`` is an episode store or a feature cache
+    (:data:`DATA_MARKERS`) other than the kind ``writes`` names: output written there
+    would mix with the data another command reads."""
+    for marker, holds in DATA_MARKERS.items():
+        if marker != writes and (Path(folder) / marker).is_file():
+            raise ReuseRefused(
+                f"{what}: {folder} holds {holds} ({marker}); use another output folder"
+            )
+
+
 def check_folder_owner(
     folder: str | Path,
     section: str | Iterable[str],
@@ -487,11 +508,7 @@ def check_folder_owner(
     ``store.json`` for the commands that make one). A new folder, or one of the same
     command, passes.
     """
-    for marker, holds in DATA_MARKERS.items():
-        if marker != writes and (Path(folder) / marker).is_file():
-            raise ReuseRefused(
-                f"{what}: {folder} holds {holds} ({marker}); use another output folder"
-            )
+    check_not_data_folder(folder, what=what, writes=writes)
     path = Path(folder) / CONFIG_NAME
     if not path.is_file():
         return
@@ -543,6 +560,7 @@ __all__ = [
     "add_arguments",
     "check_device",
     "check_folder_owner",
+    "check_not_data_folder",
     "check_output_file",
     "check_reuse",
     "check_threads",

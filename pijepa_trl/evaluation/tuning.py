@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pijepa_trl.configuration import check_output_file
+from pijepa_trl.configuration import check_output_file, check_threads
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache, encode_store
 from pijepa_trl.evaluation.config import PlanCastConfig
@@ -81,6 +81,7 @@ def check_tuning_run(parser: argparse.ArgumentParser, args: argparse.Namespace) 
     if args.tuning_seed < 0:
         parser.error(f"--tuning-seed: expected a generator seed >= 0, found {args.tuning_seed}")
     try:
+        check_threads(args.threads, "--threads")
         check_output_file(getattr(args, "json", None), "--json")
     except ValueError as e:
         parser.error(str(e))

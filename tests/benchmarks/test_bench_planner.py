@@ -111,11 +111,18 @@ def test_bench_planner_compile(tmp_path):
     [
         ("0", "error: --compile-steps: expected >= 1, found 0"),
         ("8", "error: --compile-steps: only with --compile"),  # without --compile
+        ("1 --threads 0", "error: --threads: expected none or 1 to"),
+        ("1 --threads 100000", "error: --threads: expected none or 1 to"),
     ],
 )
 def test_bad_compile_steps_is_a_one_line_error(steps, message):
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_planner.py"), "--compile-steps", steps],
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "bench_planner.py"),
+            "--compile-steps",
+            *steps.split(),
+        ],
         capture_output=True,
         text=True,
     )

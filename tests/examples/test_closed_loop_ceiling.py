@@ -81,6 +81,7 @@ def test_rows_that_cannot_gate_their_exploring_candidates_are_refused_up_front()
         (["--dataset-seed", "-3"], "--dataset-seed: expected a generator seed >= 0, found -3"),
         (["--json", "{out}"], "--json: expected a file path, found the folder"),
         (["--tasks", "0"], "expected positive values"),
+        (["--threads", "100000"], "--threads: expected none or 1 to"),
     ],
 )
 def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys, args, message):

@@ -273,6 +273,7 @@ def test_oracle_ceiling_checks_its_arguments_against_the_run(smoke_run):
     script = str(ROOT / "examples" / "oracle_ceiling.py")
     for flags, expected in (
         (["--windows", "0"], "--windows: expected >= 1, found 0"),
+        (["--threads", "100000"], "--threads: expected none or 1 to"),
         (["--mppi", "num_samples=-1"], "PiJEPA's open loop (mppi): num_samples"),
         (["--json", str(out)], "--json: expected a file path, found the folder"),
     ):

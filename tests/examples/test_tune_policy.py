@@ -20,6 +20,8 @@ def _example():
         (["--variance", "fixed"], "invalid choice: 'fixed'"),
         (["--tuning-seed", "-3"], "--tuning-seed: expected a generator seed >= 0, found -3"),
         (["--json", "{out}"], "--json: expected a file path, found the folder"),
+        (["--threads", "0"], "--threads: expected none or 1 to"),
+        (["--threads", "100000"], "--threads: expected none or 1 to"),
     ],
 )
 def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys, args, message):
@@ -28,6 +30,21 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys, args, messa
         _example().main(["--out", str(tmp_path), *[a.format(out=tmp_path) for a in args]])
     assert stop.value.code == 2
     assert message in capsys.readouterr().err
+    assert not (tmp_path / "tuning").exists()
+
+
+def test_a_policy_folder_without_a_checkpoint_is_one_error_line(tmp_path, capsys):
+    from pijepa_trl.configuration import write_config
+    from pijepa_trl.evaluation.config import PlanCastConfig
+
+    write_config(tmp_path, {"plan": PlanCastConfig(out=str(tmp_path))})
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit) as stop:  # was a FileNotFoundError's traceback
+        _example().main(
+            ["--out", str(tmp_path), "--no-run-policy", "--policy", f"x={tmp_path}/empty"]
+        )
+    assert stop.value.code == 2
+    assert f"no checkpoint at {tmp_path}/empty/checkpoint.pt" in capsys.readouterr().err
     assert not (tmp_path / "tuning").exists()
 
 

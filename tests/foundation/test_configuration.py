@@ -11,6 +11,7 @@ from pijepa_trl.configuration import (
     RUNTIME,
     ReuseRefused,
     add_arguments,
+    check_output_file,
     check_reuse,
     check_threads,
     config_diff,
@@ -132,6 +133,16 @@ def test_a_store_or_a_cache_is_refused_by_all_but_the_command_writing_it(tmp_pat
     with pytest.raises(ReuseRefused, match=f"the stage: .* holds {holds} \\({marker}\\)"):
         check_reuse(tmp_path, {"stage": config}, what="the stage")
     assert not check_reuse(tmp_path, {"stage": config}, what="the stage", writes=marker)
+
+
+def test_an_output_file_is_checked_without_making_its_folder(tmp_path):
+    check_output_file(tmp_path / "new" / "deeper" / "x.json", "--json")
+    assert list(tmp_path.iterdir()) == []  # made when the file is written, not by the check
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ValueError, match="--json: expected a file path in a folder that can be"):
+        check_output_file(tmp_path / "file" / "sub" / "x.json", "--json")
+    with pytest.raises(ValueError, match="--json: expected a file path, found the folder"):
+        check_output_file(tmp_path, "--json")
 
 
 def test_threads_are_bounded_by_the_cpus_this_process_may_use():

@@ -84,3 +84,13 @@ def test_gallery_smoke(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert (out / "world_0.png").stat().st_size > 1000
     assert (out / "views.png").stat().st_size > 1000
+
+
+def test_gallery_refuses_an_episode_store_as_out(tmp_path):
+    (tmp_path / "store.json").write_text("{}")  # its PNGs once landed beside the episodes
+    script = str(ROOT / "examples" / "navworld_gallery.py")
+    proc = subprocess.run(
+        [sys.executable, script, "--out", str(tmp_path)], capture_output=True, text=True
+    )
+    assert proc.returncode == 2 and "holds an episode store (store.json)" in proc.stderr
+    assert [p.name for p in tmp_path.iterdir()] == ["store.json"]
