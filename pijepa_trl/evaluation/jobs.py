@@ -34,14 +34,11 @@ See ``docs/architecture.md``, "Evaluation".
 
 from __future__ import annotations
 
-import ast
-import dataclasses
 import hashlib
-import importlib.util
 import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import cached_property
 from pathlib import Path
 from typing import NamedTuple
 
@@ -51,8 +48,9 @@ import pijepa_trl
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache
-from pijepa_trl.evaluation.closed_loop import ClosedLoopResult, join_outcomes, run_closed_loop
+from pijepa_trl.evaluation.closed_loop import join_outcomes, run_closed_loop
 from pijepa_trl.evaluation.config import Budget
+from pijepa_trl.evaluation.fingerprint import code_digest, plain_digest
 from pijepa_trl.evaluation.graph import Task, run_graph
 from pijepa_trl.evaluation.layout import RunLayout
 from pijepa_trl.evaluation.methods import (
@@ -65,26 +63,25 @@ from pijepa_trl.evaluation.methods import (
     build_methods,
 )
 from pijepa_trl.evaluation.open_loop import MethodPlans, build_open_loop_batch, run_open_loop
+from pijepa_trl.evaluation.result_cache import ResultCache, Unit
 from pijepa_trl.evaluation.stages import (
     WorldModelInterface,
     set_threads,
     world_model_interface_of_checkpoint,
 )
 from pijepa_trl.evaluation.windows import instructed_eval_windows
-from pijepa_trl.io import atomic_torch_save, file_digest
+from pijepa_trl.io import file_digest
 from pijepa_trl.navworld import NavWorldEnv, NavWorldEnvConfig, renderer_of
 from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.planners import MPPIConfig
 from pijepa_trl.planners.closed_loop import ClosedLoopPlanner
 from pijepa_trl.policy.report import (
-    InstructionFollowingRow,
     counterfactual_starts,
     input_reliance,
     instruction_following_report,
 )
 from pijepa_trl.policy.train import load_policy
 from pijepa_trl.progress import progress_bar
-from pijepa_trl.training.checkpoint import safe_torch_load
 from pijepa_trl.world_model import JEPAWorldModelEnv
 from pijepa_trl.world_model.env import PlanCost
 from pijepa_trl.world_model.train import load_world_model
@@ -149,13 +146,12 @@ UNIT_MODULES = {
 #: Counted with their own code only: the unit runner, and the checkpoint loaders.
 UNIT_LEAVES = (
     "pijepa_trl.evaluation.jobs",
+    "pijepa_trl.evaluation.fingerprint",
+    "pijepa_trl.evaluation.result_cache",
     "pijepa_trl.evaluation.stages",
     "pijepa_trl.world_model.train",
     "pijepa_trl.policy.train",
 )
-
-#: ``(kind, method)``, or ``(kind, method, part, parts)`` for a part of a closed loop.
-Unit = tuple
 
 
 def unit_needs(unit: Unit) -> tuple[str, ...]:
@@ -269,108 +265,10 @@ def evaluation_units(setup: EvaluationSetup, *, navworld: bool) -> list[Unit]:
     return units
 
 
-def _module_file(name: str) -> Path | None:
-    try:
-        spec = importlib.util.find_spec(name)
-    except (ImportError, ValueError):
-        return None
-    return Path(spec.origin) if spec is not None and spec.origin else None
-
-
-def _imported_modules(tree: ast.AST) -> tuple[set[str], set[str]]:
-    """(modules, packages) of ``pijepa_trl`` a module imports, local imports included.
-
-    ``packages`` are the parents of the imported modules: their ``__init__``
-    runs, so their code counts, but what they re-export is not followed.
-    """
-    found = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            found.update(a.name for a in node.names if a.name.startswith("pijepa_trl"))
-        elif (
-            isinstance(node, ast.ImportFrom)
-            and node.module
-            and node.module.startswith("pijepa_trl")
-        ):
-            found.add(node.module)
-            found.update(f"{node.module}.{a.name}" for a in node.names)  # submodules
-    parents = set()
-    for name in found:
-        parts = name.split(".")
-        parents.update(".".join(parts[:i]) for i in range(1, len(parts)))
-    return found, parents
-
-
-def _code_of(tree: ast.AST) -> str:
-    """The module's code without docstrings (comments are not in the AST).
-
-    Every bare string statement goes, not only the first of a body: the field
-    docstrings of dataclasses (attribute docstrings) do nothing at run time either.
-    """
-    for node in ast.walk(tree):
-        body = getattr(node, "body", None)
-        if not isinstance(body, list):
-            continue
-        for i, statement in enumerate(body):
-            if (
-                isinstance(statement, ast.Expr)
-                and isinstance(statement.value, ast.Constant)
-                and isinstance(statement.value.value, str)
-            ):
-                body[i] = ast.Pass()
-    return ast.dump(tree, annotate_fields=False)
-
-
-@lru_cache(maxsize=16)
-def code_digest(entries: tuple[str, ...], leaves: tuple[str, ...] = ()) -> str:
-    """SHA-256 of the code of ``entries`` and every ``pijepa_trl`` module they import, transitively.
-
-    ``leaves`` count with their own code only (their imports are not followed).
-    Docstrings and comments are left out: editing them re-runs nothing.
-    """
-    hashed: dict[str, Path] = {}
-    todo = [(name, True) for name in entries] + [(name, False) for name in leaves]
-    expanded: set[str] = set()
-    while todo:
-        name, follow = todo.pop()
-        path = _module_file(name)
-        if path is None or path.suffix != ".py":
-            continue
-        hashed[name] = path
-        if not follow or name in expanded:
-            continue
-        expanded.add(name)
-        modules, packages = _imported_modules(ast.parse(path.read_text()))
-        todo += [(m, True) for m in modules] + [(p, False) for p in packages]
-    h = hashlib.sha256()
-    for name in sorted(hashed):
-        h.update(name.encode())
-        h.update(_code_of(ast.parse(hashed[name].read_text())).encode())
-    return h.hexdigest()
-
-
-def _plain_digest(h, value) -> None:
-    """Feed plain data (dicts, lists, tensors, numbers, strings) into the hash ``h``, exactly."""
-    if isinstance(value, torch.Tensor):
-        t = value.detach().cpu().contiguous()
-        h.update(f"tensor{t.dtype}{tuple(t.shape)}".encode())
-        h.update(t.numpy().tobytes())
-    elif isinstance(value, Mapping):
-        for key in sorted(value, key=str):
-            h.update(f"key:{key}".encode())
-            _plain_digest(h, value[key])
-    elif isinstance(value, (list, tuple)):
-        h.update(f"list{len(value)}".encode())
-        for item in value:
-            _plain_digest(h, item)
-    else:
-        h.update(json.dumps(value, default=str).encode())
-
-
 def interface_digest(interface: WorldModelInterface) -> str:
     """SHA-256 of a world model's window and normaliser (what policy-only units read of it)."""
     h = hashlib.sha256()
-    _plain_digest(h, {"window": interface.window, "normalizer": interface.normalizer})
+    plain_digest(h, {"window": interface.window, "normalizer": interface.normalizer})
     return h.hexdigest()
 
 
@@ -454,68 +352,6 @@ def unit_fingerprint(setup: EvaluationSetup, unit: Unit) -> str:
         inputs.update(report_starts=budget.report_starts)
     blob = json.dumps(inputs, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()
-
-
-def _to_plain(result):
-    """A unit's result as tensors and builtin containers (cached with ``weights_only=True``)."""
-    if isinstance(result, torch.Tensor):
-        return {"type": "tensor", "data": result}
-    if isinstance(result, ClosedLoopResult):
-        return {"type": "closed_loop", "data": dataclasses.asdict(result)}
-    if isinstance(result, MethodPlans):
-        return {"type": "open_loop", "data": {"poses": result.poses, **result.diagnostics}}
-    if isinstance(result, dict):
-        return {"type": "mapping", "data": dict(result)}
-    rows = [dataclasses.asdict(r) if dataclasses.is_dataclass(r) else dict(r) for r in result]
-    return {"type": "rows", "data": rows}
-
-
-def _from_plain(stored: dict):
-    kind, data = stored["type"], stored["data"]
-    if kind == "tensor":
-        return data
-    if kind == "closed_loop":
-        return ClosedLoopResult(**data)
-    if kind == "open_loop":
-        data = dict(data)
-        return MethodPlans(data.pop("poses"), data)
-    if kind == "mapping":
-        return dict(data)
-    return [InstructionFollowingRow(**row) for row in data]
-
-
-class ResultCache:
-    """Per-unit results under ``folder``, each stored with its fingerprint (atomic writes).
-
-    Entries hold tensors and builtin containers only and load with
-    ``weights_only=True``: a planted file cannot run code.
-    """
-
-    def __init__(self, folder: Path) -> None:
-        self.folder = Path(folder)
-
-    def path(self, unit: Unit) -> Path:
-        kind, name = unit[:2]
-        part = f"-part{unit[2] + 1}of{unit[3]}" if len(unit) > 2 else ""
-        return self.folder / f"{kind}-{name}{part}.pt"
-
-    def load(self, unit: Unit, fingerprint: str):
-        """The cached result, or None when absent, unreadable or computed from other inputs."""
-        path = self.path(unit)
-        if not path.is_file():
-            return None
-        try:
-            stored = safe_torch_load(path, map_location="cpu")
-            if not isinstance(stored, dict) or stored.get("fingerprint") != fingerprint:
-                return None
-            return _from_plain(stored["result"])
-        except Exception:  # a damaged or foreign cache entry is recomputed, never trusted
-            return None
-
-    def save(self, unit: Unit, fingerprint: str, result) -> None:
-        atomic_torch_save(
-            self.path(unit), {"fingerprint": fingerprint, "result": _to_plain(result)}
-        )
 
 
 @dataclass

@@ -246,27 +246,29 @@ def test_fingerprint_follows_the_source_code(tmp_path, monkeypatch):
 
 
 def test_code_digest_reads_what_a_unit_runs_not_docstrings_or_other_modules():
-    from pijepa_trl.evaluation import jobs
+    import ast
 
-    digest = jobs.code_digest.__wrapped__  # uncached
+    from pijepa_trl.evaluation import fingerprint
+
+    digest = fingerprint.code_digest.__wrapped__  # uncached
     base = digest(("pijepa_trl.evaluation.open_loop",))
     assert base == digest(("pijepa_trl.evaluation.open_loop",))
     assert base != digest(("pijepa_trl.evaluation.closed_loop",))
     # docstrings and comments do not count, code does
-    tree = jobs.ast.parse('"""One."""\nX = 1  # a\n')
-    same = jobs.ast.parse('"""Two."""\nX = 1  # b\n')
-    other = jobs.ast.parse('"""One."""\nX = 2\n')
-    assert jobs._code_of(tree) == jobs._code_of(same) != jobs._code_of(other)
+    tree = ast.parse('"""One."""\nX = 1  # a\n')
+    same = ast.parse('"""Two."""\nX = 1  # b\n')
+    other = ast.parse('"""One."""\nX = 2\n')
+    assert fingerprint.code_of(tree) == fingerprint.code_of(same) != fingerprint.code_of(other)
     # nor do the field docstrings of a dataclass (bare strings after the fields)
     fields = 'class C:\n    a: int = 1\n    """{}"""\n    b: int = {}\n'
     assert (
-        jobs._code_of(jobs.ast.parse(fields.format("A.", 2)))
-        == jobs._code_of(jobs.ast.parse(fields.format("Another.", 2)))
-        != jobs._code_of(jobs.ast.parse(fields.format("A.", 3)))
+        fingerprint.code_of(ast.parse(fields.format("A.", 2)))
+        == fingerprint.code_of(ast.parse(fields.format("Another.", 2)))
+        != fingerprint.code_of(ast.parse(fields.format("A.", 3)))
     )
     # the report (and the job's orchestration) is not part of an open-loop unit's code
-    source = jobs._module_file("pijepa_trl.evaluation.open_loop").read_text()
-    closure, _ = jobs._imported_modules(jobs.ast.parse(source))
+    source = fingerprint.module_file("pijepa_trl.evaluation.open_loop").read_text()
+    closure, _ = fingerprint.imported_modules(ast.parse(source))
     assert "pijepa_trl.evaluation.report" not in closure
     assert "pijepa_trl.evaluation.pipeline" not in closure
 
