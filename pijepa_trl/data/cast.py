@@ -39,6 +39,7 @@ from pijepa_trl.data.episodes import SPLITS, Episode, safe_episode_id
 from pijepa_trl.data.importer import (
     ImportReport,
     SkippedEpisode,
+    check_earlier_imports,
     check_image_size,
     import_episodes,
 )
@@ -289,6 +290,40 @@ def count_cast_episodes(
     return total
 
 
+#: What an import records that changes what its episodes hold (a resumed import of the
+#: same source must ask the same: :func:`~pijepa_trl.data.importer.check_earlier_imports`).
+CAST_CONTENT_KEYS = ("image_size", "resize", "white_threshold")
+
+
+def cast_import_record(
+    root: str | os.PathLike, datasets: Sequence[str] | None, config: CastConfig
+) -> dict:
+    """What ``import.json`` records of a CAST import (its counts are added when it ends)."""
+    return {
+        "format": "cast",
+        "source": str(Path(root).resolve()),
+        "datasets": [RLDSDataset(p).name for p in find_cast_datasets(root, datasets)],
+        "image_size": config.image_size,
+        "resize": config.resize,
+        "white_threshold": config.white_threshold,
+    }
+
+
+def check_cast_splits(
+    root: str | os.PathLike, datasets: Sequence[str] | None, splits: Sequence[str] | None
+) -> None:
+    """``ValueError`` unless every split asked is in one of the datasets (their
+    ``dataset_info.json``; no episode is read)."""
+    if splits is None:
+        return
+    found = {s for p in find_cast_datasets(root, datasets) for s in RLDSDataset(p).splits}
+    unknown = sorted(set(splits) - found)
+    if unknown:
+        raise ValueError(
+            f"{root}: splits {unknown} are in no dataset; the datasets have {sorted(found)}"
+        )
+
+
 def import_cast(
     root: str | os.PathLike,
     out: str | os.PathLike,
@@ -308,13 +343,10 @@ def import_cast(
     """
     config = config or CastConfig()
     out = Path(out)
-    if splits is not None:
-        found = {s for p in find_cast_datasets(root, datasets) for s in RLDSDataset(p).splits}
-        unknown = sorted(set(splits) - found)
-        if unknown:
-            raise ValueError(
-                f"{root}: splits {unknown} are in no dataset; the datasets have {sorted(found)}"
-            )
+    check_cast_splits(root, datasets, splits)
+    record = cast_import_record(root, datasets, config)
+    if not overwrite:
+        check_earlier_imports(out, record, CAST_CONTENT_KEYS)
 
     def exists(episode_id: str) -> bool:
         return (out / "episodes" / safe_episode_id(episode_id) / "episode.json").exists()
@@ -333,12 +365,5 @@ def import_cast(
         memory_budget_bytes=memory_budget_bytes,
         progress=progress,
         desc="import cast",
-        store_meta={
-            "format": "cast",
-            "source": str(Path(root).resolve()),
-            "datasets": [RLDSDataset(p).name for p in find_cast_datasets(root, datasets)],
-            "image_size": config.image_size,
-            "resize": config.resize,
-            "white_threshold": config.white_threshold,
-        },
+        store_meta=record,
     )

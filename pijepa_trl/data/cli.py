@@ -45,7 +45,7 @@ from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import GNMConfig, import_gnm
 from pijepa_trl.data.info import format_summary, store_summary
 from pijepa_trl.data.resize import DEFAULT_RESIZE
-from pijepa_trl.data.sources import check_import_source
+from pijepa_trl.data.sources import check_import_source, check_resumed_import
 from pijepa_trl.navworld.generator import is_generated_store
 
 #: Importer fields set from the command's own (shared by both formats).
@@ -125,7 +125,17 @@ def _build_import(args: argparse.Namespace) -> ImportCommand:
             "store of their own: use another output folder"
         )
     check_writable(command.out)
-    check_import_source(command.format, command.src, datasets=command.datasets)
+    check_import_source(
+        command.format, command.src, datasets=command.datasets, splits=command.rlds_splits
+    )
+    if not command.overwrite:
+        check_resumed_import(
+            command.format,
+            command.src,
+            command.out,
+            command.import_config(),
+            datasets=command.datasets,
+        )
     return command
 
 

@@ -56,7 +56,12 @@ import cv2
 import numpy as np
 
 from pijepa_trl.data.episodes import SPLITS, Episode
-from pijepa_trl.data.importer import ImportReport, check_image_size, import_episodes
+from pijepa_trl.data.importer import (
+    ImportReport,
+    check_earlier_imports,
+    check_image_size,
+    import_episodes,
+)
 from pijepa_trl.data.labels import LabelConfig, label_episode
 from pijepa_trl.data.resize import DEFAULT_RESIZE, check_resize_policy, resize_frames
 from pijepa_trl.data.splits import holdout_split
@@ -350,6 +355,30 @@ def require_gnm_trajectories(root: str | os.PathLike) -> list[str]:
     return names
 
 
+#: What an import records that changes what its episodes hold (a resumed import of the
+#: same source must ask the same: :func:`~pijepa_trl.data.importer.check_earlier_imports`).
+GNM_CONTENT_KEYS = ("dataset", "image_size", "resize", "metres_per_step", "labels")
+
+
+def gnm_import_record(
+    root: str | os.PathLike, config: GNMConfig, splits_dir: str | os.PathLike | None
+) -> dict:
+    """What ``import.json`` records of a GNM import (its counts are added when it ends)."""
+    return {
+        "format": "gnm",
+        "source": str(Path(root).resolve()),
+        "dataset": config.dataset,
+        "image_size": config.image_size,
+        "resize": config.resize,
+        "metres_per_step": config.metres_per_step,
+        "splits": str(splits_dir) if splits_dir is not None else "holdout",
+        "holdout": None
+        if splits_dir is not None
+        else {"fraction": config.holdout_fraction, "seed": config.holdout_seed},
+        "labels": dataclasses.asdict(config.labels) if config.label_instructions else None,
+    }
+
+
 def import_gnm(
     root: str | os.PathLike,
     out: str | os.PathLike,
@@ -369,6 +398,8 @@ def import_gnm(
     config = config or GNMConfig()
     splits_dir = config.splits if splits_dir is None else splits_dir
     names = require_gnm_trajectories(root)
+    if not overwrite:
+        check_earlier_imports(out, gnm_import_record(root, config, splits_dir), GNM_CONTENT_KEYS)
     split_of, note = gnm_splits(root, config=config, splits_dir=splits_dir)
     if note and progress:
         print(f"[import gnm] {note}", file=sys.stderr, flush=True)
@@ -384,17 +415,7 @@ def import_gnm(
             yield ep
 
     store_meta = {
-        "format": "gnm",
-        "source": str(Path(root).resolve()),
-        "dataset": config.dataset,
-        "image_size": config.image_size,
-        "resize": config.resize,
-        "metres_per_step": config.metres_per_step,
-        "splits": str(splits_dir) if splits_dir is not None else "holdout",
-        "holdout": None
-        if splits_dir is not None
-        else {"fraction": config.holdout_fraction, "seed": config.holdout_seed},
-        "labels": dataclasses.asdict(config.labels) if config.label_instructions else None,
+        **gnm_import_record(root, config, splits_dir),
         "too_short": too_short,  # filled while importing, recorded in import.json
     }
     report = import_episodes(

@@ -100,6 +100,37 @@ def episode_nbytes(episode: Episode) -> int:
     )
 
 
+def check_earlier_imports(
+    out: str | os.PathLike, record: dict, keys: Iterable[str], *, what: str = "out"
+) -> None:
+    """Raise ``ValueError`` when ``out``'s ``import.json`` records an import of the same
+    format and source with other values of ``keys`` (the settings that change what an
+    episode holds: its image size, say). A resumed import skips the episodes it finds
+    stored without decoding them, so it would otherwise keep the earlier settings' frames
+    under the new settings' name, without a word."""
+    log = Path(out) / "import.json"
+    if not log.is_file():
+        return
+    asked = json.loads(json.dumps({k: record.get(k) for k in keys}))  # tuples as lists
+    same_source = [
+        entry
+        for entry in json.loads(log.read_text()).get("imports", [])
+        if (entry.get("format"), entry.get("source")) == (record["format"], record["source"])
+    ]
+    if not same_source:
+        return
+    latest = same_source[-1]  # an --overwrite rewrote the episodes of the ones before it
+    differ = [
+        f"{k}: saved={latest.get(k)!r} asked={v!r}" for k, v in asked.items() if latest.get(k) != v
+    ]
+    if differ:
+        raise ValueError(
+            f"{what}: {out} holds episodes imported from {record['source']} with other "
+            f"settings ({'; '.join(differ)}); use another output folder, or --overwrite "
+            "to rewrite them"
+        )
+
+
 def import_episodes(
     episodes: Iterable[Episode | SkippedEpisode],
     out: str | os.PathLike,

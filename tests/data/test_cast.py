@@ -80,6 +80,37 @@ def test_resume_skips_and_overwrite(cast_store, tmp_path, monkeypatch):
         import_cast(CAST_MINI, tmp_path, datasets=["atomic_forward_dataset"], progress=False)
 
 
+def test_a_resumed_import_with_other_frames_is_refused_before_any_work(
+    cast_store, tmp_path, capsys
+):
+    """A resumed import skips stored episodes without decoding them: with another image
+    size it once reported them as imported and kept the earlier frames. Now the library
+    and ``pijepa data import`` refuse it (the CLI: exit 2, the store as it was), and an
+    --overwrite rewrites them, after which that size is the one to resume with."""
+    from pijepa_trl.cli import main
+    from tests.data.datahelpers import CAST_MINI
+
+    cf = ["cast_counterfactual_dataset"]
+    import_cast(CAST_MINI, tmp_path, datasets=cf, progress=False)
+    with pytest.raises(ValueError, match=r"image_size: saved=None asked=\[32, 32\]"):
+        import_cast(CAST_MINI, tmp_path, config=CastConfig(image_size=(32, 32)), progress=False)
+    args = ["data", "import", str(CAST_MINI), "--format", "cast", "--out", str(tmp_path)]
+    args += ["--datasets", *cf, "--no-progress"]
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in tmp_path.rglob("*"))
+    assert main([*args, "--image-size", "32", "32"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "with other settings (image_size: saved=None" in err[0], err
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in tmp_path.rglob("*")) == before
+    assert main([*args, "--image-size", "32", "32", "--overwrite"]) == 0
+    assert np.asarray(EpisodeStore(tmp_path).pixels(0)).shape[1:] == (32, 32, 3)
+    assert main([*args, "--image-size", "32", "32"]) == 0  # resumes: the latest import's size
+    assert main(args) == 2 and "saved=[32, 32] asked=None" in capsys.readouterr().err
+    # an RLDS split no dataset has: refused from dataset_info.json, before any work
+    assert main([*args, "--out", str(tmp_path / "new"), "--rlds-splits", "nope"]) == 2
+    assert "splits ['nope'] are in no dataset" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()
+
+
 def test_resize_keeps_placeholders(cast_store):
     from tests.data.datahelpers import CAST_MINI
 

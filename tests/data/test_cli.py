@@ -127,3 +127,19 @@ def test_a_source_without_the_dataset_asked_is_refused_before_any_work(tmp_path,
             err = capsys.readouterr().err.strip().splitlines()
             assert len(err) == 1 and expected in err[0], err
             assert not run.exists()
+
+
+def test_a_resumed_gnm_import_with_other_settings_is_refused_before_any_work(tmp_path, capsys):
+    from tests.data.datahelpers import write_plain_gnm
+
+    gnm = write_plain_gnm(tmp_path / "gnm", trajectories=3, length=8, size=(32, 40))
+    args = ["data", "import", str(gnm), "--format", "gnm", "--out", str(tmp_path / "s")]
+    args += ["--min-length", "2", "--no-progress"]
+    assert main([*args, "--image-size", "16", "16"]) == 0
+    assert main([*args, "--image-size", "16", "16"]) == 0  # the same settings resume
+    capsys.readouterr()
+    assert main([*args, "--image-size", "24", "24"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "image_size: saved=[16, 16] asked=[24, 24]" in err[0], err
+    assert main([*args, "--image-size", "16", "16", "--metres-per-step", "0.5"]) == 2
+    assert "metres_per_step: saved=" in capsys.readouterr().err
