@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
@@ -128,9 +129,19 @@ def test_resumed_import_with_other_options_is_refused(tmp_path):
 
     write_plain_gnm(tmp_path / "a", trajectories=4, length=10, size=(16, 16))
     import_gnm(tmp_path / "a", tmp_path / "s", progress=False)
-    with pytest.raises(ValueError, match="other instructions, metadata"):
+    # refused before any episode is read (import.json); each episode's own check is below
+    with pytest.raises(ValueError, match=r"other settings \(labels: saved=\{'adjust_deg'"):
         import_gnm(
             tmp_path / "a",
+            tmp_path / "s",
+            config=GNMConfig(label_instructions=False),
+            progress=False,
+        )
+    # the same trajectories from another folder: each episode's own check refuses them
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    with pytest.raises(ValueError, match="other instructions, metadata"):
+        import_gnm(
+            tmp_path / "b",
             tmp_path / "s",
             config=GNMConfig(label_instructions=False),
             progress=False,
