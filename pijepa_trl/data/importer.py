@@ -101,7 +101,12 @@ def episode_nbytes(episode: Episode) -> int:
 
 
 def check_earlier_imports(
-    out: str | os.PathLike, record: dict, keys: Iterable[str], *, what: str = "out"
+    out: str | os.PathLike,
+    record: dict,
+    keys: Iterable[str],
+    *,
+    what: str = "out",
+    remedy: str = "use another output folder, or --overwrite to rewrite them",
 ) -> None:
     """Raise ``ValueError`` when ``out``'s ``import.json`` records an import of the same
     format and source with other values of ``keys`` (the settings that change what an
@@ -126,8 +131,7 @@ def check_earlier_imports(
     if differ:
         raise ValueError(
             f"{what}: {out} holds episodes imported from {record['source']} with other "
-            f"settings ({'; '.join(differ)}); use another output folder, or --overwrite "
-            "to rewrite them"
+            f"settings ({'; '.join(differ)}); {remedy}"
         )
 
 

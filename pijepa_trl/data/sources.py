@@ -51,14 +51,16 @@ def check_resumed_import(
     config: CastConfig | GNMConfig,
     *,
     datasets: Sequence[str] | None = None,
+    remedy: str | None = None,
 ) -> None:
     """``ValueError`` when ``out`` holds an import of ``src`` with other settings that
-    change its episodes (:func:`~pijepa_trl.data.importer.check_earlier_imports`)."""
+    change its episodes (:func:`~pijepa_trl.data.importer.check_earlier_imports`;
+    ``remedy`` ends its message)."""
     if fmt == "cast":
-        check_earlier_imports(out, cast_import_record(src, datasets, config), CAST_CONTENT_KEYS)
+        record, keys = cast_import_record(src, datasets, config), CAST_CONTENT_KEYS
     else:
-        record = gnm_import_record(src, config, config.splits)
-        check_earlier_imports(out, record, GNM_CONTENT_KEYS)
+        record, keys = gnm_import_record(src, config, config.splits), GNM_CONTENT_KEYS
+    check_earlier_imports(out, record, keys, **({} if remedy is None else {"remedy": remedy}))
 
 
 __all__ = ["check_import_source", "check_resumed_import"]

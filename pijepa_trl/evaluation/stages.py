@@ -23,7 +23,7 @@ from pijepa_trl.configuration import ReuseRefused, check_reuse
 from pijepa_trl.data.cast import import_cast
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import import_gnm
-from pijepa_trl.data.sources import check_import_source
+from pijepa_trl.data.sources import check_import_source, check_resumed_import
 from pijepa_trl.data.windows import fit_action_normalizer, require_windows
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache, encode_store
@@ -227,6 +227,14 @@ def check_run_folder(config: PlanCastConfig, layout: RunLayout) -> None:
         check_generated_windows(config)
     if config.data_format in ("cast", "gnm"):  # the source's listing, before importing it
         check_import_source(config.data_format, config.data)
+        # a resumed import would keep the stored frames under the new settings' name
+        check_resumed_import(
+            config.data_format,
+            config.data,
+            layout.store,
+            config.import_config(),
+            remedy="use another output folder, or delete that one to import again",
+        )
     if config.data_format == "store":  # imports are checked once imported
         check_store_windows(config, EpisodeStore(layout.store))
     check_run_data(config, layout)

@@ -143,3 +143,19 @@ def test_a_resumed_gnm_import_with_other_settings_is_refused_before_any_work(tmp
     assert len(err) == 1 and "image_size: saved=[16, 16] asked=[24, 24]" in err[0], err
     assert main([*args, "--image-size", "16", "16", "--metres-per-step", "0.5"]) == 2
     assert "metres_per_step: saved=" in capsys.readouterr().err
+
+
+def test_the_main_job_refuses_to_resume_its_import_with_other_frames(tmp_path, capsys):
+    """The main job's import stage resumes too: another --image-size on a run whose data/
+    holds the source's episodes is refused before any work (it kept the stored frames)."""
+    cast_mini = cast_mini_dir()
+    run = tmp_path / "run"
+    args = ["data", "import", str(cast_mini), "--format", "cast", "--out", str(run / "data")]
+    assert main([*args, "--datasets", "cast_counterfactual_dataset", "--no-progress"]) == 0
+    capsys.readouterr()
+    plan = ["plan", "--smoke", "--format", "cast", "--data", str(cast_mini), "--out", str(run)]
+    assert main([*plan, "--image-size", "32"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "image_size: saved=None asked=[32, 32]" in err[0], err
+    assert "or delete that one to import again" in err[0]
+    assert sorted(p.name for p in run.iterdir()) == ["data"]
