@@ -24,6 +24,7 @@ from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.evaluation.pooled import (
+    check_pool_reference,
     check_pool_settings,
     read_run_config,
     settings_differences,
@@ -617,6 +618,7 @@ class PoolConfig:
                     f"{run!r} without it (a cached rerun of the main job writes it)"
                 )
         check_pool_settings(self.metric, self.resamples)
+        check_pool_reference(self.runs, self.reference)
         differ = settings_differences(
             [read_run_config(r) for r in self.runs], [str(r) for r in self.runs]
         )

@@ -206,6 +206,12 @@ def check_pool_settings(metric: str, n_resamples: int) -> None:
         raise ValueError(f"resamples: expected >= 100, found {n_resamples}")
 
 
+def check_pool_reference(folders: Sequence[str | Path], reference: str) -> None:
+    """``ValueError`` unless every run holds the same open-loop methods, ``reference``
+    among them (each run's ``open_loop_windows.csv``: read before any work)."""
+    _check_methods([load_run(f) for f in folders], reference)
+
+
 def _check_methods(runs: Sequence[RunCases], reference: str) -> list[str]:
     """The open-loop methods every run shares, reference last; errors if they differ."""
     if not runs:

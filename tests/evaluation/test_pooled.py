@@ -332,6 +332,9 @@ def test_pool_command_writes_the_report_and_refuses_bad_input(tmp_path, capsys):
     assert len(err) == 1 and "holding open_loop_windows.csv" in err[0]
     assert main(["pool", runs[0], "--resamples", "10"]) == 2
     assert "resamples: expected >= 100, found 10" in capsys.readouterr().err
+    assert main(["pool", *runs, "--reference", "Dreamer"]) == 2  # was exit 1, after reading
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "reference: expected one of" in err[0] and "'Dreamer'" in err[0]
 
 
 def test_a_pooled_folder_is_never_written_over_by_another_pooling(tmp_path, capsys, monkeypatch):
