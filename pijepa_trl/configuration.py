@@ -344,7 +344,7 @@ def check_output_file(path: str | Path | None, name: str) -> None:
         check_writable(parent, name)
         return
     # the folder is made when the file is written: a command refused later leaves none
-    ancestor = next(p for p in parent.parents if p.exists())
+    ancestor = next(p for p in (parent, *parent.parents) if p.exists())
     if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
         raise ValueError(
             f"{name}: expected a file path in a folder that can be created, found "

@@ -141,6 +141,8 @@ def test_an_output_file_is_checked_without_making_its_folder(tmp_path):
     (tmp_path / "file").write_text("")
     with pytest.raises(ValueError, match="--json: expected a file path in a folder that can be"):
         check_output_file(tmp_path / "file" / "sub" / "x.json", "--json")
+    with pytest.raises(ValueError, match="--json: expected a file path in a folder that can be"):
+        check_output_file(tmp_path / "file" / "x.json", "--json")  # its folder is a file
     with pytest.raises(ValueError, match="--json: expected a file path, found the folder"):
         check_output_file(tmp_path, "--json")
 
