@@ -37,6 +37,7 @@ import numpy as np
 
 from pijepa_trl.data.episodes import SPLITS, Episode, safe_episode_id
 from pijepa_trl.data.importer import (
+    OVERWRITE_REMEDY,
     ImportReport,
     SkippedEpisode,
     check_earlier_imports,
@@ -291,8 +292,8 @@ def count_cast_episodes(
 
 
 #: What an import records that changes what its episodes hold (a resumed import of the
-#: same source must ask the same: :func:`~pijepa_trl.data.importer.check_earlier_imports`).
-CAST_CONTENT_KEYS = ("image_size", "resize", "white_threshold")
+#: same source must ask the same: :func:`check_cast_resume`).
+_CONTENT_KEYS = ("image_size", "resize", "white_threshold")
 
 
 def cast_import_record(
@@ -307,6 +308,21 @@ def cast_import_record(
         "resize": config.resize,
         "white_threshold": config.white_threshold,
     }
+
+
+def check_cast_resume(
+    root: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    datasets: Sequence[str] | None,
+    config: CastConfig,
+    remedy: str = OVERWRITE_REMEDY,
+) -> None:
+    """``ValueError`` when ``out`` holds an import of ``root`` whose image size, resize or
+    white threshold differ from ``config``'s (stored episodes are skipped undecoded, so a
+    resume would keep their frames): :func:`~pijepa_trl.data.importer.check_earlier_imports`."""
+    record = cast_import_record(root, datasets, config)
+    check_earlier_imports(out, record, _CONTENT_KEYS, remedy=remedy)
 
 
 def check_cast_splits(
@@ -344,9 +360,8 @@ def import_cast(
     config = config or CastConfig()
     out = Path(out)
     check_cast_splits(root, datasets, splits)
-    record = cast_import_record(root, datasets, config)
     if not overwrite:
-        check_earlier_imports(out, record, CAST_CONTENT_KEYS)
+        check_cast_resume(root, out, datasets=datasets, config=config)
 
     def exists(episode_id: str) -> bool:
         return (out / "episodes" / safe_episode_id(episode_id) / "episode.json").exists()
@@ -365,5 +380,5 @@ def import_cast(
         memory_budget_bytes=memory_budget_bytes,
         progress=progress,
         desc="import cast",
-        store_meta=record,
+        store_meta=cast_import_record(root, datasets, config),
     )

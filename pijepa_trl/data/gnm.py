@@ -57,6 +57,7 @@ import numpy as np
 
 from pijepa_trl.data.episodes import SPLITS, Episode
 from pijepa_trl.data.importer import (
+    OVERWRITE_REMEDY,
     ImportReport,
     check_earlier_imports,
     check_image_size,
@@ -356,8 +357,8 @@ def require_gnm_trajectories(root: str | os.PathLike) -> list[str]:
 
 
 #: What an import records that changes what its episodes hold (a resumed import of the
-#: same source must ask the same: :func:`~pijepa_trl.data.importer.check_earlier_imports`).
-GNM_CONTENT_KEYS = ("dataset", "image_size", "resize", "metres_per_step", "labels")
+#: same source must ask the same: :func:`check_gnm_resume`).
+_CONTENT_KEYS = ("dataset", "image_size", "resize", "metres_per_step", "labels")
 
 
 def gnm_import_record(
@@ -377,6 +378,21 @@ def gnm_import_record(
         else {"fraction": config.holdout_fraction, "seed": config.holdout_seed},
         "labels": dataclasses.asdict(config.labels) if config.label_instructions else None,
     }
+
+
+def check_gnm_resume(
+    root: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    config: GNMConfig,
+    splits_dir: str | os.PathLike | None,
+    remedy: str = OVERWRITE_REMEDY,
+) -> None:
+    """``ValueError`` when ``out`` holds an import of ``root`` whose dataset name, image
+    size, resize, scale or labels differ from ``config``'s:
+    :func:`~pijepa_trl.data.importer.check_earlier_imports`."""
+    record = gnm_import_record(root, config, splits_dir)
+    check_earlier_imports(out, record, _CONTENT_KEYS, remedy=remedy)
 
 
 def import_gnm(
@@ -399,7 +415,7 @@ def import_gnm(
     splits_dir = config.splits if splits_dir is None else splits_dir
     names = require_gnm_trajectories(root)
     if not overwrite:
-        check_earlier_imports(out, gnm_import_record(root, config, splits_dir), GNM_CONTENT_KEYS)
+        check_gnm_resume(root, out, config=config, splits_dir=splits_dir)
     split_of, note = gnm_splits(root, config=config, splits_dir=splits_dir)
     if note and progress:
         print(f"[import gnm] {note}", file=sys.stderr, flush=True)

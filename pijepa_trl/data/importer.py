@@ -100,13 +100,17 @@ def episode_nbytes(episode: Episode) -> int:
     )
 
 
+#: How a refused resume is mended with ``pijepa data import``.
+OVERWRITE_REMEDY = "use another output folder, or --overwrite to rewrite them"
+
+
 def check_earlier_imports(
     out: str | os.PathLike,
     record: dict,
     keys: Iterable[str],
     *,
     what: str = "out",
-    remedy: str = "use another output folder, or --overwrite to rewrite them",
+    remedy: str = OVERWRITE_REMEDY,
 ) -> None:
     """Raise ``ValueError`` when ``out``'s ``import.json`` records an import of the same
     format and source with other values of ``keys`` (the settings that change what an

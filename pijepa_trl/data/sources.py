@@ -9,19 +9,13 @@ import os
 from collections.abc import Sequence
 
 from pijepa_trl.data.cast import (
-    CAST_CONTENT_KEYS,
     CastConfig,
-    cast_import_record,
+    check_cast_resume,
     check_cast_splits,
     find_cast_datasets,
 )
-from pijepa_trl.data.gnm import (
-    GNM_CONTENT_KEYS,
-    GNMConfig,
-    gnm_import_record,
-    require_gnm_trajectories,
-)
-from pijepa_trl.data.importer import check_earlier_imports
+from pijepa_trl.data.gnm import GNMConfig, check_gnm_resume, require_gnm_trajectories
+from pijepa_trl.data.importer import OVERWRITE_REMEDY
 
 
 def check_import_source(
@@ -51,16 +45,14 @@ def check_resumed_import(
     config: CastConfig | GNMConfig,
     *,
     datasets: Sequence[str] | None = None,
-    remedy: str | None = None,
+    remedy: str = OVERWRITE_REMEDY,
 ) -> None:
     """``ValueError`` when ``out`` holds an import of ``src`` with other settings that
-    change its episodes (:func:`~pijepa_trl.data.importer.check_earlier_imports`;
-    ``remedy`` ends its message)."""
+    change its episodes, before the import itself checks it (``remedy`` ends the message)."""
     if fmt == "cast":
-        record, keys = cast_import_record(src, datasets, config), CAST_CONTENT_KEYS
+        check_cast_resume(src, out, datasets=datasets, config=config, remedy=remedy)
     else:
-        record, keys = gnm_import_record(src, config, config.splits), GNM_CONTENT_KEYS
-    check_earlier_imports(out, record, keys, **({} if remedy is None else {"remedy": remedy}))
+        check_gnm_resume(src, out, config=config, splits_dir=config.splits, remedy=remedy)
 
 
 __all__ = ["check_import_source", "check_resumed_import"]
