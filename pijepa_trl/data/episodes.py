@@ -318,6 +318,14 @@ class EpisodeStore:
             self._all_poses = np.concatenate(parts) if parts else np.zeros((0, 3))
         return self._all_poses
 
+    def _damaged(self, index: int, name: str, problem: str) -> ValueError:
+        folder = self.root / "episodes" / self._names[index]
+        return ValueError(
+            f"{self.root}: {name}.npy of episode {self._infos[index]['episode_id']!r} "
+            f"{problem}; delete {folder} and run the import or the generation again: "
+            "it writes the episodes that are missing"
+        )
+
     def _array(self, index: int, name: str) -> np.ndarray:
         key = (index, name)
         arr = self._open.get(key)
@@ -326,17 +334,34 @@ class EpisodeStore:
             try:
                 arr = np.load(folder / f"{name}.npy", mmap_mode="r")
             except (ValueError, OSError) as e:  # written atomically: damaged from outside
-                raise ValueError(
-                    f"{self.root}: {name}.npy of episode {self._infos[index]['episode_id']!r} "
-                    f"is damaged or missing ({type(e).__name__}: {e}); delete {folder} and run "
-                    "the import or the generation again: it writes the episodes that are missing"
+                raise self._damaged(
+                    index, name, f"is damaged or missing ({type(e).__name__}: {e})"
                 ) from None
+            if name == "pose":
+                self._check_pose(index, arr)
             self._open[key] = arr
             if len(self._open) > _OPEN_MEMMAPS:
                 self._open.popitem(last=False)
         else:
             self._open.move_to_end(key)
         return arr
+
+    def _check_pose(self, index: int, pose: np.ndarray) -> None:
+        """Episodes are validated when written, so a pose array that breaks the format
+        was changed from outside: say which episode and step before it reaches a loss."""
+        length = int(self._lengths[index])
+        if pose.shape != (length, 3):
+            raise self._damaged(
+                index, "pose", f"has shape {pose.shape}, expected ({length}, 3) as (x, y, yaw)"
+            )
+        bad = ~np.isfinite(pose).all(axis=1)
+        if bad.any():
+            steps = np.flatnonzero(bad)
+            raise self._damaged(
+                index,
+                "pose",
+                f"holds NaN/inf at {steps.size} step(s), the first {steps[:5].tolist()}",
+            )
 
     def fingerprint(self, index: int) -> str:
         """The content fingerprint of episode ``index`` (:func:`content_fingerprint`).

@@ -533,6 +533,10 @@ def require_windows(store: EpisodeStore, needs: Iterable[WindowNeed]) -> None:
     """``ValueError`` (``data: ...``) unless ``store`` holds a window of every need, naming
     the stage that reads it: a command checks it before any work rather than fail once
     its store is encoded or its training has started."""
+    try:
+        store.all_poses()  # every window reads them: damaged ones are found here, not in a loss
+    except ValueError as e:
+        raise ValueError(f"data: {e}") from None
     for need in needs:
         try:
             WindowSampler(

@@ -1,4 +1,5 @@
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -231,4 +232,32 @@ def test_cli_refuses_windows_longer_than_the_episodes_before_any_work(
     assert cli_main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and reader in err[0] and "the longest 12 steps" in err[0], err
+    assert not (tmp_path / "wm").exists()
+
+
+def _nan_at_step_3(pose):
+    pose[3, 0] = np.nan
+    return pose
+
+
+@pytest.mark.parametrize(
+    "damage, found",
+    [
+        (_nan_at_step_3, "holds NaN/inf at 1 step(s), the first [3]"),
+        (lambda pose: pose[:, :2], "has shape (12, 2), expected (12, 3)"),
+    ],
+)
+def test_cli_names_a_pose_file_damaged_from_outside_before_any_work(
+    tiny_data, tmp_path, damage, found, capsys
+):
+    # stores validate poses when written, yet a NaN edited into pose.npy reached the loss
+    # (exit 1, "poses: ... first at index (21, 1, 0)", naming no episode)
+    shutil.copytree(tiny_data / "data", tmp_path / "data")
+    path = tmp_path / "data" / "episodes" / "ep2" / "pose.npy"
+    np.save(path, damage(np.load(path)))
+    argv = ["train-wm", "--data", str(tmp_path / "data"), "--features", str(tiny_data / "cache")]
+    assert cli_main([*argv, "--out", str(tmp_path / "wm"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pose.npy of episode 'ep2' " + found in err[0], err
+    assert f"delete {tmp_path / 'data' / 'episodes' / 'ep2'}" in err[0]
     assert not (tmp_path / "wm").exists()
