@@ -27,7 +27,9 @@ What the import does with a plain GNM folder (:class:`GNMConfig` fields):
   Without ``image_size`` every frame of a trajectory must share one size;
 * **checks**: a trajectory whose number of images differs from its number of
   poses is an error naming both counts (``trim_to_shorter=True`` keeps the
-  common prefix instead); an import that finds no trajectory is an error.
+  common prefix instead); so is one with an unreadable file or NaN poses
+  (``skip_damaged=True`` leaves such trajectories out, listed in
+  ``import.json``); an import that finds no trajectory is an error.
 
 ``traj_data.pkl`` is read with a restricted unpickler that only builds numpy
 arrays and plain Python containers (a pickle from the internet cannot run code).
@@ -106,6 +108,11 @@ class GNMConfig:
     trim_to_shorter: bool = False
     """A trajectory with more images than poses (or the reverse) keeps the common prefix
     instead of being an error."""
+    skip_damaged: bool = False
+    """A trajectory that breaks the format (an unreadable or refused ``traj_data.pkl`` or
+    frame, NaN/inf poses, images that disagree with the poses) is left out and listed,
+    with why, in ``import.json`` (``damaged``) instead of stopping the import: real
+    recordings hold a few."""
 
     def __post_init__(self) -> None:
         self.image_size = check_image_size(self.image_size)
@@ -247,7 +254,8 @@ def gnm_episode(folder: str | os.PathLike, *, split: str, config: GNMConfig) -> 
             gap = "" if contiguous else f" (frame {common}.jpg is missing)"
             raise ValueError(
                 f"{folder}: {n_images} images but {n} poses{gap}; every pose needs its "
-                f"<i>.jpg frame. Fix the folder, or set trim_to_shorter (--trim-to-shorter) "
+                f"<i>.jpg frame. Fix the folder, or set trim_to_shorter (--trim-to-shorter, "
+                f"the main job's --gnm.trim-to-shorter) "
                 f"to keep the first {keep} steps"
             )
         trimmed = {"images": n_images, "poses": n, "kept": keep}
@@ -395,6 +403,10 @@ def check_gnm_resume(
     check_earlier_imports(out, record, _CONTENT_KEYS, remedy=remedy)
 
 
+#: What reading a trajectory raises when its files break the format.
+_DAMAGE = (ValueError, OSError, pickle.UnpicklingError)
+
+
 def import_gnm(
     root: str | os.PathLike,
     out: str | os.PathLike,
@@ -421,10 +433,23 @@ def import_gnm(
         print(f"[import gnm] {note}", file=sys.stderr, flush=True)
 
     too_short: list[str] = []
+    damaged: list[dict] = []
 
     def episodes():
         for name, split in split_of.items():
-            ep = gnm_episode(Path(root) / name, split=split, config=config)
+            folder = Path(root) / name
+            try:
+                ep = gnm_episode(folder, split=split, config=config)
+            except _DAMAGE as e:
+                error = str(e) if str(folder) in str(e) else f"{folder}: {e}"
+                if not config.skip_damaged:
+                    raise ValueError(
+                        f"{error} (set skip_damaged, --skip-damaged or the main job's "
+                        "--gnm.skip-damaged, to leave out the trajectories that break the "
+                        "format, listed in import.json)"
+                    ) from None
+                damaged.append({"trajectory": name, "error": error})
+                continue
             if ep is None:
                 too_short.append(name)
                 continue
@@ -432,18 +457,30 @@ def import_gnm(
 
     store_meta = {
         **gnm_import_record(root, config, splits_dir),
-        "too_short": too_short,  # filled while importing, recorded in import.json
+        # both filled while importing, recorded in import.json
+        "too_short": too_short,
+        "damaged": damaged,
     }
-    report = import_episodes(
-        episodes(),
-        out,
-        total=len(names),
-        overwrite=overwrite,
-        memory_budget_bytes=memory_budget_bytes,
-        progress=progress,
-        desc=f"import gnm:{config.dataset}",
-        store_meta=store_meta,
-    )
+    try:
+        report = import_episodes(
+            episodes(),
+            out,
+            total=len(names),
+            overwrite=overwrite,
+            memory_budget_bytes=memory_budget_bytes,
+            progress=progress,
+            desc=f"import gnm:{config.dataset}",
+            store_meta=store_meta,
+        )
+    finally:  # said even when nothing was left to import
+        if damaged:  # a warning, shown with or without progress
+            first = "; ".join(f"{d['trajectory']}: {d['error']}" for d in damaged[:3])
+            print(
+                f"[import gnm] left out {len(damaged)} damaged trajectory(ies) "
+                f"(skip_damaged): {first}",
+                file=sys.stderr,
+                flush=True,
+            )
     if too_short and progress:  # nothing is dropped silently: say which, and why
         print(
             f"[import gnm] left out {len(too_short)} trajectory(ies) shorter than "

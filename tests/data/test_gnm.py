@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import json
 import pickle
 
 import numpy as np
@@ -226,3 +227,45 @@ def test_split_files_listing_absent_trajectories_is_an_error(tmp_path):
         import_gnm(tmp_path / "ds", tmp_path / "s", config=config, progress=False)
     config = GNMConfig(splits=str(tmp_path / "splits"), ignore_missing_listed=True)
     assert import_gnm(tmp_path / "ds", tmp_path / "s", config=config, progress=False).written == 2
+
+
+def _damage_three(root):
+    """Six plain trajectories; 02 with a NaN position, 03 with a truncated frame, 04 with
+    a traj_data.pkl that holds a list."""
+    _plain_gnm(root, n_traj=6, length=10, size=(16, 16))
+    data = load_traj_data(root / "traj_02" / "traj_data.pkl")
+    data["position"][5, 0] = np.nan
+    (root / "traj_02" / "traj_data.pkl").write_bytes(pickle.dumps(data))
+    (root / "traj_03" / "4.jpg").write_bytes(b"\xff\xd8\xff")
+    (root / "traj_04" / "traj_data.pkl").write_bytes(pickle.dumps([1, 2, 3]))
+
+
+def test_a_damaged_trajectory_stops_the_import_naming_it_and_the_way_past(tmp_path):
+    _damage_three(tmp_path / "ds")
+    with pytest.raises(ValueError, match=r"pose holds NaN/inf at steps \[5\] \(set skip_damaged"):
+        import_gnm(tmp_path / "ds", tmp_path / "store", progress=False)
+    # what was written before it stays and is resumed
+    assert len(EpisodeStore(tmp_path / "store")) == 2
+
+
+def test_skip_damaged_leaves_out_and_lists_them_and_keeps_the_others_splits(tmp_path, capsys):
+    _damage_three(tmp_path / "ds")
+    _plain_gnm(tmp_path / "clean", n_traj=6, length=10, size=(16, 16))
+    config = GNMConfig(dataset="d", skip_damaged=True)
+    report = import_gnm(tmp_path / "ds", tmp_path / "store", config=config, progress=False)
+    assert report.written == 3
+    err = capsys.readouterr().err
+    assert "left out 3 damaged trajectory(ies) (skip_damaged): traj_02: " in err
+    log = json.loads((tmp_path / "store" / "import.json").read_text())
+    damaged = log["imports"][-1]["damaged"]
+    assert [d["trajectory"] for d in damaged] == ["traj_02", "traj_03", "traj_04"]
+    assert "4.jpg: not a readable image" in damaged[1]["error"]
+    assert "expected a dict with 'position' and 'yaw', found list" in damaged[2]["error"]
+    # the others keep the split they get without the damaged ones' damage
+    import_gnm(tmp_path / "clean", tmp_path / "clean_store", config=config, progress=False)
+    clean = EpisodeStore(tmp_path / "clean_store")
+    kept = EpisodeStore(tmp_path / "store")
+    split_of = {i["episode_id"]: i["split"] for i in clean.infos}
+    assert {i["episode_id"]: i["split"] for i in kept.infos} == {
+        k: v for k, v in split_of.items() if k.split("/")[1] in ("traj_00", "traj_01", "traj_05")
+    }
