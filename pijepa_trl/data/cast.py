@@ -38,6 +38,7 @@ import numpy as np
 from pijepa_trl.data.episodes import SPLITS, Episode, safe_episode_id
 from pijepa_trl.data.importer import (
     OVERWRITE_REMEDY,
+    DamagedEpisodes,
     ImportReport,
     SkippedEpisode,
     check_earlier_imports,
@@ -69,6 +70,11 @@ class CastConfig:
     """Step feature holding (x, y, yaw)."""
     instruction_key: str = "language_instruction"
     """Step feature holding the padded instruction slots."""
+    skip_damaged: bool = False
+    """An episode whose record reads but breaks the format (NaN/inf states, frames that are
+    not RGB, missing features) is left out and listed, with why, in ``import.json``
+    (``damaged``) instead of stopping the import. A shard whose records fail their
+    checksums still stops it: its framing cannot be trusted past the damage."""
 
     def __post_init__(self) -> None:
         self.image_size = check_image_size(self.image_size)
@@ -241,12 +247,14 @@ def iter_cast_episodes(
     config: CastConfig | None = None,
     verify: bool = True,
     exists: Callable[[str], bool] | None = None,
+    damaged: DamagedEpisodes | None = None,
 ) -> Iterator[Episode | SkippedEpisode]:
     """Stream CAST episodes of every dataset and split under ``root``, one at a time.
 
     ``exists(episode_id)`` (optional) tells which episodes are already stored:
     those are not decoded, a :class:`~pijepa_trl.data.importer.SkippedEpisode` is
-    yielded instead (fast resume).
+    yielded instead (fast resume). An episode that breaks the format is a ``ValueError``,
+    or goes to ``damaged`` (:class:`~pijepa_trl.data.importer.DamagedEpisodes`) when given.
     """
     for folder in find_cast_datasets(root, datasets):
         ds = RLDSDataset(folder)
@@ -271,8 +279,17 @@ def iter_cast_episodes(
                         stacklevel=2,
                     )
                     continue
-                episode = cast_episode(td, dataset=ds.name, split=split, config=config, index=k)
-                del td
+                try:
+                    episode = cast_episode(
+                        td, dataset=ds.name, split=split, config=config, index=k
+                    )
+                except ValueError as e:
+                    if damaged is None:
+                        raise
+                    damaged.handle(f"{path}@{offset}", ValueError(f"{path}@{offset}: {e}"))
+                    continue
+                finally:
+                    del td
                 yield episode
                 del episode  # release before the next episode is read
 
@@ -366,19 +383,27 @@ def import_cast(
     def exists(episode_id: str) -> bool:
         return (out / "episodes" / safe_episode_id(episode_id) / "episode.json").exists()
 
-    return import_episodes(
-        iter_cast_episodes(
-            root,
-            datasets=datasets,
-            splits=splits,
-            config=config,
-            exists=None if overwrite else exists,
-        ),
-        out,
-        total=count_cast_episodes(root, datasets=datasets, splits=splits),
-        overwrite=overwrite,
-        memory_budget_bytes=memory_budget_bytes,
-        progress=progress,
-        desc="import cast",
-        store_meta=cast_import_record(root, datasets, config),
-    )
+    damaged = DamagedEpisodes("cast", "episode", "episodes", skip=config.skip_damaged)
+    try:
+        return import_episodes(
+            iter_cast_episodes(
+                root,
+                datasets=datasets,
+                splits=splits,
+                config=config,
+                exists=None if overwrite else exists,
+                damaged=damaged,
+            ),
+            out,
+            total=count_cast_episodes(root, datasets=datasets, splits=splits),
+            overwrite=overwrite,
+            memory_budget_bytes=memory_budget_bytes,
+            progress=progress,
+            desc="import cast",
+            store_meta={
+                **cast_import_record(root, datasets, config),
+                "damaged": damaged.entries,  # filled while importing
+            },
+        )
+    finally:  # said even when nothing was left to import
+        damaged.warn()

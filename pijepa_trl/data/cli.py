@@ -49,7 +49,7 @@ from pijepa_trl.data.sources import check_import_source, check_resumed_import
 from pijepa_trl.navworld.generator import is_generated_store
 
 #: Importer fields set from the command's own (shared by both formats).
-SHARED = ("image_size", "resize")
+SHARED = ("image_size", "resize", "skip_damaged")
 
 
 @dataclass(kw_only=True)
@@ -69,6 +69,9 @@ class ImportCommand:
     or ``squash``."""
     overwrite: bool = False
     """Rewrite episodes already in the store (otherwise they are checked and skipped)."""
+    skip_damaged: bool = False
+    """Leave out the episodes (GNM: trajectories) that break the format, listed with why in
+    the store's import.json, instead of stopping at the first."""
     memory_budget_mb: float | None = None
     """Refuse any single episode larger than this in memory (MiB; None: no limit)."""
     progress: bool = True
@@ -92,9 +95,9 @@ class ImportCommand:
         self.import_config()  # validates image_size and resize
 
     def import_config(self) -> CastConfig | GNMConfig:
-        """The importer's config of :attr:`format`, with the shared ``image_size`` and ``resize``."""
+        """The importer's config of :attr:`format`, with the shared fields (:data:`SHARED`)."""
         base = self.cast if self.format == "cast" else self.gnm
-        return dataclasses.replace(base, image_size=self.image_size, resize=self.resize)
+        return dataclasses.replace(base, **{name: getattr(self, name) for name in SHARED})
 
 
 @dataclass(kw_only=True)

@@ -60,6 +60,7 @@ import numpy as np
 from pijepa_trl.data.episodes import SPLITS, Episode
 from pijepa_trl.data.importer import (
     OVERWRITE_REMEDY,
+    DamagedEpisodes,
     ImportReport,
     check_earlier_imports,
     check_image_size,
@@ -433,7 +434,7 @@ def import_gnm(
         print(f"[import gnm] {note}", file=sys.stderr, flush=True)
 
     too_short: list[str] = []
-    damaged: list[dict] = []
+    damaged = DamagedEpisodes("gnm", "trajectory", "trajectories", skip=config.skip_damaged)
 
     def episodes():
         for name, split in split_of.items():
@@ -441,14 +442,7 @@ def import_gnm(
             try:
                 ep = gnm_episode(folder, split=split, config=config)
             except _DAMAGE as e:
-                error = str(e) if str(folder) in str(e) else f"{folder}: {e}"
-                if not config.skip_damaged:
-                    raise ValueError(
-                        f"{error} (set skip_damaged, --skip-damaged or the main job's "
-                        "--gnm.skip-damaged, to leave out the trajectories that break the "
-                        "format, listed in import.json)"
-                    ) from None
-                damaged.append({"trajectory": name, "error": error})
+                damaged.handle(name, e if str(folder) in str(e) else ValueError(f"{folder}: {e}"))
                 continue
             if ep is None:
                 too_short.append(name)
@@ -459,7 +453,7 @@ def import_gnm(
         **gnm_import_record(root, config, splits_dir),
         # both filled while importing, recorded in import.json
         "too_short": too_short,
-        "damaged": damaged,
+        "damaged": damaged.entries,
     }
     try:
         report = import_episodes(
@@ -473,14 +467,7 @@ def import_gnm(
             store_meta=store_meta,
         )
     finally:  # said even when nothing was left to import
-        if damaged:  # a warning, shown with or without progress
-            first = "; ".join(f"{d['trajectory']}: {d['error']}" for d in damaged[:3])
-            print(
-                f"[import gnm] left out {len(damaged)} damaged trajectory(ies) "
-                f"(skip_damaged): {first}",
-                file=sys.stderr,
-                flush=True,
-            )
+        damaged.warn()
     if too_short and progress:  # nothing is dropped silently: say which, and why
         print(
             f"[import gnm] left out {len(too_short)} trajectory(ies) shorter than "

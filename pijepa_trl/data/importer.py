@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +62,48 @@ class ImportReport:
     """Largest in-memory episode (pixels + poses + flags) seen."""
     per_split: dict = field(default_factory=dict)
     """Episodes written per split."""
+
+
+@dataclass
+class DamagedEpisodes:
+    """The episodes an import found breaking the format, and what it does with them.
+
+    Without ``skip`` the first one stops the import (:meth:`refuse`), naming the way
+    past; with it each is left out, listed with why in ``import.json`` (``damaged``)
+    and named in a warning (:meth:`warn`): real recordings hold a few.
+    """
+
+    fmt: str
+    """The source format (``cast``, ``gnm``): the main job's flag is ``--<fmt>.skip-damaged``."""
+    unit: str
+    """What the source calls one episode (``trajectory``, ``episode``)."""
+    units: str
+    """Its plural."""
+    skip: bool = False
+    entries: list[dict] = field(default_factory=list)
+
+    def handle(self, name: str, error: Exception) -> None:
+        """Record ``name`` as left out (``skip``), or raise the ``ValueError`` that stops;
+        ``error``'s message names where the damage is (a file, a record)."""
+        if not self.skip:
+            raise ValueError(
+                f"{error} (set skip_damaged, --skip-damaged or the main job's "
+                f"--{self.fmt}.skip-damaged, to leave out the {self.units} that break the "
+                "format, listed in import.json)"
+            ) from None
+        self.entries.append({self.unit: name, "error": str(error)})
+
+    def warn(self) -> None:
+        """Name the ones left out on stderr (a warning: shown with or without progress)."""
+        if self.entries:
+            first = "; ".join(d["error"] for d in self.entries[:3])  # each names its place
+            print(
+                f"[import {self.fmt}] left out {len(self.entries)} damaged "
+                f"{self.unit if len(self.entries) == 1 else self.units} "
+                f"(skip_damaged): {first}",
+                file=sys.stderr,
+                flush=True,
+            )
 
 
 def _check_same_content(folder: Path, episode: Episode) -> None:

@@ -138,9 +138,17 @@ TEXT = {"pythonClassName": "tensorflow_datasets.core.features.text_feature.Text"
 
 
 def cast_like_dataset(
-    folder, name: str, episodes: dict, *, image: int = 16, shards: int = 1, seed: int = 0
+    folder,
+    name: str,
+    episodes: dict,
+    *,
+    image: int = 16,
+    shards: int = 1,
+    seed: int = 0,
+    nan_states: tuple = (),
 ):
-    """A CAST-schema RLDS dataset; ``episodes[split]`` is a list of episode lengths."""
+    """A CAST-schema RLDS dataset; ``episodes[split]`` is a list of episode lengths; the
+    ``(split, k)`` in ``nan_states`` get a NaN state at their second step."""
     import cv2
 
     rng = np.random.default_rng(seed)
@@ -168,12 +176,15 @@ def cast_like_dataset(
                 for f in frames
             ]
             slots = ["go forward", f"episode {k}"] + [""] * 8
+            state = random_walk(rng, n)
+            if (split, k) in nan_states:
+                state[1, 0] = np.nan
             examples.append(
                 {
                     "episode_metadata/episode_id": [f"{split}_{k}"],
                     "episode_metadata/normalization_factor": np.array([0.25]),
                     "steps/observation/image": pngs,
-                    "steps/observation/state": random_walk(rng, n).reshape(-1),
+                    "steps/observation/state": state.reshape(-1),
                     "steps/language_instruction": slots * n,
                     "steps/is_first": np.arange(n) == 0,
                 }

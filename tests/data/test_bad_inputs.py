@@ -193,3 +193,31 @@ def test_a_damaged_episode_array_names_the_episode_and_the_repair(tmp_path):
     shutil.rmtree(folder)
     import_cast(src, tmp_path / "store", progress=False)
     np.testing.assert_array_equal(EpisodeStore(tmp_path / "store").pixels(0), good)
+
+
+def test_a_cast_episode_with_nan_states_stops_the_import_or_is_left_out_and_listed(
+    tmp_path, capsys
+):
+    from pijepa_trl.data.cast import CastConfig
+    from pijepa_trl.data.episodes import EpisodeStore
+
+    src = cast_like_dataset(
+        tmp_path / "src", "d", {"train": [3, 3, 3]}, image=8, nan_states=(("train", 1),)
+    )
+    with pytest.raises(ValueError, match=r"pose holds NaN/inf at steps \[1\] \(set skip_damaged"):
+        import_cast(src, tmp_path / "store", progress=False)
+    assert len(EpisodeStore(tmp_path / "store")) == 1  # the one before it stays
+    config = CastConfig(skip_damaged=True)
+    report = import_cast(src, tmp_path / "store", config=config, progress=False)
+    assert (report.written, report.skipped) == (1, 1)
+    assert "left out 1 damaged episode (skip_damaged): " in capsys.readouterr().err
+    (entry,) = json.loads((tmp_path / "store" / "import.json").read_text())["imports"][-1][
+        "damaged"
+    ]
+    shard, offset = entry["episode"].split("@")  # where the record starts
+    assert shard.endswith("d-train.tfrecord-00000-of-00001") and int(offset) > 0
+    assert (
+        entry["error"] == f"{shard}@{offset}: episode 'd/train_1': pose holds NaN/inf at steps [1]"
+    )
+    ids = [i["episode_id"] for i in EpisodeStore(tmp_path / "store").infos]
+    assert ids == ["d/train_0", "d/train_2"]

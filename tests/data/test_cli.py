@@ -3,10 +3,12 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from pijepa_trl.cli import main
 from pijepa_trl.data.gnm import write_gnm_trajectory
 from tests.data.datahelpers import (
+    cast_like_dataset,
     cast_mini_dir,
     random_walk,
 )
@@ -159,3 +161,34 @@ def test_the_main_job_refuses_to_resume_its_import_with_other_frames(tmp_path, c
     assert len(err) == 1 and "image_size: saved=None asked=[32, 32]" in err[0], err
     assert "or delete that one to import again" in err[0]
     assert sorted(p.name for p in run.iterdir()) == ["data"]
+
+
+@pytest.mark.parametrize("fmt", ["cast", "gnm"])
+def test_data_import_skip_damaged_is_one_flag_for_both_formats(tmp_path, fmt, capsys):
+    if fmt == "cast":
+        src = cast_like_dataset(
+            tmp_path / "src", "d", {"train": [3, 3]}, image=8, nan_states=(("train", 0),)
+        )
+    else:
+        src = tmp_path / "src"
+        for k in range(2):
+            pose = random_walk(np.random.default_rng(k), 5)
+            pose[2, 1] = np.nan if k == 0 else pose[2, 1]
+            write_gnm_trajectory(
+                src, f"t{k}", np.full((5, 8, 8, 3), 90, np.uint8), pose[:, :2], pose[:, 2]
+            )
+    args = [
+        "data",
+        "import",
+        "--format",
+        fmt,
+        str(src),
+        "--out",
+        str(tmp_path / "s"),
+        "--no-progress",
+    ]
+    assert main(args) == 1
+    assert f"or the main job's --{fmt}.skip-damaged" in capsys.readouterr().err
+    assert main([*args, "--skip-damaged"]) == 0
+    out, err = capsys.readouterr()
+    assert "wrote 1 episodes" in out and "left out 1 damaged" in err

@@ -255,7 +255,11 @@ def test_skip_damaged_leaves_out_and_lists_them_and_keeps_the_others_splits(tmp_
     report = import_gnm(tmp_path / "ds", tmp_path / "store", config=config, progress=False)
     assert report.written == 3
     err = capsys.readouterr().err
-    assert "left out 3 damaged trajectory(ies) (skip_damaged): traj_02: " in err
+    folder = tmp_path / "ds" / "traj_02"
+    assert (
+        f"left out 3 damaged trajectories (skip_damaged): {folder}: episode 'd/traj_02': "
+        "pose holds NaN/inf at steps [5]; "
+    ) in err
     log = json.loads((tmp_path / "store" / "import.json").read_text())
     damaged = log["imports"][-1]["damaged"]
     assert [d["trajectory"] for d in damaged] == ["traj_02", "traj_03", "traj_04"]
