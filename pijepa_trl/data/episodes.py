@@ -41,6 +41,7 @@ import torch
 from tensordict import TensorDict
 
 from pijepa_trl import keys
+from pijepa_trl.data.kinds import format_hint
 from pijepa_trl.data.store_index import IndexStats, append_entry, open_index
 from pijepa_trl.io import atomic_path, atomic_write_json
 
@@ -246,7 +247,8 @@ class EpisodeStore:
         self.root = Path(root)
         meta_path = self.root / "store.json"
         if not meta_path.exists():
-            raise FileNotFoundError(f"{self.root}: not an episode store (no store.json)")
+            hint = format_hint(self.root, "store")
+            raise FileNotFoundError(f"{self.root}: not an episode store (no store.json){hint}")
         found = read_json_file(meta_path).get("format")
         if found != STORE_FORMAT:
             raise ValueError(

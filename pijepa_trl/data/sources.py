@@ -16,6 +16,7 @@ from pijepa_trl.data.cast import (
 )
 from pijepa_trl.data.gnm import GNMConfig, check_gnm_resume, require_gnm_trajectories
 from pijepa_trl.data.importer import OVERWRITE_REMEDY
+from pijepa_trl.data.kinds import format_hint
 
 
 def check_import_source(
@@ -29,13 +30,19 @@ def check_import_source(
     holds a CAST dataset (TFDS ``dataset_info.json``; ``datasets``: the names asked, with
     the RLDS ``splits`` asked) or GNM trajectories (``<traj>/traj_data.pkl``), as ``fmt``
     says. Reads folder listings and ``dataset_info.json`` only."""
-    if fmt == "cast":
-        find_cast_datasets(src, datasets)
-        check_cast_splits(src, datasets, splits)
-    elif fmt == "gnm":
-        require_gnm_trajectories(src)
-    else:
+    if fmt not in ("cast", "gnm"):
         raise ValueError(f"format: expected 'cast' or 'gnm', found {fmt!r}")
+    try:
+        if fmt == "cast":
+            find_cast_datasets(src, datasets)
+            check_cast_splits(src, datasets, splits)
+        else:
+            require_gnm_trajectories(src)
+    except (FileNotFoundError, ValueError) as e:
+        hint = format_hint(src, fmt)
+        if not hint:
+            raise
+        raise type(e)(f"{e}{hint}") from None
 
 
 def check_resumed_import(
