@@ -280,9 +280,7 @@ def iter_cast_episodes(
                     )
                     continue
                 try:
-                    episode = cast_episode(
-                        td, dataset=ds.name, split=split, config=config, index=k
-                    )
+                    episode = cast_episode(td, dataset=ds.name, split=split, config=config, index=k)
                 except ValueError as e:
                     if damaged is None:
                         raise
