@@ -60,6 +60,7 @@ from torchrl.data.replay_buffers.storages import TensorStorage
 
 from pijepa_trl import keys
 from pijepa_trl.data.episodes import EpisodeStore
+from pijepa_trl.io import atomic_path
 
 #: Name of the manifest written beside a memory-mapped replay storage.
 MANIFEST = "replay.json"
@@ -129,8 +130,13 @@ class EpisodeStoreReplay(BaseDatasetExperienceReplay):
         else:
             data = self._build(pixels)
             if self.root is not None:
-                data = data.memmap_(self.data_path)
-                (self.data_path / MANIFEST).write_text(json.dumps(self._manifest))
+                # built beside and renamed into place with its manifest: an interrupted build
+                # never leaves half-written arrays under a manifest that matches
+                with atomic_path(self.data_path) as tmp:
+                    data.memmap_(tmp)
+                    (tmp / MANIFEST).write_text(json.dumps(self._manifest))
+                del data  # its memmaps name the temporary folder
+                data = TensorDict.load_memmap(self.data_path)
         if data.batch_size[0] == 0:
             raise ValueError(
                 f"{store.root}: no segment of {self.window} real frames in split {split!r}"
@@ -157,7 +163,10 @@ class EpisodeStoreReplay(BaseDatasetExperienceReplay):
 
     def _is_downloaded(self) -> bool:
         path = self.data_path / MANIFEST
-        return path.is_file() and json.loads(path.read_text()) == self._manifest
+        try:
+            return path.is_file() and json.loads(path.read_text()) == self._manifest
+        except ValueError:  # damaged from outside: built again
+            return False
 
     # ---------------------------------------------------------------- building
     def _build(self, pixels: bool) -> TensorDict:

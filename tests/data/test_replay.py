@@ -77,6 +77,36 @@ def test_memmap_storage_is_reused_and_rebuilt_when_the_store_changes(store_and_c
     assert len(longer) == 8 < len(first)  # another length: rebuilt, one 8-frame segment is left
 
 
+def test_an_interrupted_rebuild_keeps_the_built_storage_and_its_manifest(
+    store_and_cache, tmp_path, monkeypatch
+):
+    # the arrays were memmapped over the built ones, then the manifest written: an
+    # interrupted rebuild left another build's arrays under a manifest that still matched
+    store, cache, _ = store_and_cache
+    kwargs = dict(features=cache, split="train", context=CONTEXT, horizon=HORIZON, batch_size=4)
+    built = EpisodeStoreReplay(store, root=tmp_path / "rb", **kwargs)
+    before = {p.name: p.read_bytes() for p in built.data_path.rglob("*") if p.is_file()}
+
+    from tensordict import TensorDict
+
+    memmap_ = TensorDict.memmap_
+
+    def interrupted(self, prefix, *args, **kw):  # the arrays written, not the manifest
+        memmap_(self, prefix, *args, **kw)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(TensorDict, "memmap_", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        EpisodeStoreReplay(store, root=tmp_path / "rb", **{**kwargs, "horizon": HORIZON + 3})
+    monkeypatch.undo()
+    after = {p.name: p.read_bytes() for p in built.data_path.rglob("*") if p.is_file()}
+    assert after == before and sorted(p.name for p in (tmp_path / "rb").iterdir()) == ["train"]
+    again = EpisodeStoreReplay(store, root=tmp_path / "rb", **kwargs)
+    assert again._is_downloaded() and len(again) == len(built)
+    (again.data_path / "replay.json").write_text("{")  # damaged from outside: built again
+    assert len(EpisodeStoreReplay(store, root=tmp_path / "rb", **kwargs)) == len(built)
+
+
 def test_no_window_is_an_error(store_and_cache):
     store, _, _ = store_and_cache
     with pytest.raises(ValueError, match="no segment of 40 real frames"):
