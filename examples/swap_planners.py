@@ -37,6 +37,7 @@ def observations_from_data(args, predictor, normalizer, count):
     w, H = predictor.config.window, args.horizon
     store = EpisodeStore(args.data)
     cache = FeatureCache(args.cache, store=store)
+    cache.check_aligned(store)
     # one more leading frame so that the first context frame's incoming action is known
     windows = eval_windows(store, split="val", context=w + 1, horizon=H, count=count, seed=0)
     batch = LatentWindows(
@@ -54,6 +55,16 @@ def observations_from_data(args, predictor, normalizer, count):
         ),
         a[:, w : w + H],
     )
+
+
+def load_world_model_or_exit(parser, path):
+    """The world model at ``path``, or one ``error:`` line naming why it cannot be loaded."""
+    from pijepa_trl.world_model import load_world_model
+
+    try:
+        return load_world_model(path)
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        parser.error(f"--wm: {e}")
 
 
 def synthetic_observations(predictor, count, generator):
@@ -87,16 +98,29 @@ def main(argv=None) -> dict:
     parser.add_argument("--top-k", type=int, default=4)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    for name in ("episodes", "horizon", "candidates", "iterations"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name}: expected >= 1, found {getattr(args, name)}")
+    try:  # the planners' own checks (top-k among the candidates...), before any work
+        MPPIConfig(
+            horizon=args.horizon,
+            iterations=args.iterations,
+            num_samples=args.candidates,
+            num_elites=args.top_k,
+        )
+    except ValueError as e:
+        parser.error(str(e))
 
     gen = torch.Generator().manual_seed(args.seed)
     if args.wm is not None:
-        from pijepa_trl.world_model import load_world_model
-
         if args.data is None or args.cache is None:
             parser.error("--wm needs --data and --cache")
-        predictor = load_world_model(args.wm)
+        predictor = load_world_model_or_exit(parser, args.wm)
         normalizer = predictor.normalizer
-        obs, true_actions = observations_from_data(args, predictor, normalizer, args.episodes)
+        try:
+            obs, true_actions = observations_from_data(args, predictor, normalizer, args.episodes)
+        except (FileNotFoundError, ValueError) as e:  # a store, a cache or windows that miss
+            parser.error(str(e))
     else:
         torch.manual_seed(args.seed)
         predictor = FrameCausalPredictor(config=PredictorConfig(mlp_ratio=2.0)).eval()
