@@ -40,6 +40,8 @@ def format_hint(src: str | os.PathLike, asked: str) -> str:
     """``"; it holds ...: give --format X"`` when ``src`` holds a source of another format
     than ``asked`` (``store``, ``cast``, ``gnm``), else ``""``: the end of a refusal."""
     kind = source_kind(src)
+    if kind is None and source_kind(Path(src) / "data") == "store":  # a main-job run's folder
+        return f"; it holds a run whose episode store is {Path(src) / 'data'}"
     if kind is None or kind == asked:
         return ""
     if kind == "store":

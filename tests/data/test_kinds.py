@@ -35,6 +35,10 @@ def test_source_kind_tells_every_folder_from_its_listing(sources):
     assert (
         format_hint(sources / "gnm", "gnm") == "" and format_hint(sources / "empty", "cast") == ""
     )
+    (sources / "run").mkdir()
+    (sources / "store").rename(sources / "run" / "data")  # a main-job run's folder
+    hint = format_hint(sources / "run", "store")
+    assert hint == f"; it holds a run whose episode store is {sources / 'run' / 'data'}"
 
 
 @pytest.mark.parametrize(
