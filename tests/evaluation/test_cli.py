@@ -181,6 +181,13 @@ def test_evaluate_checks_what_each_checkpoint_holds(tmp_path, capsys):
         ("policy", "world_model", "expected a 'world_model' checkpoint, found kind 'policy'"),
         ("junk.pt", "policy", "world_model: " + str(tmp_path / "junk.pt") + ": not a torch"),
         ("world_model", "data", "policy: no checkpoint at"),
+        # a folder of trainings (a main-job run's) names those that hold one
+        (
+            ".",
+            "policy",
+            "no checkpoint at " + str(tmp_path / "checkpoint.pt") + "; these "
+            "subfolders of it hold one: ['policy', 'world_model']",
+        ),
     ):
         args = ["evaluate", "--world-model", str(tmp_path / wm), "--policy", str(tmp_path / policy)]
         assert main([*args, "--data", str(data), "--out", str(tmp_path / "e")]) == 2
