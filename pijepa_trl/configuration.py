@@ -422,6 +422,34 @@ def _declared_defaults(config, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def field_defaults(cls: type, prefix: str = "") -> dict[str, Any]:
+    """``{dotted field: JSON default}`` of every field of the dataclass ``cls`` that declares
+    one, nested configs walked, without building ``cls`` (a class with required fields has
+    defaults too). A dict-valued field is one leaf: a saved run's keys inside it never match
+    a default here, since the dict is replaced whole (``--mppi``)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            value = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        else:
+            continue
+        out.update(_leaves(value, f"{prefix}{f.name}"))
+    return out
+
+
+def _leaves(value, path: str) -> dict[str, Any]:
+    """``{dotted field: JSON value}`` of a config value: a nested config's own fields, any
+    other value (a dict-valued field's whole dict included) under ``path`` itself."""
+    if not dataclasses.is_dataclass(value):
+        return {path: _json(value)}
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(value):
+        out.update(_leaves(getattr(value, f.name), f"{path}.{f.name}"))
+    return out
+
+
 def config_diff(saved: Mapping, wanted: Mapping[str, Any]) -> list[str]:
     """``"path: saved=... asked=..."`` for every result field of ``wanted`` that ``saved`` differs in.
 

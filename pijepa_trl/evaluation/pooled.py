@@ -29,7 +29,7 @@ from pathlib import Path
 
 import torch
 
-from pijepa_trl.configuration import CONFIG_NAME, flatten_json
+from pijepa_trl.configuration import CONFIG_NAME, field_defaults, flatten_json
 from pijepa_trl.evaluation.cases import (
     CLOSED_LOOP_CASES,
     OPEN_LOOP_CASES,
@@ -155,10 +155,35 @@ def settings_differences(configs: Sequence[dict | None], names: Sequence[str]) -
             differ.append(f"{name}: command {'/'.join(configs[0])} -> {'/'.join(config)}")
             continue
         for key in sorted(set(flat[0]) | set(other)):
-            first, this = flat[0].get(key, "<absent>"), other.get(key, "<absent>")
-            if first != this:
+            first, this = flat[0].get(key, _ABSENT), other.get(key, _ABSENT)
+            if first != this and not _added_at_its_default(key, first, this):
                 differ.append(f"{name}: {key} {first!r} -> {this!r}")
     return differ
+
+
+_ABSENT = "<absent>"
+
+
+def _added_at_its_default(key: str, first, this) -> bool:
+    """A field one run's config lacks was added to the code after that run; it matches the
+    other run's value when that is the field's declared default, which is the behaviour the
+    older run had (as :func:`~pijepa_trl.configuration.config_diff` rules for reuse)."""
+    if _ABSENT not in (first, this):
+        return False
+    present = this if first == _ABSENT else first
+    defaults = _command_defaults()
+    return key in defaults and defaults[key] == present
+
+
+def _command_defaults() -> dict:
+    """The declared defaults of the commands whose runs are pooled (``plan``, ``evaluate``)."""
+    # imported here: the commands' config module imports this one (check_pool_reference)
+    from pijepa_trl.evaluation.config import EvaluateConfig, PlanCastConfig
+
+    return {
+        **field_defaults(PlanCastConfig, "plan."),
+        **field_defaults(EvaluateConfig, "evaluate."),
+    }
 
 
 def _success_radii(folder: Path) -> dict[str, float]:

@@ -373,6 +373,13 @@ def test_runs_of_other_settings_are_named_and_per_run_ones_ignored(tmp_path):
         "s2: plan.budget.windows 12 -> 6",
         "s2: plan.world_model.trainer.steps 2150 -> 4",
     ]
+    # a field added to the code after one run matches the other's at its declared default
+    b["plan"]["gnm"] = {"skip_damaged": False}
+    assert settings_differences([a, b], ["s0", "s1"]) == []
+    b["plan"]["gnm"]["skip_damaged"] = True
+    assert settings_differences([a, b], ["s0", "s1"]) == [
+        "s1: plan.gnm.skip_damaged '<absent>' -> True"
+    ]
     evaluate = {"evaluate": {"seed": 7, "budget": a["plan"]["budget"]}}
     assert settings_differences([a, evaluate, None], ["s0", "e", "x"]) == [
         "e: command plan -> evaluate",
