@@ -287,13 +287,29 @@ def from_namespace(cls: type, namespace: argparse.Namespace | Mapping, *, defaul
 
 
 def check_device(device: str) -> None:
-    """Raise ``ValueError`` for a malformed device, or CUDA on a machine without it."""
+    """Raise ``ValueError`` unless ``device`` is ``cpu``, or a CUDA device this machine has
+    (``cuda``, ``cuda:N``), or ``mps`` where PyTorch has it. ``cpu:3`` parses in torch but
+    tags every tensor saved from it, so its checkpoints did not load back."""
+    expected = "expected cpu, cuda or cuda:N"
     try:
         parsed = torch.device(device)
     except (RuntimeError, TypeError) as e:
-        raise ValueError(f"device: expected cpu, cuda or cuda:N, found {device!r} ({e})") from None
-    if parsed.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device: {device!r} asked, but this machine has no CUDA device")
+        raise ValueError(f"device: {expected}, found {device!r} ({e})") from None
+    if parsed.type == "cpu" and parsed.index is not None:
+        raise ValueError(f"device: {expected} (cpu takes no index), found {device!r}")
+    if parsed.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device: {device!r} asked, but this machine has no CUDA device")
+        count = torch.cuda.device_count()
+        if parsed.index is not None and parsed.index >= count:
+            raise ValueError(
+                f"device: {device!r} asked, but this machine has {count} CUDA device(s)"
+            )
+    elif parsed.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise ValueError(f"device: {device!r} asked, but this PyTorch has no MPS device")
+    elif parsed.type != "cpu":
+        raise ValueError(f"device: {expected}, found {device!r}")
 
 
 def usable_cpus() -> int:

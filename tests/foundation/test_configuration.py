@@ -2,15 +2,18 @@
 
 import argparse
 import json
+import re
 from dataclasses import dataclass, field
 
 import pytest
+import torch
 
 from pijepa_trl.configuration import (
     POSITIONAL,
     RUNTIME,
     ReuseRefused,
     add_arguments,
+    check_device,
     check_output_file,
     check_reuse,
     check_threads,
@@ -156,6 +159,34 @@ def test_threads_are_bounded_by_the_cpus_this_process_may_use():
             ValueError, match=f"threads: expected none or 1 to {cpus} .*found {bad}"
         ):
             check_threads(bad)
+
+
+@pytest.mark.parametrize(
+    "device, says",
+    [
+        # cpu:3 parsed, then every checkpoint saved from it failed to load after training
+        ("cpu:3", "cpu takes no index"),
+        ("xla", "expected cpu, cuda or cuda:N, found 'xla'"),
+        ("gpu", "expected cpu, cuda or cuda:N, found 'gpu'"),
+    ],
+)
+def test_devices_are_checked_before_any_work(device, says):
+    check_device("cpu")
+    with pytest.raises(ValueError, match=re.escape(says)):
+        check_device(device)
+
+
+@pytest.mark.skipif(torch.backends.mps.is_available(), reason="this PyTorch has MPS")
+def test_mps_without_it_is_refused():
+    with pytest.raises(ValueError, match="has no MPS device"):
+        check_device("mps")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA here")
+def test_a_cuda_index_beyond_the_devices_is_refused():
+    check_device("cuda:0")
+    with pytest.raises(ValueError, match="CUDA device"):
+        check_device(f"cuda:{torch.cuda.device_count()}")
 
 
 def to_dict_section(config):
