@@ -332,9 +332,15 @@ def _main(argv: list[str] | None, held: ExitStack) -> int:
         p.error(f"{out} holds no finished run: run examples/plan_cast.py --out {out} first")
     hold_for_script(p, out, held)  # a run still being written is not read
     try:
-        check_exploring_gate(a, PlanCastConfig.from_run(out).budget)
+        config = PlanCastConfig.from_run(out)
+        check_exploring_gate(a, config.budget)
     except ValueError as err:
         p.error(str(err))
+    if a.dataset_seed == config.seed and config.data_format == "navworld":
+        p.error(  # a run of --seed 7 once had its own validation worlds as the default
+            f"--dataset-seed {a.dataset_seed} is the run's own seed: its worlds are the run's "
+            "validation worlds; give another"
+        )
     torch.set_num_threads(a.threads)
     result = run(
         out,

@@ -92,3 +92,19 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys, args, messa
     assert stop.value.code == 2
     assert message in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_runs_own_worlds_are_refused_as_its_tasks(tmp_path, capsys):
+    """The default --dataset-seed 7 on a run of --seed 7 would have driven the run's own
+    validation worlds, where no setting may be chosen."""
+    import pytest
+
+    from pijepa_trl.configuration import write_config
+    from pijepa_trl.evaluation.config import PlanCastConfig
+
+    write_config(tmp_path, {"plan": PlanCastConfig(seed=7, out=str(tmp_path))})
+    (tmp_path / "summary.json").write_text("{}")
+    with pytest.raises(SystemExit) as stop:
+        _example().main(["--out", str(tmp_path)])
+    assert stop.value.code == 2
+    assert "--dataset-seed 7 is the run's own seed" in capsys.readouterr().err
