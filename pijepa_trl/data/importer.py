@@ -68,7 +68,7 @@ class ImportReport:
 class DamagedEpisodes:
     """The episodes an import found breaking the format, and what it does with them.
 
-    Without ``skip`` the first one stops the import (:meth:`refuse`), naming the way
+    Without ``skip`` the first one stops the import (:meth:`handle`), naming the way
     past; with it each is left out, listed with why in ``import.json`` (``damaged``)
     and named in a warning (:meth:`warn`): real recordings hold a few.
     """

@@ -25,15 +25,16 @@ def source_kind(src: str | os.PathLike) -> str | None:
         return None
     if (src / "store.json").is_file():
         return "store"
-    if any(next(src.glob(pattern), None) for pattern in _TFDS_INFO):
+    if _has(src, "dataset_info.json") or _has(src, "*/dataset_info.json"):
         return "cast"
     if any((p / "traj_data.pkl").is_file() for p in src.iterdir()):
         return "gnm"
-    return None
+    # two levels down last: in a GNM folder it would list every trajectory's frames
+    return "cast" if _has(src, "*/*/dataset_info.json") else None
 
 
-#: Where a CAST source keeps ``dataset_info.json``: in it, a version folder, or a dataset's.
-_TFDS_INFO = ("dataset_info.json", "*/dataset_info.json", "*/*/dataset_info.json")
+def _has(folder: Path, pattern: str) -> bool:
+    return next(folder.glob(pattern), None) is not None
 
 
 def format_hint(src: str | os.PathLike, asked: str) -> str:
