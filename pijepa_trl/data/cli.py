@@ -1,6 +1,8 @@
-"""``pijepa data ...``: import datasets into an episode store, and summarise a store.
+"""``pijepa data ...``: import datasets into an episode store, summarise a store, and
+check it.
 
-The flags are generated from :class:`ImportCommand` and :class:`InfoCommand`.
+The flags are generated from :class:`ImportCommand`, :class:`InfoCommand` and
+:class:`VerifyCommand`.
 ``data import`` nests the importers' own configs,
 :class:`~pijepa_trl.data.cast.CastConfig` and :class:`~pijepa_trl.data.gnm.GNMConfig`
 (their fields flat: ``--white-threshold``, ``--holdout-fraction``,
@@ -21,6 +23,7 @@ Examples::
         --dataset recon --metres-per-step 0.25 --image-size 96 96 --test-as val
     pijepa data import --format gnm ~/gnm/recon --out data/recon  # 10% val hold-out, labels
     pijepa data info data/cast [--json]
+    pijepa data verify data/cast [--delete-damaged]  # exit 1 when some are damaged
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import argparse
 import dataclasses
 import json
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -46,6 +50,8 @@ from pijepa_trl.data.gnm import GNMConfig, import_gnm
 from pijepa_trl.data.info import format_summary, store_summary
 from pijepa_trl.data.resize import DEFAULT_RESIZE
 from pijepa_trl.data.sources import check_import_source, check_resumed_import
+from pijepa_trl.data.verify import verify_store
+from pijepa_trl.folder_lock import folder_lock, input_lock
 from pijepa_trl.navworld.generator import is_generated_store
 
 #: Importer fields set from the command's own (shared by both formats).
@@ -110,6 +116,21 @@ class InfoCommand:
     """Print JSON rather than text."""
     actions: bool = True
     """Include the action statistics of the train split (--no-actions is faster)."""
+
+
+@dataclass(kw_only=True)
+class VerifyCommand:
+    """What ``pijepa data verify`` checks."""
+
+    dir: str = field(metadata=POSITIONAL)
+    """Episode store folder."""
+    delete_damaged: bool = False
+    """Delete the damaged episodes' folders once all are checked; running the import or
+    the generation again then writes them back."""
+    json: bool = False
+    """Print JSON rather than text."""
+    progress: bool = True
+    """Show progress."""
 
 
 def _build_import(args: argparse.Namespace) -> ImportCommand:
@@ -180,8 +201,45 @@ def _run_info(built: tuple[InfoCommand, EpisodeStore]) -> int:
     return 0
 
 
+def _build_verify(args: argparse.Namespace) -> tuple[VerifyCommand, EpisodeStore]:
+    command = from_namespace(VerifyCommand, args)
+    return command, EpisodeStore(command.dir)
+
+
+def _run_verify(built: tuple[VerifyCommand, EpisodeStore]) -> int:
+    """Exit status 0 when every episode is whole, 1 when some are damaged (deleted or not)."""
+    command, store = built
+    # deleting writes the store: no import or generation may be writing it meanwhile
+    lock = folder_lock if command.delete_damaged else partial(input_lock, name="dir")
+    with lock(store.root):
+        report = verify_store(store, delete=command.delete_damaged, progress=command.progress)
+    if command.json:
+        print(json.dumps(dataclasses.asdict(report), indent=2))
+    else:
+        for entry in report.damaged:
+            print(f"damaged: {entry['folder']}: {entry['problem']}")
+        done = "deleted" if report.deleted else "found"
+        fix = (
+            "; run the import or the generation again to write them back"
+            if report.deleted
+            else "; --delete-damaged removes them, then the import or the generation writes them back"
+            if report.damaged
+            else ""
+        )
+        print(
+            f"{store.root}: {report.episodes} episodes checked, {len(report.damaged)} damaged "
+            f"{done}{fix}"
+            + (
+                f" ({report.unfingerprinted} written without a fingerprint: content not compared)"
+                if report.unfingerprinted
+                else ""
+            )
+        )
+    return 1 if report.damaged else 0
+
+
 def register(subparsers) -> None:
-    """Add ``data import`` and ``data info`` to the ``pijepa`` parser."""
+    """Add ``data import``, ``data info`` and ``data verify`` to the ``pijepa`` parser."""
     data = subparsers.add_parser(
         "data", help="import datasets into an episode store; summarise a store"
     )
@@ -206,3 +264,16 @@ def register(subparsers) -> None:
     )
     add_arguments(info, InfoCommand)
     info.set_defaults(build=_build_info, run=_run_info, parser=info)
+
+    verify = sub.add_parser(
+        "verify",
+        help="check every episode against what was written; delete the damaged ones",
+        description=(
+            "Read every episode of a store and check it against what was written (its "
+            "arrays, their shapes, finite poses, its content fingerprint). Exit status 1 "
+            "when some are damaged. With --delete-damaged their folders are removed, so "
+            "that running the import or the generation again writes them back."
+        ),
+    )
+    add_arguments(verify, VerifyCommand)
+    verify.set_defaults(build=_build_verify, run=_run_verify, parser=verify)

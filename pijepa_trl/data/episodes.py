@@ -184,6 +184,14 @@ class Episode:
         )
 
 
+class DamagedEpisodeError(ValueError):
+    """An episode's file changed from outside the store (they are written atomically):
+    unreadable, cut short, or holding what the format forbids. ``problem`` says what, in
+    a few words."""
+
+    problem: str = ""
+
+
 def _init_store(root: Path, **store_meta) -> None:
     meta_path = root / "store.json"
     if meta_path.exists():
@@ -320,22 +328,33 @@ class EpisodeStore:
             self._all_poses = np.concatenate(parts) if parts else np.zeros((0, 3))
         return self._all_poses
 
-    def _damaged(self, index: int, name: str, problem: str) -> ValueError:
-        folder = self.root / "episodes" / self._names[index]
-        return ValueError(
+    def episode_folder(self, index: int) -> Path:
+        """The folder of episode ``index`` (``ROOT/episodes/<safe id>``)."""
+        return self.root / "episodes" / self._names[index]
+
+    def close(self) -> None:
+        """Drop the memory maps this store holds open (before its files are removed)."""
+        self._open.clear()
+        self._all_poses = None
+
+    def _damaged(self, index: int, name: str, problem: str) -> DamagedEpisodeError:
+        folder = self.episode_folder(index)
+        error = DamagedEpisodeError(
             f"{self.root}: {name}.npy of episode {self._infos[index]['episode_id']!r} "
             f"{problem}; delete {folder} and run the import or the generation again: "
             "it writes the episodes that are missing"
         )
+        error.problem = f"{name}.npy {problem}"  # without the store and the repair
+        return error
 
     def _array(self, index: int, name: str) -> np.ndarray:
         key = (index, name)
         arr = self._open.get(key)
         if arr is None:
-            folder = self.root / "episodes" / self._names[index]
+            folder = self.episode_folder(index)
             try:
                 arr = np.load(folder / f"{name}.npy", mmap_mode="r")
-            except (ValueError, OSError) as e:  # written atomically: damaged from outside
+            except (ValueError, OSError, EOFError) as e:  # written atomically: damaged outside
                 raise self._damaged(
                     index, name, f"is damaged or missing ({type(e).__name__}: {e})"
                 ) from None

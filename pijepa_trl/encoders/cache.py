@@ -177,7 +177,7 @@ class FeatureCache:
         folder = self._folder(index)
         try:
             return np.load(folder / name, mmap_mode="r")
-        except (ValueError, OSError) as e:
+        except (ValueError, OSError, EOFError) as e:  # EOFError: an empty file
             raise ValueError(
                 f"{self.root}: {name} of episode {self.episode_ids[index]!r} is damaged "
                 f"({type(e).__name__}: {e}); delete {folder} and run `pijepa encode` again with "

@@ -82,14 +82,15 @@ def test_interrupted_run_resumes(tiny_store, tmp_path, enc):
     assert again.frames == 0
 
 
-def test_a_damaged_episode_is_named_and_encoded_again(tiny_store, tmp_path, enc):
+@pytest.mark.parametrize("keep", [100, 0])  # cut short, or empty (np.load: EOFError)
+def test_a_damaged_episode_is_named_and_encoded_again(tiny_store, tmp_path, enc, keep):
     """A latent file cut short (from outside: the cache's own writes are atomic) is named
     when read, and the next ``encode_store`` encodes that episode again, alone."""
     out = tmp_path / "cache"
     cache = encode_store(tiny_store, enc, out, batch_size=3, progress=False)
     good = np.array(cache.latent(2))
     path = cache._folder(2) / "latent.npy"
-    path.write_bytes(path.read_bytes()[:100])
+    path.write_bytes(path.read_bytes()[:keep])
     store = EpisodeStore(tiny_store)
     assert not cache.readable(2, store) and cache.readable(1, store)
     with pytest.raises(ValueError, match=r"latent.npy of episode .* is damaged .*pijepa encode"):
