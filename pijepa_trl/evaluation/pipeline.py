@@ -20,6 +20,7 @@ graph -> stages -> jobs -> pipeline), see ``docs/architecture.md``.
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from pathlib import Path
 
@@ -251,10 +252,18 @@ def _evaluate(
     trains = {task.name for task in training}
     after = {m: name for m, name in TRAINING_TASKS.items() if name in trains and one_graph}
     tasks, results = unit_tasks(context, units, after=after, progress=progress)
+    found = len(context.windows)  # the val split may hold fewer than asked: all are used
+    if found < setup.budget.windows:
+        print(
+            f"warning: windows: {setup.budget.windows} asked, the validation split holds "
+            f"{found} distinct open-loop windows; all {found} are used",
+            file=sys.stderr,
+            flush=True,
+        )
     log(
         config,
         (f"training ({', '.join(sorted(trains))}) and " if trains else "")
-        + f"evaluation: {setup.budget.windows} windows x {len(setup.budget.seeds)} seeds open "
+        + f"evaluation: {found} windows x {len(setup.budget.seeds)} seeds open "
         + "loop"
         + (", closed loop and the policy report" if len(units) > len(METHODS) else "")
         + (" in one graph" if trains and one_graph else ""),

@@ -301,3 +301,21 @@ def test_the_examples_do_not_read_a_run_that_a_command_writes(smoke_run, holder)
         )
         assert run.returncode == 2, run.stderr[-2000:]
         assert "is in use by another pijepa command" in run.stderr
+
+
+@pytest.mark.slow
+def test_evaluate_warns_when_the_split_holds_fewer_windows_than_asked(smoke_run, tmp_path):
+    """--windows 5000 on a split of a few dozen windows ran on all of them without a word."""
+    out, _ = smoke_run
+    cmd = [sys.executable, "-m", "pijepa_trl", "evaluate", "--no-progress"]
+    cmd += ["--world-model", str(out / "world_model"), "--policy", str(out / "policy")]
+    cmd += ["--data", str(out / "data"), "--out", str(tmp_path / "e"), "--windows", "5000"]
+    cmd += ["--seeds", "0", "--closed-loop-episodes", "1", "--latency-repeats", "1"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    (line,) = [x for x in res.stderr.splitlines() if x.startswith("warning: windows:")]
+    assert line.startswith("warning: windows: 5000 asked, the validation split holds ")
+    found = int(line.split("holds ")[1].split()[0])
+    assert 0 < found < 5000 and line.endswith(f"all {found} are used")
+    results = (tmp_path / "e" / "results.md").read_text()
+    assert f"Open loop: {found} windows x 1 seeds" in results  # what was run
