@@ -427,17 +427,6 @@ def _lookup(data: Mapping, path: str):
     return found
 
 
-def _declared_defaults(config, prefix: str = "") -> dict[str, Any]:
-    """``{dotted field: JSON default}`` of the result fields that declare a default."""
-    out: dict[str, Any] = {}
-    for path, f, _ in _result_leaves(config, prefix):
-        if f.default is not dataclasses.MISSING:
-            out[path] = _json(f.default)
-        elif f.default_factory is not dataclasses.MISSING:
-            out[path] = _json(f.default_factory())
-    return out
-
-
 def field_defaults(cls: type, prefix: str = "") -> dict[str, Any]:
     """``{dotted field: JSON default}`` of every field of the dataclass ``cls`` that declares
     one, nested configs walked, without building ``cls`` (a class with required fields has
@@ -472,12 +461,13 @@ def config_diff(saved: Mapping, wanted: Mapping[str, Any]) -> list[str]:
     ``saved`` is a JSON dict as written by :func:`write_config`, ``wanted``
     maps section names to config dataclasses. A field the saved config does not
     have at all was added to the code after that run; it matches when it is asked
-    at its declared default, which is the behaviour that run had (a new field
+    at its default as the section's class builds it (:func:`field_defaults`, the rule
+    ``pijepa pool`` follows too), which is the behaviour that run had (a new field
     defaults to the earlier behaviour: the project's rule for adding one).
     """
     differ = []
     for section, config in wanted.items():
-        defaults = _declared_defaults(config, f"{section}.")
+        defaults = field_defaults(type(config), f"{section}.")
         for path, want in result_fields(config, f"{section}.").items():
             found = _lookup(saved, path)
             if found == _ABSENT and path in defaults and defaults[path] == want:

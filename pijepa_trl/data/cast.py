@@ -38,7 +38,7 @@ import numpy as np
 from pijepa_trl.data.episodes import SPLITS, Episode, safe_episode_id
 from pijepa_trl.data.importer import (
     OVERWRITE_REMEDY,
-    DamagedEpisodes,
+    DamagedSourceEpisodes,
     ImportReport,
     SkippedEpisode,
     check_earlier_imports,
@@ -247,14 +247,14 @@ def iter_cast_episodes(
     config: CastConfig | None = None,
     verify: bool = True,
     exists: Callable[[str], bool] | None = None,
-    damaged: DamagedEpisodes | None = None,
+    damaged: DamagedSourceEpisodes | None = None,
 ) -> Iterator[Episode | SkippedEpisode]:
     """Stream CAST episodes of every dataset and split under ``root``, one at a time.
 
     ``exists(episode_id)`` (optional) tells which episodes are already stored:
     those are not decoded, a :class:`~pijepa_trl.data.importer.SkippedEpisode` is
     yielded instead (fast resume). An episode that breaks the format is a ``ValueError``,
-    or goes to ``damaged`` (:class:`~pijepa_trl.data.importer.DamagedEpisodes`) when given.
+    or goes to ``damaged`` (:class:`~pijepa_trl.data.importer.DamagedSourceEpisodes`) when given.
     """
     for folder in find_cast_datasets(root, datasets):
         ds = RLDSDataset(folder)
@@ -381,7 +381,7 @@ def import_cast(
     def exists(episode_id: str) -> bool:
         return (out / "episodes" / safe_episode_id(episode_id) / "episode.json").exists()
 
-    damaged = DamagedEpisodes("cast", "episode", "episodes", skip=config.skip_damaged)
+    damaged = DamagedSourceEpisodes("cast", "episode", "episodes", skip=config.skip_damaged)
     try:
         return import_episodes(
             iter_cast_episodes(

@@ -218,23 +218,19 @@ def _run_verify(built: tuple[VerifyCommand, EpisodeStore]) -> int:
     else:
         for entry in report.damaged:
             print(f"damaged: {entry['folder']}: {entry['problem']}")
-        done = "deleted" if report.deleted else "found"
-        fix = (
-            "; run the import or the generation again to write them back"
-            if report.deleted
-            else "; --delete-damaged removes them, then the import or the generation writes them back"
-            if report.damaged
-            else ""
-        )
-        print(
-            f"{store.root}: {report.episodes} episodes checked, {len(report.damaged)} damaged "
-            f"{done}{fix}"
-            + (
+        line = f"{store.root}: {report.episodes} episodes checked, {len(report.damaged)} damaged"
+        if report.deleted:
+            line += " deleted; run the import or the generation again to write them back"
+        elif report.damaged:
+            line += " found; --delete-damaged removes them, then the import or the generation "
+            line += "writes them back"
+        else:
+            line += " found"
+        if report.unfingerprinted:
+            line += (
                 f" ({report.unfingerprinted} written without a fingerprint: content not compared)"
-                if report.unfingerprinted
-                else ""
             )
-        )
+        print(line)
     return 1 if report.damaged else 0
 
 

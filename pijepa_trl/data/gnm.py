@@ -60,7 +60,7 @@ import numpy as np
 from pijepa_trl.data.episodes import SPLITS, Episode
 from pijepa_trl.data.importer import (
     OVERWRITE_REMEDY,
-    DamagedEpisodes,
+    DamagedSourceEpisodes,
     ImportReport,
     check_earlier_imports,
     check_image_size,
@@ -434,7 +434,7 @@ def import_gnm(
         print(f"[import gnm] {note}", file=sys.stderr, flush=True)
 
     too_short: list[str] = []
-    damaged = DamagedEpisodes("gnm", "trajectory", "trajectories", skip=config.skip_damaged)
+    damaged = DamagedSourceEpisodes("gnm", "trajectory", "trajectories", skip=config.skip_damaged)
 
     def episodes():
         for name, split in split_of.items():

@@ -65,7 +65,7 @@ class ImportReport:
 
 
 @dataclass
-class DamagedEpisodes:
+class DamagedSourceEpisodes:
     """The episodes an import found breaking the format, and what it does with them.
 
     Without ``skip`` the first one stops the import (:meth:`handle`), naming the way
