@@ -10,10 +10,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import io
 import os
 import sys
+import time
 import traceback
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager, redirect_stderr
 from pathlib import Path
 
 import pijepa_trl
@@ -86,6 +88,44 @@ def _lock_folders(args: argparse.Namespace, held: ExitStack) -> None:
                 held.enter_context(input_lock(folder, name))
 
 
+#: Seconds a torchrun rank other than 0 waits before it reports a refused argument.
+RANK_0_FIRST_S = 10.0
+
+
+def _repeats_rank_0() -> bool:
+    """True on a torchrun rank other than 0: its argument errors and its Ctrl-C report
+    would repeat rank 0's, once per rank."""
+    return int(os.environ.get("WORLD_SIZE", "1")) > 1 and os.environ.get("RANK", "0") != "0"
+
+
+@contextmanager
+def _refusals_after_rank_0():
+    """On a rank other than 0, hold back what refusing the arguments writes to stderr.
+
+    Every rank checks the same arguments; when rank 0 refuses them too, it says so and
+    exits, and torchrun then stops the other ranks, silently. A rank that exited first
+    would be the one torchrun reports, and rank 0 could be stopped before it says why: so
+    a rank other than 0 waits ``RANK_0_FIRST_S``, and says its own refusal only when it is
+    still running then (one that rank 0 did not share: a device of its own, say).
+    """
+    if not _repeats_rank_0():
+        yield
+        return
+    held = io.StringIO()
+    try:
+        with redirect_stderr(held):
+            yield
+    except BaseException as e:
+        if isinstance(e, SystemExit) and e.code not in (0, None) or isinstance(e, _Refused):
+            time.sleep(RANK_0_FIRST_S)
+            sys.stderr.write(held.getvalue())
+        raise
+
+
+class _Refused(Exception):
+    """Arguments refused before any work (exit status 2); the message is already written."""
+
+
 def _report(error: BaseException, *, log: Path | None, debug: bool, prog: str) -> None:
     """One ``error:`` line on stderr; the traceback to ``log`` (or the terminal with --debug)."""
     text = "".join(traceback.format_exception(error))
@@ -101,6 +141,8 @@ def _report(error: BaseException, *, log: Path | None, debug: bool, prog: str) -
             message += " (--debug prints the traceback)"
     else:
         message += " (--debug prints the traceback)"
+    if _repeats_rank_0():  # a rank's own failure: each may differ, so each says which it is
+        prog += f" (rank {os.environ['RANK']})"
     print(f"{prog}: error: {message}", file=sys.stderr)
 
 
@@ -115,7 +157,8 @@ def main(argv: list[str] | None = None, *, prog: str = "pijepa") -> int:
     parser = build_parser(prog)
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv  # accepted anywhere (also after the subcommand)
-    args = parser.parse_args([a for a in argv if a != "--debug"])
+    with _refusals_after_rank_0():
+        args = parser.parse_args([a for a in argv if a != "--debug"])
     handler = getattr(args, "handler", None)
     build = getattr(args, "build", None)
     if handler is None and build is None:
@@ -131,20 +174,25 @@ def _run_command(args, sub: argparse.ArgumentParser, held: ExitStack, *, debug: 
     config = None
     try:
         try:
-            _lock_folders(args, held)  # before the checks: see pijepa_trl.folder_lock
-            if build is not None:
-                config = build(args)
-        except (ValueError, TypeError, FileNotFoundError, FileExistsError) as e:
-            if debug:
-                traceback.print_exc()
-            print(f"{sub.prog}: error: {e}", file=sys.stderr)  # argparse's form, no usage wall
+            with _refusals_after_rank_0():
+                try:
+                    _lock_folders(args, held)  # before the checks: see pijepa_trl.folder_lock
+                    if build is not None:
+                        config = build(args)
+                except (ValueError, TypeError, FileNotFoundError, FileExistsError) as e:
+                    if debug:
+                        traceback.print_exc()
+                    print(f"{sub.prog}: error: {e}", file=sys.stderr)  # argparse's form
+                    raise _Refused from e
+        except _Refused:
             return 2
         try:
             code = int((args.run(config) if build is not None else handler(args)) or 0)
             sys.stdout.flush()  # a closed pipe shows here, inside the handler below
             return code
-        except KeyboardInterrupt:
-            print(f"{sub.prog}: interrupted", file=sys.stderr)
+        except KeyboardInterrupt as e:  # a training says where its checkpoint stands
+            if not _repeats_rank_0():
+                print(f"{sub.prog}: interrupted" + (f": {e}" if str(e) else ""), file=sys.stderr)
             return 130
         except BrokenPipeError:
             raise

@@ -17,7 +17,10 @@ state), started when the first task that needs one is dispatched; the last
 task of a graph with no worker yet runs here (no process is spawned for it).
 
 A task that fails stops the graph: no further task starts, the ones running
-finish (their results are delivered), and the first error is raised here.
+finish (their results are delivered), and the first error is raised here. A
+``KeyboardInterrupt`` (Ctrl-C reaches the workers as well as this process) is raised
+once every running task has ended, with what each interrupted task said (a training
+names the checkpoint it wrote).
 """
 
 from __future__ import annotations
@@ -209,6 +212,14 @@ def run_graph(
     running: dict[Future, tuple[str, int, float]] = {}
     free: list[int] = []
     error: BaseException | None = None
+    stopped: list[str] = []  # "task: its message", for each task a signal stopped
+
+    def note_failure(name: str, e: BaseException) -> None:
+        nonlocal error
+        error = error or e
+        if isinstance(e, KeyboardInterrupt) and str(e):
+            stopped.append(f"{name}: {e}")
+
     try:
         for task in tasks:
             if not task.needs:
@@ -251,7 +262,7 @@ def run_graph(
                 try:
                     result = future.result()
                 except BaseException as e:  # the first error is raised once the others finish
-                    error = error or e
+                    note_failure(name, e)
                     say(f"failed {name} (worker {slot + 1})")
                     continue
                 run.records.append(TaskRecord(name, slot, t, clock()))
@@ -259,10 +270,19 @@ def run_graph(
                 complete(name, result)
             if error is not None and running:
                 say(f"waiting for {len(running)} running task(s) to finish")
+    except KeyboardInterrupt as e:
+        # Ctrl-C reached the workers too: their tasks end now (a training after
+        # writing its checkpoint), and what each says is collected below
+        error = error or e
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
     run.end = clock()
+    for future, (name, _, _) in running.items():
+        if future.done() and not future.cancelled() and future.exception() is not None:
+            note_failure(name, future.exception())
+    if isinstance(error, KeyboardInterrupt) and stopped:
+        raise type(error)("\n  ".join(["", *stopped])) from error
     if error is not None:
         raise error
     if len(finished) != len(tasks):  # cannot happen for a checked acyclic graph

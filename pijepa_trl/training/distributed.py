@@ -81,6 +81,15 @@ def barrier(info: DistInfo) -> None:
         dist.barrier()
 
 
+def any_rank(flag: bool, info: DistInfo, device: torch.device) -> bool:
+    """True on every rank when ``flag`` is true on any (a collective; ``flag`` alone)."""
+    if not info.enabled:
+        return flag
+    t = torch.tensor([int(flag)], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item())
+
+
 def shard_batch(batch, info: DistInfo):
     """This rank's contiguous shard of a global batch (a TensorDict with batch dim 0)."""
     if not info.enabled:

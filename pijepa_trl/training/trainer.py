@@ -26,11 +26,13 @@ from pijepa_trl.training.checkpoint import (
 from pijepa_trl.training.config import TrainerConfig
 from pijepa_trl.training.distributed import (
     DistInfo,
+    any_rank,
     barrier,
     gather_objects,
     init_distributed,
     shard_batch,
 )
+from pijepa_trl.training.interrupt import StopRequests, TrainingInterrupted
 from pijepa_trl.training.schedule import warmup_cosine
 
 
@@ -323,6 +325,20 @@ class Trainer:
             for k, v in scalars.items():
                 self.logger.log_scalar(k, v, step=self.step)
 
+    def _record_throughput(self, trained: int, train_s: float, scalars: dict) -> None:
+        if trained:
+            self.samples_per_s = trained * self.config.batch_size / train_s
+            self.last_train = dict(scalars)
+
+    def _interrupted(self, stop: int) -> TrainingInterrupted:
+        """Write the checkpoint of the step reached (every rank) and say where it is."""
+        path = self.save()
+        where = f"its checkpoint is {path}" if path is not None else "no out_dir: nothing saved"
+        return TrainingInterrupted(
+            f"stopped by a signal at step {self.step} of {stop}; {where}"
+            + ("; the same command resumes from it" if path is not None else "")
+        )
+
     def fit(self) -> dict:
         """Train to ``config.steps`` (or ``config.stop_after``), resuming where it stood.
 
@@ -347,24 +363,26 @@ class Trainer:
             dynamic_ncols=True,
         )
         try:
-            while self.step < stop:
-                t = time.perf_counter()
-                scalars = self.train_step()
-                train_s += time.perf_counter() - t
-                bar.update(1)
-                if self.step % cfg.log_every == 0 or self.step == stop:
-                    self._log({f"train/{k}": v for k, v in scalars.items()})
-                    bar.set_postfix(loss=f"{scalars['loss']:.4g}")
-                if cfg.eval_every and self.step % cfg.eval_every == 0 and self.step < stop:
-                    self.run_evaluation()
-                if cfg.ckpt_every and self.step % cfg.ckpt_every == 0 and self.step < stop:
-                    self.save()
+            with StopRequests() as signals:
+                while self.step < stop:
+                    t = time.perf_counter()
+                    scalars = self.train_step()
+                    train_s += time.perf_counter() - t
+                    bar.update(1)
+                    if self.step % cfg.log_every == 0 or self.step == stop:
+                        self._log({f"train/{k}": v for k, v in scalars.items()})
+                        bar.set_postfix(loss=f"{scalars['loss']:.4g}")
+                    if any_rank(signals.requested, self.info, self.device):
+                        self._record_throughput(self.step - first_step, train_s, scalars)
+                        raise self._interrupted(stop)
+                    if cfg.eval_every and self.step % cfg.eval_every == 0 and self.step < stop:
+                        self.run_evaluation()
+                    if cfg.ckpt_every and self.step % cfg.ckpt_every == 0 and self.step < stop:
+                        self.save()
         finally:
             bar.close()
         trained = self.step - first_step
-        if trained:
-            self.samples_per_s = trained * cfg.batch_size / train_s
-            self.last_train = dict(scalars)
+        self._record_throughput(trained, train_s, scalars)
         self.run_evaluation()
         self.save()
         return {

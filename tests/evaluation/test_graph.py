@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from pijepa_trl.evaluation.graph import Task, critical_paths, run_graph
+from tests.evaluation._stopped_task import stop_after
 
 # Worker tasks are standard-library functions: a spawned worker imports nothing else (fast).
 _sleep = time.sleep
@@ -190,3 +191,31 @@ def test_main_job_graph_equals_the_sequential_run_and_respects_dependencies(tmp_
     cached = torch.load(setup.layout.evaluation / "open_loop-Octo.pt", weights_only=True)
     assert torch.equal(octo.poses, cached["result"]["data"]["poses"])
     assert "predictor" not in vars(context)  # never loaded
+
+
+def test_an_interrupted_graph_reports_what_every_stopped_task_said():
+    tasks = [
+        Task("world_model", stop_after, (0.2, "stopped at step 4; checkpoint A"), cost=5),
+        Task("policy", stop_after, (0.6, "stopped at step 9; checkpoint B"), cost=4),
+        Task("unit", _sleep, (0,), needs=("policy",)),
+    ]
+    with pytest.raises(KeyboardInterrupt) as info:
+        run_graph(tasks, processes=2)
+    assert str(info.value).split("\n  ") == [
+        "",
+        "world_model: stopped at step 4; checkpoint A",
+        "policy: stopped at step 9; checkpoint B",
+    ]
+
+
+def test_ctrl_c_here_waits_for_the_workers_and_reports_their_checkpoints():
+    def ctrl_c():  # the first wait for the workers: Ctrl-C lands in this process
+        raise KeyboardInterrupt
+
+    tasks = [
+        Task("world_model", stop_after, (0.5, "stopped at step 4; checkpoint A"), cost=5),
+        Task("policy", stop_after, (0.5, "stopped at step 9; checkpoint B"), cost=4),
+    ]
+    with pytest.raises(KeyboardInterrupt, match="world_model: .*checkpoint A") as info:
+        run_graph(tasks, processes=2, prepare=ctrl_c)
+    assert "policy: stopped at step 9; checkpoint B" in str(info.value)

@@ -68,3 +68,27 @@ def test_episode_validation_messages():
         Episode("x", np.zeros((3, 4, 4, 3), np.uint8), np.zeros((2, 3)))
     with pytest.raises(ValueError, match="split"):
         Episode("x", np.zeros((3, 4, 4, 3), np.uint8), np.zeros((3, 3)), split="dev")
+
+
+@pytest.mark.parametrize("rank", ["0", "1"])
+def test_a_rank_other_than_0_says_its_refusal_only_after_rank_0_had_time_to(
+    tmp_path, monkeypatch, capsys, rank
+):
+    """Under torchrun (the launch itself: tests/world_model/test_torchrun_cli.py)."""
+    import pijepa_trl.cli as cli
+
+    waited = []
+    monkeypatch.setattr(cli.time, "sleep", waited.append)
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", rank)
+    bad_value = ["train-wm", "--data", str(tmp_path), "--features", str(tmp_path)]
+    bad_value += ["--out", str(tmp_path / "wm"), "--steps", "0"]
+    assert main(bad_value) == 2
+    with pytest.raises(SystemExit):  # argparse's own refusal
+        main(["train-wm", "--nope"])
+    err = capsys.readouterr().err
+    assert "error: steps: expected a positive int, found 0" in err
+    assert "error: the following arguments are required" in err
+    assert waited == ([] if rank == "0" else [cli.RANK_0_FIRST_S] * 2)
+    assert main(["navworld"]) == 2  # its help: no refusal, nothing held back, no wait
+    assert len(waited) == (0 if rank == "0" else 2)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -12,17 +13,25 @@ from tensordict import TensorDict
 from torch import nn
 
 from pijepa_trl.training import CHECKPOINT_NAME, Trainer, TrainerConfig, load_checkpoint
+from pijepa_trl.training.interrupt import TrainingInterrupted
 
 if not (dist.is_available() and dist.is_gloo_available()):
     pytest.skip("torch.distributed with the gloo backend is not available", allow_module_level=True)
 
 
-def _fit(out_dir: Path, stop_after: int | None) -> None:
-    """6 steps of a dropout MLP: its masks come from each rank's global torch RNG."""
+def _fit(out_dir: Path, stop_after: int | None, signal_on_call: int | None = None) -> None:
+    """6 steps of a dropout MLP: its masks come from each rank's global torch RNG.
+
+    ``signal_on_call``: this process sends itself SIGINT while drawing that batch (1-based).
+    """
     torch.manual_seed(0)
     model = nn.Sequential(nn.Linear(3, 16), nn.Dropout(0.5), nn.Tanh(), nn.Linear(16, 2))
+    calls = [0]
 
     def sample(g):
+        calls[0] += 1
+        if calls[0] == signal_on_call:
+            os.kill(os.getpid(), signal.SIGINT)
         x = torch.randn(8, 3, generator=g)
         return TensorDict({"x": x, "y": torch.sin(x @ torch.ones(3, 2))}, [8])
 
@@ -57,6 +66,13 @@ def _worker(rank: int, world: int, init_file: str, out: str) -> None:
         _fit(Path(out) / "straight", None)
         _fit(Path(out) / "resumed", 4)
         _fit(Path(out) / "resumed", None)
+        # Ctrl-C seen by rank 1 alone, in its third step: both ranks stop after that step
+        try:
+            _fit(Path(out) / "signalled", None, signal_on_call=3 if rank == 1 else None)
+        except TrainingInterrupted:
+            stopped = load_checkpoint(Path(out) / "signalled" / CHECKPOINT_NAME)["step"]
+            Path(out, f"stopped_{rank}").write_text(str(stopped))
+        _fit(Path(out) / "signalled", None)
     finally:
         dist.destroy_process_group()
 
@@ -68,6 +84,11 @@ def test_two_rank_resume_matches_uninterrupted_run_with_dropout(tmp_path):
     straight = load_checkpoint(tmp_path / "straight" / CHECKPOINT_NAME)
     resumed = load_checkpoint(tmp_path / "resumed" / CHECKPOINT_NAME)
     assert straight["step"] == resumed["step"] == 6
+    # a signal to one rank stopped both at the step it reached, with its checkpoint
+    assert [(tmp_path / f"stopped_{r}").read_text() for r in (0, 1)] == ["3", "3"]
+    signalled = load_checkpoint(tmp_path / "signalled" / CHECKPOINT_NAME)
+    for k, v in straight["model"].items():
+        torch.testing.assert_close(signalled["model"][k], v, atol=0, rtol=0)
     assert len(resumed["rng"]["torch_per_rank"]) == 2
     a, b = resumed["rng"]["torch_per_rank"]
     assert not torch.equal(a, b)  # the ranks' streams differ

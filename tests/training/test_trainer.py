@@ -1,5 +1,8 @@
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -7,10 +10,13 @@ import torch
 
 from pijepa_trl.training import (
     CHECKPOINT_NAME,
+    Trainer,
     TrainerConfig,
+    interrupt,
     load_checkpoint,
     warmup_cosine,
 )
+from pijepa_trl.training.interrupt import TrainingInterrupted
 from tests.torchrun import run_torchrun, single_process_env
 
 HERE = Path(__file__).parent
@@ -107,3 +113,72 @@ def test_schedule_and_config_validation():
         TrainerConfig(steps=5, warmup_steps=6)
     with pytest.raises(ValueError, match="grad_clip"):
         TrainerConfig(grad_clip=0.0)
+
+
+class _SignalOnDraw:
+    """A batch sampler that sends this process SIGINT (``count`` times) on its ``call``-th draw."""
+
+    def __init__(self, sample, call: int, count: int = 1, pause_s: float = 0.0):
+        self.sample, self.call, self.count, self.pause_s, self.calls = (
+            sample,
+            call,
+            count,
+            pause_s,
+            0,
+        )
+
+    def __call__(self, g):
+        self.calls += 1
+        if self.calls == self.call:
+            for i in range(self.count):
+                if i:
+                    time.sleep(self.pause_s)
+                os.kill(os.getpid(), signal.SIGINT)
+        return self.sample(g)
+
+
+def _signalled_trainer(out_dir, sampler_args, steps=12):
+    model, sample, loss = _tiny_run.build()
+    cfg = TrainerConfig(
+        steps=steps,
+        batch_size=8,
+        lr=1e-2,
+        warmup_steps=2,
+        grad_clip=0.5,
+        out_dir=str(out_dir),
+        progress=False,
+        logger="none",
+        ckpt_every=100,
+    )
+    draw = _SignalOnDraw(sample, *sampler_args)
+    trainer = Trainer(
+        model=model,
+        loss_module=loss,
+        sample_batch=draw,
+        config=cfg,
+        model_config={"hidden": 16},
+        kind="tiny",
+    )
+    return trainer
+
+
+def test_ctrl_c_stops_after_the_step_with_its_checkpoint_and_resumes_exactly(tmp_path):
+    _tiny_run.main(str(tmp_path / "full"), 12)
+    # the terminal's Ctrl-C and torchrun's forwarded copy arrive together: one stop
+    trainer = _signalled_trainer(tmp_path / "cut", (5, 2))
+    with pytest.raises(TrainingInterrupted, match=r"at step 5 of 12; its checkpoint is .*resumes"):
+        trainer.fit()
+    assert load_checkpoint(tmp_path / "cut")["step"] == 5
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler put back
+    _tiny_run.main(str(tmp_path / "cut"), 12)  # the same command resumes from step 5
+    _assert_same(_params(tmp_path / "full"), _params(tmp_path / "cut"))
+
+
+def test_a_second_ctrl_c_stops_at_once(tmp_path, monkeypatch):
+    monkeypatch.setattr(interrupt, "REPEAT_WINDOW_S", 0.05)
+    trainer = _signalled_trainer(tmp_path / "cut", (3, 2, 0.2))
+    with pytest.raises(KeyboardInterrupt) as info:
+        trainer.fit()
+    assert not isinstance(info.value, TrainingInterrupted)  # raised inside the step's draw
+    assert not (tmp_path / "cut" / CHECKPOINT_NAME).exists()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -116,3 +116,21 @@ def test_train_wm_under_torchrun_checkpoints_once_and_resumes(navworld_cache, tm
     single = load_world_model(tmp_path / "single")
     for k, v in single.state_dict().items():
         torch.testing.assert_close(resumed.state_dict()[k], v, atol=2e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("bad", "line"),
+    [
+        (["--steps", "0"], "pijepa train-wm: error: steps: expected"),  # the config's check
+        (["--nope"], "error: unrecognized arguments: --nope"),  # argparse's own
+    ],
+)
+def test_a_refused_argument_is_said_once_not_once_per_rank(navworld_cache, tmp_path, bad, line):
+    data, cache = navworld_cache
+    res = run_torchrun(
+        ["-m", "pijepa_trl", *_train_args(data, cache, tmp_path / "wm"), *bad], check=False
+    )
+    assert res.returncode != 0
+    said = [row for row in res.stderr.splitlines() if "error:" in row and "pijepa" in row]
+    assert len(said) == 1 and line in said[0], res.stderr[-3000:]
+    assert not (tmp_path / "wm").exists()
