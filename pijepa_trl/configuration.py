@@ -132,6 +132,88 @@ def _default(f: dataclasses.Field):
     return dataclasses.MISSING
 
 
+def _value_fits(tp, value) -> bool:
+    """Whether ``value`` (JSON data or a Python value) is of annotation ``tp``; types this
+    check does not know (tensors' dtypes, nested configs, dicts) are left to their owner."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        return any(_value_fits(a, value) for a in args)
+    if tp is type(None):
+        return value is None
+    if origin is typing.Literal:
+        return value in args
+    if tp is bool:
+        return isinstance(value, bool)
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if tp is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if tp is str:
+        return isinstance(value, str)
+    if origin is tuple:  # JSON gives lists
+        if not isinstance(value, (list, tuple)):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_value_fits(args[0], v) for v in value)
+        return len(value) == len(args) and all(map(_value_fits, args, value))
+    return True
+
+
+def _kind(tp) -> str:
+    """How an annotation reads in an error message."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_kind(a) for a in args)
+    if tp is type(None):
+        return "null"
+    if origin is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if tp is bool:
+        return "true or false"
+    if tp in (int, float, str):
+        return {int: "an integer", float: "a number", str: "a string"}[tp]
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_plural(args[0])}"
+        if len(set(args)) == 1:
+            return f"a list of {len(args)} {_plural(args[0])}"
+        return f"a list of {len(args)} ({', '.join(_kind(a) for a in args)})"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _plural(tp) -> str:
+    """``integers`` for ``int``: the kind without its article, made plural."""
+    kind = _kind(tp)
+    for article in ("a ", "an "):
+        if kind.startswith(article) and " " not in kind[len(article) :]:
+            return kind[len(article) :] + "s"
+    return f"values of {kind}"
+
+
+def check_field_types(config) -> None:
+    """Raise ``ValueError`` naming the first field of dataclass ``config`` whose value is not
+    of its annotated type (int, float, bool, str, Literal, tuples, optional).
+
+    Called first in a ``__post_init__`` whose values may come from JSON (``--mppi``,
+    ``encode --options``), so that ``"temperature": "hot"`` is named as such rather than
+    failing later in a comparison.
+
+    Example:
+        >>> @dataclasses.dataclass
+        ... class Opt:
+        ...     temperature: float = 0.8
+        >>> check_field_types(Opt(temperature="hot"))
+        Traceback (most recent call last):
+        ...
+        ValueError: temperature: expected a number, found 'hot'
+    """
+    hints = _hints(type(config))
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if not _value_fits(hints[f.name], value):
+            raise ValueError(f"{f.name}: expected {_kind(hints[f.name])}, found {value!r}")
+
+
 # --------------------------------------------------------------------------- flags
 
 
@@ -593,6 +675,7 @@ __all__ = [
     "ReuseRefused",
     "add_arguments",
     "check_device",
+    "check_field_types",
     "check_folder_owner",
     "check_not_data_folder",
     "check_output_file",

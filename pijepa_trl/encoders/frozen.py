@@ -32,6 +32,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from pijepa_trl import keys
+from pijepa_trl.configuration import check_field_types
 from pijepa_trl.data.resize import (
     DEFAULT_RESIZE,
     check_image_size,
@@ -67,6 +68,7 @@ class FrozenEncoderConfig:
     """dtype of the returned tokens (the backbone may run in another one)."""
 
     def __post_init__(self) -> None:
+        check_field_types(self)  # the values may come from JSON (encode --options)
         self.image_size = check_image_size(self.image_size)
         check_resize_policy(self.resize_policy)
         if len(self.mean) != 3 or len(self.std) != 3:

@@ -37,6 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pijepa_trl.configuration import check_field_types
+
 
 @dataclass
 class NavWorldEncoderConfig:
@@ -54,6 +56,7 @@ class NavWorldEncoderConfig:
     """Seed of the weights; a different seed is a different encoder."""
 
     def __post_init__(self) -> None:
+        check_field_types(self)  # the values may come from JSON (encode --options)
         self.image_size = tuple(int(s) for s in self.image_size)
         self.grid = tuple(int(s) for s in self.grid)
         self.channels = tuple(int(c) for c in self.channels)

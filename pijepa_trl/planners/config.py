@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+from pijepa_trl.configuration import check_field_types
 from pijepa_trl.planners.noise import check_noise_beta
 
 Selection = Literal["sample", "mean", "best"]
@@ -118,6 +119,7 @@ class MPPIConfig:
     """Added to every denominator."""
 
     def __post_init__(self) -> None:
+        check_field_types(self)  # the values may come from JSON (--mppi)
         for name in ("horizon", "iterations", "num_samples"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:

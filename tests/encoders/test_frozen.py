@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -105,6 +107,16 @@ def test_bad_options():
         load_encoder("navworld", chunk_size=0)
     with pytest.raises(ValueError, match="grid"):
         load_encoder("navworld", grid=(32, 32))
+    # encode --options is JSON: a value of the wrong type is named, not met in a comparison
+    for options, expected in (
+        ({"dim": "8"}, "dim: expected an integer, found '8'"),
+        ({"grid": "x"}, "grid: expected a list of 2 integers, found 'x'"),
+        ({"channels": [16, 2.5]}, "channels: expected a list of integers, found [16, 2.5]"),
+        ({"layer_norm": 1}, "layer_norm: expected true or false, found 1"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(expected)):
+            load_encoder("navworld", **options)
+    assert load_encoder("navworld", grid=[2, 2], dim=8).tokens_shape() == (4, 8)  # JSON lists
 
 
 def test_empty_batch(enc):

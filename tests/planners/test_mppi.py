@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -162,6 +163,16 @@ def test_rejects_bad_arguments(env):
     ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             MPPIConfig(**bad)
+    # values from JSON (--mppi) of the wrong type are named with what was expected
+    for bad, expected in (
+        ({"temperature": "hot"}, "temperature: expected a number, found 'hot'"),
+        ({"keep_prior_samples": 1}, "keep_prior_samples: expected true or false, found 1"),
+        ({"num_samples": True}, "num_samples: expected an integer, found True"),
+        ({"std_max": None}, "std_max: expected a number, found None"),
+    ):
+        with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
+            MPPIConfig(**bad)
+    assert MPPIConfig(temperature=1, std_max=1).temperature == 1  # an integer is a number
 
 
 def test_prior_with_wrong_shape_is_rejected(env):
