@@ -25,8 +25,12 @@ names the checkpoint it wrote).
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import multiprocessing
+import os
+import signal
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -157,6 +161,40 @@ def critical_paths(tasks: Sequence[Task]) -> dict[str, float]:
     return paths
 
 
+class _TerminateAsInterrupt:
+    """While a graph runs in the main thread: SIGTERM raises ``KeyboardInterrupt``, so
+    that ``kill PID`` (or a scheduler's preemption) stops the workers' tasks as Ctrl-C
+    does, trainings with their checkpoints, instead of leaving the workers running."""
+
+    def __init__(self) -> None:
+        self.installed = threading.current_thread() is threading.main_thread()
+        if self.installed:
+            self.previous = signal.signal(signal.SIGTERM, self._raise)
+
+    @staticmethod
+    def _raise(signum, frame) -> None:
+        raise KeyboardInterrupt
+
+    def close(self) -> None:
+        if self.installed:  # a previous handler of None was installed from C: the default
+            signal.signal(
+                signal.SIGTERM, signal.SIG_DFL if self.previous is None else self.previous
+            )
+            self.installed = False
+
+
+def _interrupt_workers(pool: ProcessPoolExecutor) -> None:
+    """SIGINT to every live worker of ``pool``.
+
+    ``concurrent.futures`` offers no public handle on its workers' processes (its
+    ``shutdown`` waits for their tasks to finish, however long), hence ``_processes``.
+    """
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        if process.is_alive():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(process.pid, signal.SIGINT)
+
+
 def run_graph(
     tasks: Sequence[Task],
     *,
@@ -220,6 +258,7 @@ def run_graph(
         if isinstance(e, KeyboardInterrupt) and str(e):
             stopped.append(f"{name}: {e}")
 
+    terminate = _TerminateAsInterrupt()
     try:
         for task in tasks:
             if not task.needs:
@@ -271,12 +310,17 @@ def run_graph(
             if error is not None and running:
                 say(f"waiting for {len(running)} running task(s) to finish")
     except KeyboardInterrupt as e:
-        # Ctrl-C reached the workers too: their tasks end now (a training after
-        # writing its checkpoint), and what each says is collected below
+        # Ctrl-C in a terminal reaches the workers too, a signal sent to this process
+        # alone (kill -INT, or SIGTERM: see _TerminateAsInterrupt) does not: pass it on,
+        # so that their tasks end now (a training after writing its checkpoint) and what
+        # each says is collected below, instead of this process waiting for them to finish
         error = error or e
+        if pool is not None:
+            _interrupt_workers(pool)
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
+        terminate.close()
     run.end = clock()
     for future, (name, _, _) in running.items():
         if future.done() and not future.cancelled() and future.exception() is not None:

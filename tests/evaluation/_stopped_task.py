@@ -1,8 +1,25 @@
-"""A worker task that a signal stopped, as a training reports it (imports nothing heavy)."""
+"""Worker tasks that a signal stops, as a training reports it (they import nothing heavy)."""
 
+import signal
 import time
 
 
 def stop_after(seconds: float, message: str) -> None:
+    """A task that ends by itself, as a stopped training does."""
     time.sleep(seconds)
     raise KeyboardInterrupt(message)
+
+
+def stop_on_signal(seconds: float, message: str, ready: str) -> str:
+    """Wait up to ``seconds`` for SIGINT, as a training's steps do; stop with ``message`` on
+    it (after a checkpoint, for a training), else return: no signal reached this worker.
+    The file ``ready`` is made once the handler is in place."""
+    signalled = []
+    signal.signal(signal.SIGINT, lambda signum, frame: signalled.append(signum))
+    open(ready, "w").close()
+    end = time.monotonic() + seconds
+    while not signalled and time.monotonic() < end:
+        time.sleep(0.01)
+    if signalled:
+        raise KeyboardInterrupt(message)
+    return "no signal"

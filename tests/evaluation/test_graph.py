@@ -6,13 +6,15 @@ the smoke budget as one graph and one task after the other, and compares.
 
 import dataclasses
 import json
+import os
+import signal
 import time
 
 import pytest
 import torch
 
 from pijepa_trl.evaluation.graph import Task, critical_paths, run_graph
-from tests.evaluation._stopped_task import stop_after
+from tests.evaluation._stopped_task import stop_after, stop_on_signal
 
 # Worker tasks are standard-library functions: a spawned worker imports nothing else (fast).
 _sleep = time.sleep
@@ -208,14 +210,31 @@ def test_an_interrupted_graph_reports_what_every_stopped_task_said():
     ]
 
 
-def test_ctrl_c_here_waits_for_the_workers_and_reports_their_checkpoints():
-    def ctrl_c():  # the first wait for the workers: Ctrl-C lands in this process
-        raise KeyboardInterrupt
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_to_this_process_alone_stops_the_workers_and_reports_them(signum, tmp_path):
+    """``kill -INT`` or ``kill`` of the main job's process: the workers' tasks must stop
+    (trainings with their checkpoints) rather than run on while it waits for them."""
+    before = signal.getsignal(signal.SIGTERM)
+
+    ready = [str(tmp_path / "world_model"), str(tmp_path / "policy")]
+
+    def signal_here():  # the first wait for the workers: the signal lands in this process
+        for _ in range(6000):  # once both tasks run (spawned workers start in seconds)
+            if all(os.path.exists(r) for r in ready):
+                break
+            time.sleep(0.01)
+        os.kill(os.getpid(), signum)
+        time.sleep(1)  # Python runs the handler in this thread before the sleep ends
 
     tasks = [
-        Task("world_model", stop_after, (0.5, "stopped at step 4; checkpoint A"), cost=5),
-        Task("policy", stop_after, (0.5, "stopped at step 9; checkpoint B"), cost=4),
+        Task("world_model", stop_on_signal, (120, "stopped at step 4; A", ready[0]), cost=5),
+        Task("policy", stop_on_signal, (120, "stopped at step 9; B", ready[1]), cost=4),
     ]
-    with pytest.raises(KeyboardInterrupt, match="world_model: .*checkpoint A") as info:
-        run_graph(tasks, processes=2, prepare=ctrl_c)
-    assert "policy: stopped at step 9; checkpoint B" in str(info.value)
+    with pytest.raises(KeyboardInterrupt) as info:
+        run_graph(tasks, processes=2, prepare=signal_here)
+    assert sorted(str(info.value).split("\n  ")) == [
+        "",
+        "policy: stopped at step 9; B",
+        "world_model: stopped at step 4; A",
+    ]
+    assert signal.getsignal(signal.SIGTERM) is before
