@@ -39,10 +39,17 @@ def check_resize_policy(policy: str) -> str:
     return policy
 
 
+#: The largest side an ``image_size`` may ask for: a 4096 x 4096 frame is 48 MiB, larger
+#: than any encoder here reads; a typo of a few more digits would only fail for memory
+#: once an import or an encoding is under way.
+MAX_IMAGE_SIDE = 4096
+
+
 def check_image_size(value) -> tuple[int, int] | None:
     """An ``image_size`` option (importers, encoders) as ``(H, W)`` ints (None keeps the stored size).
 
-    One int means a square size. Zero, negative or non-integer sizes are refused.
+    One int means a square size. Zero, negative or non-integer sizes are refused, and
+    sides above :data:`MAX_IMAGE_SIDE`.
 
     Example:
         >>> check_image_size(64), check_image_size((48, 64)), check_image_size(None)
@@ -59,6 +66,11 @@ def check_image_size(value) -> tuple[int, int] | None:
     if not ok or isinstance(value, bool):
         raise ValueError(
             f"image_size: expected a positive int or (H, W) positive ints, found {value!r}"
+        )
+    if max(size) > MAX_IMAGE_SIDE:
+        raise ValueError(
+            f"image_size: expected sides of at most {MAX_IMAGE_SIDE} pixels (frames are held "
+            f"uncompressed, H x W x 3 bytes each), found {size}"
         )
     return size
 
@@ -115,6 +127,7 @@ def resize_tensor(
 
 __all__ = [
     "DEFAULT_RESIZE",
+    "MAX_IMAGE_SIDE",
     "RESIZE_POLICIES",
     "check_image_size",
     "check_resize_policy",

@@ -85,6 +85,9 @@ def test_data_import_gnm_options_and_bad_values(tmp_path, capsys):
     # refused before any work: one error line, exit status 2, nothing written
     assert main([*base, *out, "--image-size", "0", "8"]) == 2
     assert "image_size: expected a positive int" in capsys.readouterr().err
+    # a typo of a few more digits: refused, not met as a 615 GiB allocation mid-import
+    assert main([*base, *out, "--image-size", "100000", "100000"]) == 2
+    assert "image_size: expected sides of at most 4096 pixels" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
     assert main([*base, *out, "--holdout-fraction", "1.5"]) == 2
     assert "holdout_fraction: expected in (0, 1), found 1.5" in capsys.readouterr().err
