@@ -64,3 +64,18 @@ def holder():
     for proc in procs:
         proc.kill()
         proc.wait()
+
+
+@pytest.fixture
+def ctrl_c_raises():
+    """SIGINT raises ``KeyboardInterrupt`` here, as in a terminal, and again after the test.
+
+    A suite started in the background of a shell script (``pytest ... &``) inherits SIGINT
+    ignored, and an ignored signal stays ignored by the trainer (as it should): the tests
+    that send themselves SIGINT set Python's own handler first.
+    """
+    import signal
+
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)

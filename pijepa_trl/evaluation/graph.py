@@ -164,15 +164,20 @@ def critical_paths(tasks: Sequence[Task]) -> dict[str, float]:
 class _TerminateAsInterrupt:
     """While a graph runs in the main thread: SIGTERM raises ``KeyboardInterrupt``, so
     that ``kill PID`` (or a scheduler's preemption) stops the workers' tasks as Ctrl-C
-    does, trainings with their checkpoints, instead of leaving the workers running."""
+    does, trainings with their checkpoints, instead of leaving the workers running. An
+    ignored SIGTERM stays ignored."""
 
     def __init__(self) -> None:
-        self.installed = threading.current_thread() is threading.main_thread()
+        self.fired = False
+        self.installed = (
+            threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN
+        )
         if self.installed:
             self.previous = signal.signal(signal.SIGTERM, self._raise)
 
-    @staticmethod
-    def _raise(signum, frame) -> None:
+    def _raise(self, signum, frame) -> None:
+        self.fired = True
         raise KeyboardInterrupt
 
     def close(self) -> None:
@@ -183,8 +188,8 @@ class _TerminateAsInterrupt:
             self.installed = False
 
 
-def _interrupt_workers(pool: ProcessPoolExecutor) -> None:
-    """SIGINT to every live worker of ``pool``.
+def _signal_workers(pool: ProcessPoolExecutor, signum: int) -> None:
+    """Send ``signum`` to every live worker of ``pool``.
 
     ``concurrent.futures`` offers no public handle on its workers' processes (its
     ``shutdown`` waits for their tasks to finish, however long), hence ``_processes``.
@@ -192,7 +197,7 @@ def _interrupt_workers(pool: ProcessPoolExecutor) -> None:
     for process in list((getattr(pool, "_processes", None) or {}).values()):
         if process.is_alive():
             with contextlib.suppress(ProcessLookupError):
-                os.kill(process.pid, signal.SIGINT)
+                os.kill(process.pid, signum)
 
 
 def run_graph(
@@ -315,8 +320,8 @@ def run_graph(
         # so that their tasks end now (a training after writing its checkpoint) and what
         # each says is collected below, instead of this process waiting for them to finish
         error = error or e
-        if pool is not None:
-            _interrupt_workers(pool)
+        if pool is not None:  # the signal this process got (SIGTERM's own handler says)
+            _signal_workers(pool, signal.SIGTERM if terminate.fired else signal.SIGINT)
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)

@@ -32,7 +32,7 @@ class StopRequests:
     """Within ``with``: SIGINT and SIGTERM set :attr:`requested` instead of stopping.
 
     Outside the main thread (where Python cannot install handlers) it does nothing, and
-    a signal behaves as it always does.
+    a signal behaves as it always does; so does a signal this process ignores.
     """
 
     def __init__(self) -> None:
@@ -62,7 +62,10 @@ class StopRequests:
     def __enter__(self) -> StopRequests:
         if threading.current_thread() is threading.main_thread():
             for signum in _SIGNALS:
-                self._previous[signum] = signal.signal(signum, self._handle)
+                # an ignored signal stays ignored: a shell starts its background jobs with
+                # SIGINT ignored, so that a Ctrl-C meant for the script spares them
+                if signal.getsignal(signum) is not signal.SIG_IGN:
+                    self._previous[signum] = signal.signal(signum, self._handle)
         return self
 
     def __exit__(self, *exc) -> None:

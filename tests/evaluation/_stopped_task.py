@@ -11,11 +11,12 @@ def stop_after(seconds: float, message: str) -> None:
 
 
 def stop_on_signal(seconds: float, message: str, ready: str) -> str:
-    """Wait up to ``seconds`` for SIGINT, as a training's steps do; stop with ``message`` on
+    """Wait up to ``seconds`` for SIGINT or SIGTERM, as a training's steps do; stop with ``message`` on
     it (after a checkpoint, for a training), else return: no signal reached this worker.
     The file ``ready`` is made once the handler is in place."""
     signalled = []
-    signal.signal(signal.SIGINT, lambda signum, frame: signalled.append(signum))
+    for signum in (signal.SIGINT, signal.SIGTERM):  # as a training's StopRequests does
+        signal.signal(signum, lambda signum, frame: signalled.append(signum))
     open(ready, "w").close()
     end = time.monotonic() + seconds
     while not signalled and time.monotonic() < end:

@@ -211,7 +211,9 @@ def test_an_interrupted_graph_reports_what_every_stopped_task_said():
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
-def test_a_signal_to_this_process_alone_stops_the_workers_and_reports_them(signum, tmp_path):
+def test_a_signal_to_this_process_alone_stops_the_workers_and_reports_them(
+    signum, tmp_path, ctrl_c_raises
+):
     """``kill -INT`` or ``kill`` of the main job's process: the workers' tasks must stop
     (trainings with their checkpoints) rather than run on while it waits for them."""
     before = signal.getsignal(signal.SIGTERM)

@@ -60,6 +60,7 @@ def _fit(out_dir: Path, stop_after: int | None, signal_on_call: int | None = Non
 
 def _worker(rank: int, world: int, init_file: str, out: str) -> None:
     os.environ.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank))
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # not inherited ignored
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
     try:

@@ -162,7 +162,9 @@ def _signalled_trainer(out_dir, sampler_args, steps=12):
     return trainer
 
 
-def test_ctrl_c_stops_after_the_step_with_its_checkpoint_and_resumes_exactly(tmp_path):
+def test_ctrl_c_stops_after_the_step_with_its_checkpoint_and_resumes_exactly(
+    tmp_path, ctrl_c_raises
+):
     _tiny_run.main(str(tmp_path / "full"), 12)
     # the terminal's Ctrl-C and torchrun's forwarded copy arrive together: one stop
     trainer = _signalled_trainer(tmp_path / "cut", (5, 2))
@@ -174,7 +176,7 @@ def test_ctrl_c_stops_after_the_step_with_its_checkpoint_and_resumes_exactly(tmp
     _assert_same(_params(tmp_path / "full"), _params(tmp_path / "cut"))
 
 
-def test_a_second_ctrl_c_stops_at_once(tmp_path, monkeypatch):
+def test_a_second_ctrl_c_stops_at_once(tmp_path, monkeypatch, ctrl_c_raises):
     monkeypatch.setattr(interrupt, "REPEAT_WINDOW_S", 0.05)
     trainer = _signalled_trainer(tmp_path / "cut", (3, 2, 0.2))
     with pytest.raises(KeyboardInterrupt) as info:
@@ -182,3 +184,14 @@ def test_a_second_ctrl_c_stops_at_once(tmp_path, monkeypatch):
     assert not isinstance(info.value, TrainingInterrupted)  # raised inside the step's draw
     assert not (tmp_path / "cut" / CHECKPOINT_NAME).exists()
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_an_ignored_ctrl_c_stays_ignored(tmp_path):
+    """A shell's background job starts with SIGINT ignored: the training runs on."""
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        trainer = _signalled_trainer(tmp_path / "bg", (3, 1), steps=6)
+        assert trainer.fit()["step"] == 6
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)
