@@ -37,8 +37,11 @@ class TinyLoss(nn.Module):
         return TensorDict({"loss_mse": err.mean(), "max_err": err.max()}, [])
 
 
-def main(out_dir, steps, stop_after=None):
+def trainer(out_dir, steps, stop_after=None, wrap_sample=None) -> Trainer:
+    """The run's trainer; ``wrap_sample(sample)`` replaces its batch sampler (a test's)."""
     model, sample, loss = build()
+    if wrap_sample is not None:
+        sample = wrap_sample(sample)
     cfg = TrainerConfig(
         steps=steps,
         batch_size=8,
@@ -51,7 +54,7 @@ def main(out_dir, steps, stop_after=None):
         log_every=1,
         stop_after=stop_after,
     )
-    trainer = Trainer(
+    return Trainer(
         model=model,
         loss_module=loss,
         sample_batch=sample,
@@ -61,7 +64,10 @@ def main(out_dir, steps, stop_after=None):
         checkpoint_extras={"stats": [1.0, 2.0]},
         kind="tiny",
     )
-    return trainer.fit()
+
+
+def main(out_dir, steps, stop_after=None):
+    return trainer(out_dir, steps, stop_after).fit()
 
 
 if __name__ == "__main__":

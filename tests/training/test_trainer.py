@@ -62,7 +62,6 @@ def test_resume_gives_same_parameters(tmp_path):
 def test_resume_refuses_other_setup(tmp_path):
     _tiny_run.main(str(tmp_path), 4)
     model, sample, loss = _tiny_run.build()
-    from pijepa_trl.training import Trainer
 
     with pytest.raises(ValueError, match="lr: checkpoint=0.01 expected=0.02"):
         Trainer(
@@ -138,28 +137,10 @@ class _SignalOnDraw:
 
 
 def _signalled_trainer(out_dir, sampler_args, steps=12):
-    model, sample, loss = _tiny_run.build()
-    cfg = TrainerConfig(
-        steps=steps,
-        batch_size=8,
-        lr=1e-2,
-        warmup_steps=2,
-        grad_clip=0.5,
-        out_dir=str(out_dir),
-        progress=False,
-        logger="none",
-        ckpt_every=100,
-    )
-    draw = _SignalOnDraw(sample, *sampler_args)
-    trainer = Trainer(
-        model=model,
-        loss_module=loss,
-        sample_batch=draw,
-        config=cfg,
-        model_config={"hidden": 16},
-        kind="tiny",
-    )
-    return trainer
+    def wrap(sample):
+        return _SignalOnDraw(sample, *sampler_args)
+
+    return _tiny_run.trainer(str(out_dir), steps, wrap_sample=wrap)
 
 
 def test_ctrl_c_stops_after_the_step_with_its_checkpoint_and_resumes_exactly(
