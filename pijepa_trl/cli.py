@@ -116,7 +116,7 @@ def _refusals_after_rank_0():
         with redirect_stderr(held):
             yield
     except BaseException as e:
-        if isinstance(e, SystemExit) and e.code not in (0, None) or isinstance(e, _Refused):
+        if (isinstance(e, SystemExit) and e.code not in (0, None)) or isinstance(e, _Refused):
             time.sleep(RANK_0_FIRST_S)
             sys.stderr.write(held.getvalue())
         raise

@@ -1,10 +1,10 @@
 """Ctrl-C and SIGTERM during a training: stop between two steps, with a checkpoint.
 
-Python raises ``KeyboardInterrupt`` wherever the signal lands: inside the optimiser's
-step, a half-updated model could be saved, and only the last ``ckpt_every``
-checkpoint survived. :class:`StopRequests` turns the first signal into a flag the
-training loop reads after each step; the loop then writes its checkpoint at that step
-and raises :class:`TrainingInterrupted`.
+Python raises ``KeyboardInterrupt`` wherever the signal lands, inside the optimiser's
+step as well, where a checkpoint could hold a half-updated model: so no checkpoint was
+written then, and only the last ``ckpt_every`` one survived. :class:`StopRequests`
+turns the first signal into a flag the training loop reads after each step; the loop
+then writes its checkpoint at that step and raises :class:`TrainingInterrupted`.
 
 Under ``torchrun`` the terminal's Ctrl-C reaches every worker, and the agent forwards
 the same signal to them once more: a signal within ``REPEAT_WINDOW_S`` of the first is
