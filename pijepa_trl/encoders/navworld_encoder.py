@@ -57,9 +57,9 @@ class NavWorldEncoderConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self)  # the values may come from JSON (encode --options)
-        self.image_size = tuple(int(s) for s in self.image_size)
-        self.grid = tuple(int(s) for s in self.grid)
-        self.channels = tuple(int(c) for c in self.channels)
+        self.image_size = tuple(self.image_size)  # JSON gives lists
+        self.grid = tuple(self.grid)
+        self.channels = tuple(self.channels)
         if len(self.image_size) != 2 or min(self.image_size) < 1:
             raise ValueError(f"image_size must be (H, W) positive, found {self.image_size}")
         if len(self.grid) != 2 or min(self.grid) < 1:

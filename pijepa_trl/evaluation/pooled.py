@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 
 import torch
@@ -175,6 +176,7 @@ def _added_at_its_default(key: str, first, this) -> bool:
     return key in defaults and defaults[key] == present
 
 
+@cache
 def _command_defaults() -> dict:
     """The declared defaults of the commands whose runs are pooled (``plan``, ``evaluate``)."""
     # imported here: the commands' config module imports this one (check_pool_reference)

@@ -122,9 +122,9 @@ class MPPIConfig:
         check_field_types(self)  # the values may come from JSON (--mppi)
         for name in ("horizon", "iterations", "num_samples"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
+            if value < 1:
                 raise ValueError(f"{name}: expected a positive int, found {value!r}")
-        if not isinstance(self.num_elites, int) or not 1 <= self.num_elites <= self.num_samples:
+        if not 1 <= self.num_elites <= self.num_samples:
             raise ValueError(
                 f"num_elites: expected 1 <= num_elites <= num_samples ({self.num_samples}), "
                 f"found {self.num_elites!r}"
@@ -155,15 +155,12 @@ class MPPIConfig:
             )
         check_noise_beta(self.noise_beta, "noise_beta")
         check_noise_beta(self.explore_noise_beta, "explore_noise_beta")
-        if not (isinstance(self.explore_fraction, (int, float)) and 0 <= self.explore_fraction < 1):
+        if not 0 <= self.explore_fraction < 1:
             raise ValueError(
                 f"explore_fraction: expected a share 0 <= fraction < 1, "
                 f"found {self.explore_fraction!r}"
             )
-        if not (
-            isinstance(self.explore_min_sample_std, (int, float))
-            and 0 <= self.explore_min_sample_std < math.inf
-        ):
+        if not 0 <= self.explore_min_sample_std < math.inf:
             raise ValueError(
                 f"explore_min_sample_std: expected a finite std >= 0, "
                 f"found {self.explore_min_sample_std!r}"

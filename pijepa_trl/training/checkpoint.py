@@ -112,16 +112,15 @@ def config_mismatch(found: dict, expected: dict) -> list[str]:
 
 def _checkpoint_file(path: str | os.PathLike) -> Path:
     """The checkpoint file of ``path``: the file itself, or a trainer ``out_dir``'s."""
-    path = Path(path)
+    folder = Path(path)
+    path = folder / CHECKPOINT_NAME if folder.is_dir() else folder
+    if path.is_file():
+        return path
     hint = ""
-    if path.is_dir():
-        held = sorted(p.parent.name for p in path.glob(f"*/{CHECKPOINT_NAME}"))
-        if held:  # e.g. a main-job run's folder, whose trainings are its subfolders
-            hint = f"; these subfolders of it hold one: {held[:5]}"
-        path = path / CHECKPOINT_NAME
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}{hint}")
-    return path
+    held = sorted(p.parent.name for p in folder.glob(f"*/{CHECKPOINT_NAME}"))
+    if held:  # e.g. a main-job run's folder, whose trainings are its subfolders
+        hint = f"; these subfolders of it hold one: {held[:5]}"
+    raise FileNotFoundError(f"no checkpoint at {path}{hint}")
 
 
 def _check_state(path: Path, state: Any, expected_kind: str | None) -> None:
