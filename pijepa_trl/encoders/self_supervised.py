@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -42,8 +43,10 @@ from pijepa_trl.encoders.learned_encoder import (
     LearnedEncoderConfig,
     save_backbone,
 )
+from pijepa_trl.encoders.resume import load_progress, resume_path, save_progress, settings_of
 from pijepa_trl.navworld import ROBOT_RADIUS, renderer_of, world_of
 from pijepa_trl.progress import progress_bar
+from pijepa_trl.training.interrupt import StopRequests, TrainingInterrupted
 
 
 @dataclass
@@ -76,6 +79,9 @@ class EncoderTrainingConfig:
     """Seed of the batches, the noise, the exploration and the initial weights."""
     threads: int | None = field(default=None, metadata=RUNTIME)
     """torch CPU threads (None: torch's default); a resource, not a setting of the result."""
+    ckpt_every: int = field(default=50, metadata=RUNTIME)
+    """Steps between two writes of the training's progress to ``OUT.resume`` (0: only
+    when a signal stops it); a resumed training ends with the same weights."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "episodes_per_batch"):
@@ -88,7 +94,7 @@ class EncoderTrainingConfig:
             raise ValueError(
                 f"noise and weight_decay: expected >= 0, found {self.noise}, {self.weight_decay}"
             )
-        for name in ("max_shift", "exploration"):
+        for name in ("max_shift", "exploration", "ckpt_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, found {getattr(self, name)}")
         if self.exploration_length < 2:
@@ -278,12 +284,19 @@ def train_encoder(
 ) -> dict:
     """Train the learned encoder on ``store``'s train split; write ``out`` (a .pt file).
 
+    A training stopped by Ctrl-C or SIGTERM writes its progress to ``OUT.resume``
+    (:mod:`pijepa_trl.encoders.resume`) and raises
+    :class:`~pijepa_trl.training.interrupt.TrainingInterrupted`; called again with the
+    same settings it resumes there and writes the weights an uninterrupted run writes.
+
     Returns a summary dict (final loss, temperature, seconds, frames).
     """
     config = config or EncoderTrainingConfig()
     encoder_config = encoder_config or LearnedEncoderConfig()
     if not isinstance(store, EpisodeStore):
         store = EpisodeStore(store)
+    settings = settings_of(config, encoder_config, store.root)
+    saved = load_progress(out, config, encoder_config, store.root)  # before any work
     if config.threads is not None:
         torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
@@ -308,48 +321,90 @@ def train_encoder(
         return 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, config.steps - warmup)))
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+    losses: list[float] = []
+    step, seconds_before = 0, 0.0
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        with torch.no_grad():
+            log_tau.copy_(saved["log_tau"])
+        opt.load_state_dict(saved["optimizer"])
+        sched.load_state_dict(saved["scheduler"])
+        gen.set_state(saved["generator"])
+        torch.set_rng_state(saved["torch"])
+        losses, step, seconds_before = list(saved["losses"]), saved["step"], saved["seconds"]
     t0 = time.perf_counter()
-    losses = []
-    bar = progress_bar(total=config.steps, desc="train-encoder", disable=not progress)
-    for _ in range(config.steps):
-        rows = data.batch(config.episodes_per_batch, gen)
-        if config.max_shift > 0:
-            rows = torch.cat((rows, rows))  # two views of every frame, same instant
-        x = _preprocess(
-            data.frames[rows], encoder_config.image_size, config.noise, gen, config.max_shift
-        )
-        tokens = F.layer_norm(model(x), (encoder_config.dim,))  # (B, n, d), as frozen
-        group = data.group[rows]
-        # episodes of one group share a start (and their first frames): their frames
-        # are related in time in a way the targets do not know, so they are neither
-        # positives nor negatives of each other
-        exclude = (group[:, None] == group[None, :]) & (
-            data.episode[rows][:, None] != data.episode[rows][None, :]
-        )
-        loss = soft_temporal_loss(
-            pair_distances(tokens),
-            data.episode[rows],
-            data.time[rows],
-            exclude,
-            log_tau,
-            config.scale,
-        )
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        losses.append(float(loss.detach()))
-        bar.update()
-        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
-    bar.close()
+
+    def keep_progress() -> Path:
+        state = {
+            "step": step,
+            "model": {k: v.detach().clone() for k, v in model.state_dict().items()},
+            "log_tau": log_tau.detach().clone(),
+            "optimizer": opt.state_dict(),
+            "scheduler": sched.state_dict(),
+            "generator": gen.get_state(),
+            "torch": torch.get_rng_state(),
+            "losses": losses,
+            "seconds": seconds_before + time.perf_counter() - t0,
+        }
+        return save_progress(out, state, settings)
+
+    bar = progress_bar(total=config.steps, initial=step, desc="train-encoder", disable=not progress)
+    try:
+        with StopRequests() as signals:
+            while step < config.steps:
+                losses.append(_encoder_step(model, log_tau, opt, data, gen, config, encoder_config))
+                sched.step()
+                step += 1
+                bar.update()
+                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+                if signals.requested:
+                    raise TrainingInterrupted(
+                        f"stopped by a signal at step {step} of {config.steps}; its progress "
+                        f"is in {keep_progress()}; the same command resumes from it"
+                    )
+                if config.ckpt_every and step % config.ckpt_every == 0 and step < config.steps:
+                    keep_progress()
+    finally:
+        bar.close()
     summary = {
         "loss": float(np.mean(losses[-20:])),
         "tau": float(log_tau.detach().exp()),
-        "seconds": time.perf_counter() - t0,
+        "seconds": seconds_before + time.perf_counter() - t0,
         "frames": int(len(data.frames)),
         "training": asdict(config),
         "command": command,
         "store": str(store.root),
     }
     save_backbone(out, model.eval(), summary)
+    resume_path(out).unlink(missing_ok=True)  # after the weights: a stop between keeps both
     return summary
+
+
+def _encoder_step(model, log_tau, opt, data, gen, config, encoder_config) -> float:
+    """One optimisation step on a fresh batch of episodes; returns its loss."""
+    rows = data.batch(config.episodes_per_batch, gen)
+    if config.max_shift > 0:
+        rows = torch.cat((rows, rows))  # two views of every frame, same instant
+    x = _preprocess(
+        data.frames[rows], encoder_config.image_size, config.noise, gen, config.max_shift
+    )
+    tokens = F.layer_norm(model(x), (encoder_config.dim,))  # (B, n, d), as frozen
+    group = data.group[rows]
+    # episodes of one group share a start (and their first frames): their frames
+    # are related in time in a way the targets do not know, so they are neither
+    # positives nor negatives of each other
+    exclude = (group[:, None] == group[None, :]) & (
+        data.episode[rows][:, None] != data.episode[rows][None, :]
+    )
+    loss = soft_temporal_loss(
+        pair_distances(tokens),
+        data.episode[rows],
+        data.time[rows],
+        exclude,
+        log_tau,
+        config.scale,
+    )
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return float(loss.detach())

@@ -18,9 +18,10 @@ import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from pijepa_trl.configuration import ReuseRefused, add_arguments, config_diff, from_namespace
+from pijepa_trl.configuration import ReuseRefused, add_arguments, from_namespace
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders.learned_encoder import LearnedEncoderConfig, load_backbone
+from pijepa_trl.encoders.resume import load_progress, settings_differ
 from pijepa_trl.encoders.self_supervised import EncoderTrainingConfig, train_encoder
 
 
@@ -68,11 +69,13 @@ def register(subparsers) -> None:
 
 def check_out(command: TrainEncoderCommand, store: EpisodeStore) -> None:
     """Refuse an existing ``--out`` unless it is an encoder this command trained with the same
-    settings on the same store (then training again writes the same weights).
+    settings on the same store (then training again writes the same weights), and a stopped
+    training's ``OUT.resume`` unless it ran with these settings (then it is resumed).
 
     Any other file (a world model's ``checkpoint.pt``, another encoder) is never written over:
     ``FileExistsError`` or :class:`~pijepa_trl.configuration.ReuseRefused` name why.
     """
+    load_progress(command.out, command.training, command.arch, store.root)
     path = Path(command.out)
     if not path.exists():
         return
@@ -83,12 +86,8 @@ def check_out(command: TrainEncoderCommand, store: EpisodeStore) -> None:
             f"out: {path} exists and is not a learned-encoder checkpoint ({e}); it is never "
             "written over: use another --out"
         ) from None
-    saved = json.loads(
-        json.dumps({"training": metadata.get("training"), "arch": asdict(backbone.config)})
-    )
-    differ = config_diff(saved, {"training": command.training, "arch": command.arch})
-    if metadata.get("store") != str(store.root):
-        differ.append(f"data: saved={metadata.get('store')!r} asked={str(store.root)!r}")
+    saved = {**metadata, "arch": json.loads(json.dumps(asdict(backbone.config)))}
+    differ = settings_differ(saved, command.training, command.arch, store.root)
     if differ:
         raise ReuseRefused(
             f"out: {path} holds an encoder trained with other settings ({'; '.join(differ)}); "

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import asdict
 
 import numpy as np
 import pytest
 import torch
 
+from pijepa_trl.configuration import config_diff
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.learned_encoder import (
@@ -169,9 +169,8 @@ def test_shipped_weights_record_how_to_reproduce_them():
     assert "pijepa train-encoder --data data/nav" in meta["command"]
     assert meta["training"]["seed"] == 0
     # the recorded recipe is the command's default, so the command needs no other flags
-    assert {k: v for k, v in meta["training"].items() if k != "threads"} == {
-        k: v for k, v in asdict(EncoderTrainingConfig()).items() if k != "threads"
-    }
+    # (resources such as threads aside)
+    assert config_diff(meta, {"training": EncoderTrainingConfig()}) == []
 
 
 @pytest.mark.slow
