@@ -36,9 +36,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, partial
 from pathlib import Path
 from typing import NamedTuple
 
@@ -48,7 +48,7 @@ import pijepa_trl
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders import load_encoder
 from pijepa_trl.encoders.cache import FeatureCache
-from pijepa_trl.evaluation.closed_loop import join_outcomes, run_closed_loop
+from pijepa_trl.evaluation.closed_loop import ClosedLoopResult, join_outcomes, run_closed_loop
 from pijepa_trl.evaluation.config import Budget
 from pijepa_trl.evaluation.fingerprint import code_digest, plain_digest
 from pijepa_trl.evaluation.graph import Task, run_graph
@@ -555,17 +555,53 @@ class EvaluationContext:
         raise ValueError(f"unit: expected a kind in {KINDS}, found {kind!r}")
 
     def _open_loop(self, name: str, progress: bool) -> MethodPlans:
-        result = run_open_loop(
-            {name: self.method(name)},
-            self.open_loop_batch,
-            wm_normalizer=self.normalizer,
-            generator=self.generator,
-            seeds=self.setup.budget.seeds,
-            batch_size=self.setup.budget.open_loop_batch,
-            progress=progress,
-            device=self.setup.device,
+        """The method's plans for every seed, each seed kept as it finishes."""
+
+        def one_seed(seed: int) -> MethodPlans:
+            result = run_open_loop(
+                {name: self.method(name)},
+                self.open_loop_batch,
+                wm_normalizer=self.normalizer,
+                generator=self.generator,  # re-seeded with the seed: seeds are independent
+                seeds=(seed,),
+                batch_size=self.setup.budget.open_loop_batch,
+                progress=progress,
+                device=self.setup.device,
+            )
+            return MethodPlans(result.poses[name], result.diagnostics.get(name, {}))
+
+        seeds = self.setup.budget.seeds
+        plans = self._in_pieces(
+            ("open_loop", name), {f"seed{s}": partial(one_seed, s) for s in seeds}, "seeds"
         )
-        return MethodPlans(result.poses[name], result.diagnostics.get(name, {}))
+        diagnostics = [p.diagnostics for p in plans]
+        return MethodPlans(
+            torch.cat([p.poses for p in plans]),  # (S, N, H, 3)
+            {k: torch.cat([d[k] for d in diagnostics]) for k in diagnostics[0]}
+            if all(diagnostics)
+            else {},
+        )
+
+    def _in_pieces(self, unit: Unit, pieces: Mapping[str, Callable[[], object]], what: str):
+        """Each piece's result, computed or read back: a piece is stored as it finishes
+        (:meth:`ResultCache.save_piece`), so a stopped unit loses only the one it was in."""
+        cache, fingerprint = ResultCache(self.setup.layout.evaluation), None
+        results = []
+        for piece, compute in pieces.items():
+            fingerprint = fingerprint or unit_fingerprint(self.setup, unit)
+            result = cache.load_piece(unit, piece, fingerprint)
+            if result is None:
+                try:
+                    result = compute()
+                except KeyboardInterrupt:
+                    kept = cache.pieces_folder(unit)
+                    raise KeyboardInterrupt(
+                        f"stopped with {len(results)} of {len(pieces)} {what} done"
+                        + (f", kept in {kept}; run again, it goes on from there" if results else "")
+                    ) from None
+                cache.save_piece(unit, piece, fingerprint, result)
+            results.append(result)
+        return results
 
     def closed_loop_env(
         self, batch: int, *, dataset_seed: int | None = None, behaviours=None
@@ -604,16 +640,24 @@ class EvaluationContext:
             normalizer=normalizer,
             context=self.context_frames,
         )
-        results = run_closed_loop(
-            env,
-            {name: planner},
-            rounds=len(todo),
-            first_round=todo.start,
-            seed=setup.seed,
-            generator=self.generator,
-            progress=progress,
+        unit = ("closed_loop", name, *part) if part is not None else ("closed_loop", name)
+
+        def one_round(r: int) -> ClosedLoopResult:
+            results = run_closed_loop(
+                env,
+                {name: planner},
+                rounds=1,
+                first_round=r,  # env and generator re-seeded per round: rounds are independent
+                seed=setup.seed,
+                generator=self.generator,
+                progress=progress,
+            )
+            return results[name]
+
+        outcomes = self._in_pieces(
+            unit, {f"round{r}": partial(one_round, r) for r in todo}, "rounds"
         )
-        return results[name]
+        return join_outcomes(outcomes)
 
     def _instruction_following(self):
         starts = counterfactual_starts(self.store, "val")
@@ -704,6 +748,7 @@ def unit_tasks(
         if unit in results:  # the cached result
             return
         cache.save(unit, fingerprints[unit], result)
+        cache.drop_pieces(unit)  # the pieces a stopped run kept, now in the whole
         results[unit] = result
         advance(unit, "done")
 

@@ -3,11 +3,17 @@
 The results hold tensors and builtin containers only, so they load with
 ``weights_only=True`` (:func:`~pijepa_trl.training.checkpoint.safe_torch_load`),
 and are written atomically: an interrupted run leaves each entry whole or absent.
+
+A long unit also keeps its finished pieces (an open loop's seeds, a closed loop's
+rounds) under ``partial/<unit>/`` as they finish, with the unit's fingerprint: a
+unit stopped by a signal or a crash loses only the piece it was in, and the next
+run computes the rest. They are removed once the whole unit is stored.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from pathlib import Path
 
 import torch
@@ -67,7 +73,10 @@ class ResultCache:
 
     def load(self, unit: Unit, fingerprint: str):
         """The cached result, or None when absent, unreadable or computed from other inputs."""
-        path = self.path(unit)
+        return self._load(self.path(unit), fingerprint)
+
+    @staticmethod
+    def _load(path: Path, fingerprint: str):
         if not path.is_file():
             return None
         try:
@@ -79,7 +88,27 @@ class ResultCache:
             return None
 
     def save(self, unit: Unit, fingerprint: str, result) -> None:
-        atomic_torch_save(self.path(unit), {"fingerprint": fingerprint, "result": to_plain(result)})
+        self._save(self.path(unit), fingerprint, result)
+
+    @staticmethod
+    def _save(path: Path, fingerprint: str, result) -> None:
+        atomic_torch_save(path, {"fingerprint": fingerprint, "result": to_plain(result)})
+
+    def pieces_folder(self, unit: Unit) -> Path:
+        """``partial/<unit>/``: the finished pieces of ``unit`` (a folder per unit, so that
+        one method's name that begins another's, ``Octo`` and ``Octo-WM``, keeps them apart)."""
+        return self.folder / "partial" / self.path(unit).stem
+
+    def load_piece(self, unit: Unit, piece: str, fingerprint: str):
+        """A finished piece of ``unit`` computed from these inputs, or None."""
+        return self._load(self.pieces_folder(unit) / f"{piece}.pt", fingerprint)
+
+    def save_piece(self, unit: Unit, piece: str, fingerprint: str, result) -> None:
+        self._save(self.pieces_folder(unit) / f"{piece}.pt", fingerprint, result)
+
+    def drop_pieces(self, unit: Unit) -> None:
+        """Remove ``unit``'s pieces (once the whole unit is stored)."""
+        shutil.rmtree(self.pieces_folder(unit), ignore_errors=True)
 
 
 __all__ = ["ResultCache", "Unit", "from_plain", "to_plain"]

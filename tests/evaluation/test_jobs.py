@@ -527,3 +527,53 @@ def test_policy_settings_name_every_departure_from_octo():
     assert "`diffusion_prediction` 'v' (Octo: 'epsilon')" in text
     assert "`readout_regression` 0.5 (Octo: none)" in text
     assert "readout_regression" not in policy_settings("v", 0.0)
+
+
+class _PiecewiseContext(EvaluationContext):
+    """Units of three pieces each; ``stop_at`` = (unit, piece index) raises Ctrl-C there once."""
+
+    def __init__(self, config, stop_at=None):
+        super().__init__(_setup(config))
+        self.computed, self.stop_at = [], stop_at
+
+    def run(self, unit, *, progress=False):
+        def piece(i):
+            if self.stop_at == (unit, i):
+                raise KeyboardInterrupt
+            self.computed.append((unit, i))
+            return torch.tensor([float(i), float(len(unit[1]))])
+
+        pieces = {f"seed{i}": (lambda i=i: piece(i)) for i in range(3)}
+        return torch.stack(self._in_pieces(unit, pieces, "seeds"))
+
+
+def test_a_stopped_unit_keeps_its_finished_pieces_and_the_next_run_computes_the_rest(tmp_path):
+    config = _config(tmp_path)
+    units = [("open_loop", "Octo"), ("open_loop", "Octo-WM")]  # one name begins the other
+    whole = run_units(_PiecewiseContext(_config(tmp_path / "whole")), units, processes=1)
+    stopped = _PiecewiseContext(config, stop_at=(("open_loop", "Octo-WM"), 2))
+    with pytest.raises(
+        KeyboardInterrupt, match=r"stopped with 2 of 3 seeds done, kept in .*partial"
+    ):
+        run_units(stopped, units, processes=1, progress=False)
+    cache = ResultCache(RunLayout.for_run(config.out).evaluation)
+    kept = cache.pieces_folder(("open_loop", "Octo-WM"))
+    assert sorted(p.name for p in kept.iterdir()) == ["seed0.pt", "seed1.pt"]
+    again = _PiecewiseContext(config)
+    results = run_units(again, units, processes=1, progress=False)
+    # Octo-WM (the first to run) computes only the seed it stopped in; Octo never ran
+    assert again.computed == [(("open_loop", "Octo-WM"), 2)] + [(units[0], i) for i in range(3)]
+    assert all(torch.equal(results[u], whole[u]) for u in units)
+    assert not kept.exists()  # the pieces go once the unit is stored whole
+
+
+def test_pieces_of_other_inputs_are_computed_again(tmp_path):
+    config = _config(tmp_path)
+    unit = ("open_loop", "MPPI")
+    stopped = _PiecewiseContext(config, stop_at=(unit, 1))
+    with pytest.raises(KeyboardInterrupt, match="stopped with 1 of 3 seeds done"):
+        run_units(stopped, [unit], processes=1, progress=False)
+    config.budget.mppi = {"iterations": 2}  # another fingerprint: the kept seed is stale
+    again = _PiecewiseContext(config)
+    run_units(again, [unit], processes=1, progress=False)
+    assert again.computed == [(unit, 0), (unit, 1), (unit, 2)]

@@ -319,3 +319,81 @@ def test_evaluate_warns_when_the_split_holds_fewer_windows_than_asked(smoke_run,
     assert 0 < found < 5000 and line.endswith(f"all {found} are used")
     results = (tmp_path / "e" / "results.md").read_text()
     assert f"Open loop: {found} windows x 1 seeds" in results  # what was run
+
+
+def test_units_stopped_between_their_pieces_go_on_to_the_result_of_one_call(
+    smoke_run, tmp_path, monkeypatch
+):
+    """An open loop kept seed by seed and a closed loop round by round, stopped after their
+    first piece and run again, equal one call over every seed / round (the run's models)."""
+    import torch
+
+    from pijepa_trl.evaluation import jobs
+    from pijepa_trl.evaluation.closed_loop import run_closed_loop
+    from pijepa_trl.evaluation.open_loop import run_open_loop
+    from pijepa_trl.evaluation.pipeline import setup_of
+
+    out, _ = smoke_run
+    shutil.copytree(out, tmp_path / "run")
+    config = PlanCastConfig.from_run(tmp_path / "run")
+    config.budget.seeds, config.budget.closed_loop_episodes = (0, 1), 2
+    config.budget.closed_loop_parts = 1  # one unit of 2 rounds
+    monkeypatch.setattr(jobs, "CLOSED_LOOP_ROUND", 1)  # 2 rounds of 1 task
+    setup = setup_of(config)
+    context = jobs.EvaluationContext(setup)
+    open_unit, closed_unit = ("open_loop", "PiJEPA"), ("closed_loop", "PiJEPA")
+    one_call = run_open_loop(
+        {"PiJEPA": context.method("PiJEPA")},
+        context.open_loop_batch,
+        wm_normalizer=context.normalizer,
+        generator=context.generator,
+        seeds=(0, 1),
+        batch_size=config.budget.open_loop_batch,
+        progress=False,
+    )
+    tasks = run_closed_loop(
+        context.closed_loop_env(1),
+        {
+            "PiJEPA": jobs.ClosedLoopPlanner(
+                planner=context.method(
+                    "PiJEPA", plan_cost=config.budget.closed_loop_plan_cost, closed_loop=True
+                ),
+                encoder=context.wm_encoder,
+                normalizer=context.normalizer,
+                context=context.context_frames,
+            )
+        },
+        rounds=2,
+        seed=config.seed,
+        generator=context.generator,
+        progress=False,
+    )["PiJEPA"]
+
+    def stop_on_second_call(real):
+        calls = []
+
+        def stopping(*args, **kwargs):
+            calls.append(1)
+            if len(calls) == 2:
+                raise KeyboardInterrupt
+            return real(*args, **kwargs)
+
+        return stopping
+
+    for unit in (open_unit, closed_unit):
+        name = "run_open_loop" if unit[0] == "open_loop" else "run_closed_loop"
+        with monkeypatch.context() as patch:
+            patch.setattr(jobs, name, stop_on_second_call(getattr(jobs, name)))
+            with pytest.raises(KeyboardInterrupt, match=r"stopped with 1 of 2 (seeds|rounds)"):
+                jobs.run_units(jobs.EvaluationContext(setup), [unit], processes=1, progress=False)
+    results = jobs.run_units(
+        jobs.EvaluationContext(setup), [open_unit, closed_unit], processes=1, progress=False
+    )
+    assert torch.equal(results[open_unit].poses, one_call.poses["PiJEPA"])
+    for key, value in one_call.diagnostics["PiJEPA"].items():
+        assert torch.equal(results[open_unit].diagnostics[key], value), key
+    assert torch.equal(results[closed_unit].final_distance, tasks.final_distance)
+    torch.testing.assert_close(
+        results[closed_unit].paths, tasks.paths, rtol=0, atol=0, equal_nan=True
+    )
+    assert not (setup.layout.evaluation / "partial" / "open_loop-PiJEPA").exists()
