@@ -82,6 +82,7 @@ from pijepa_trl.policy.report import (
 )
 from pijepa_trl.policy.train import load_policy
 from pijepa_trl.progress import progress_bar
+from pijepa_trl.training.interrupt import interrupt_once_per_stop
 from pijepa_trl.world_model import JEPAWorldModelEnv
 from pijepa_trl.world_model.env import PlanCost
 from pijepa_trl.world_model.train import load_world_model
@@ -680,6 +681,7 @@ _WORKER: EvaluationContext | None = None
 def init_worker(setup: EvaluationSetup) -> None:
     """Build the worker's context (the units' graph initializer)."""
     global _WORKER
+    interrupt_once_per_stop()  # a Ctrl-C arrives twice here: directly and passed on
     set_threads(setup.threads)
     _WORKER = EvaluationContext(setup)
 

@@ -72,4 +72,35 @@ class StopRequests:
         self._restore()
 
 
-__all__ = ["REPEAT_WINDOW_S", "StopRequests", "TrainingInterrupted"]
+class _InterruptOnce:
+    """A handler that raises ``KeyboardInterrupt`` on a stop signal, except on the copy of
+    one that arrives within ``REPEAT_WINDOW_S`` of it."""
+
+    def __init__(self) -> None:
+        self.last: float | None = None
+
+    def __call__(self, signum: int, frame) -> None:
+        now = time.monotonic()
+        if self.last is not None and now - self.last <= REPEAT_WINDOW_S:
+            return
+        self.last = now
+        raise KeyboardInterrupt
+
+
+def interrupt_once_per_stop() -> None:
+    """In a worker process: SIGINT and SIGTERM raise ``KeyboardInterrupt``, and a copy of the
+    signal within ``REPEAT_WINDOW_S`` is ignored.
+
+    A terminal's Ctrl-C reaches a worker directly and again through the main process, which
+    passes on what it gets; with Python's own handler the copy lands while the worker reports
+    the first (its exception being pickled for the main process) and the report is lost. A
+    signal the process was started ignoring stays ignored. A training's
+    :class:`StopRequests` puts this handler back when it ends.
+    """
+    handler = _InterruptOnce()
+    for signum in _SIGNALS:
+        if signal.getsignal(signum) is not signal.SIG_IGN:
+            signal.signal(signum, handler)
+
+
+__all__ = ["REPEAT_WINDOW_S", "StopRequests", "TrainingInterrupted", "interrupt_once_per_stop"]

@@ -24,3 +24,20 @@ def stop_on_signal(seconds: float, message: str, ready: str) -> str:
     if signalled:
         raise KeyboardInterrupt(message)
     return "no signal"
+
+
+def report_after_a_slow_stop(seconds: float, message: str, ready: str) -> str:
+    """Wait up to ``seconds`` under the process's own SIGINT handler; on ``KeyboardInterrupt``
+    take half a second to stop (as a unit saving its last piece does), then report ``message``.
+    The file ``ready`` holds this worker's pid."""
+    import os
+
+    with open(ready + ".tmp", "w") as f:
+        f.write(str(os.getpid()))
+    os.replace(ready + ".tmp", ready)
+    try:
+        time.sleep(seconds)
+    except KeyboardInterrupt:
+        time.sleep(0.5)  # a copy of the signal that lands here must not lose the report
+        raise KeyboardInterrupt(message) from None
+    return "no signal"

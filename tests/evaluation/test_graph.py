@@ -9,12 +9,14 @@ import json
 import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 import torch
 
 from pijepa_trl.evaluation.graph import Task, critical_paths, run_graph
-from tests.evaluation._stopped_task import stop_after, stop_on_signal
+from pijepa_trl.training.interrupt import interrupt_once_per_stop
+from tests.evaluation._stopped_task import report_after_a_slow_stop, stop_after, stop_on_signal
 
 # Worker tasks are standard-library functions: a spawned worker imports nothing else (fast).
 _sleep = time.sleep
@@ -240,3 +242,31 @@ def test_a_signal_to_this_process_alone_stops_the_workers_and_reports_them(
         "world_model: stopped at step 4; A",
     ]
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_terminals_ctrl_c_reaches_a_worker_twice_and_its_report_survives(tmp_path, ctrl_c_raises):
+    """Ctrl-C in a terminal signals the workers directly, and the main process passes its own
+    on: the copy must not land in the worker's report of the first (it lost the message)."""
+    ready = [str(tmp_path / "a"), str(tmp_path / "b")]
+
+    def ctrl_c():  # to the workers, then to this process, as a terminal's process group gets it
+        for _ in range(6000):
+            if all(os.path.exists(r) for r in ready):
+                break
+            time.sleep(0.01)
+        for r in ready:
+            os.kill(int(Path(r).read_text()), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(1)
+
+    tasks = [
+        Task("a", report_after_a_slow_stop, (120, "kept 2 of 3 seeds", ready[0]), cost=5),
+        Task("b", report_after_a_slow_stop, (120, "kept 1 of 8 rounds", ready[1]), cost=4),
+    ]
+    with pytest.raises(KeyboardInterrupt) as info:
+        run_graph(tasks, processes=2, prepare=ctrl_c, initializer=interrupt_once_per_stop)
+    assert sorted(str(info.value).split("\n  ")) == [
+        "",
+        "a: kept 2 of 3 seeds",
+        "b: kept 1 of 8 rounds",
+    ]
