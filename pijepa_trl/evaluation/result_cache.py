@@ -12,6 +12,7 @@ run computes the rest. They are removed once the whole unit is stored.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import shutil
 from pathlib import Path
@@ -107,8 +108,11 @@ class ResultCache:
         self._save(self.pieces_folder(unit) / f"{piece}.pt", fingerprint, result)
 
     def drop_pieces(self, unit: Unit) -> None:
-        """Remove ``unit``'s pieces (once the whole unit is stored)."""
-        shutil.rmtree(self.pieces_folder(unit), ignore_errors=True)
+        """Remove ``unit``'s pieces (once the whole unit is stored), and ``partial/`` once empty."""
+        folder = self.pieces_folder(unit)
+        shutil.rmtree(folder, ignore_errors=True)
+        with contextlib.suppress(OSError):  # another unit's pieces are still there
+            folder.parent.rmdir()
 
 
 __all__ = ["ResultCache", "Unit", "from_plain", "to_plain"]

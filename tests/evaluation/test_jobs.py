@@ -564,7 +564,7 @@ def test_a_stopped_unit_keeps_its_finished_pieces_and_the_next_run_computes_the_
     # Octo-WM (the first to run) computes only the seed it stopped in; Octo never ran
     assert again.computed == [(("open_loop", "Octo-WM"), 2)] + [(units[0], i) for i in range(3)]
     assert all(torch.equal(results[u], whole[u]) for u in units)
-    assert not kept.exists()  # the pieces go once the unit is stored whole
+    assert not kept.parent.exists()  # the pieces go once the unit is stored whole
 
 
 def test_pieces_of_other_inputs_are_computed_again(tmp_path):
