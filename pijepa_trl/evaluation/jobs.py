@@ -586,10 +586,10 @@ class EvaluationContext:
     def _in_pieces(self, unit: Unit, pieces: Mapping[str, Callable[[], object]], what: str):
         """Each piece's result, computed or read back: a piece is stored as it finishes
         (:meth:`ResultCache.save_piece`), so a stopped unit loses only the one it was in."""
-        cache, fingerprint = ResultCache(self.setup.layout.evaluation), None
+        cache = ResultCache(self.setup.layout.evaluation)
+        fingerprint = unit_fingerprint(self.setup, unit)
         results = []
         for piece, compute in pieces.items():
-            fingerprint = fingerprint or unit_fingerprint(self.setup, unit)
             result = cache.load_piece(unit, piece, fingerprint)
             if result is None:
                 try:
