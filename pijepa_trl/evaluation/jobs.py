@@ -747,12 +747,15 @@ def unit_tasks(
         return cached
 
     def done(unit: Unit, result) -> None:
-        if unit in results:  # the cached result
-            return
-        cache.save(unit, fingerprints[unit], result)
-        cache.drop_pieces(unit)  # the pieces a stopped run kept, now in the whole
-        results[unit] = result
-        advance(unit, "done")
+        computed = unit not in results  # else the cached result
+        if computed:
+            cache.save(unit, fingerprints[unit], result)
+        # the pieces a stopped run kept are in the stored unit now (a run stopped after
+        # storing it, before this, left them beside its cached result)
+        cache.drop_pieces(unit)
+        if computed:
+            results[unit] = result
+            advance(unit, "done")
 
     tasks = [
         Task(

@@ -24,6 +24,19 @@ REPEAT_WINDOW_S = 1.0
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
+def _install(handler) -> dict[int, object]:
+    """``handler`` for SIGINT and SIGTERM; returns the handlers it replaced.
+
+    An ignored signal stays ignored: a shell starts its background jobs with SIGINT
+    ignored, so that a Ctrl-C meant for the script spares them.
+    """
+    return {
+        signum: signal.signal(signum, handler)
+        for signum in _SIGNALS
+        if signal.getsignal(signum) is not signal.SIG_IGN
+    }
+
+
 class TrainingInterrupted(KeyboardInterrupt):
     """A training stopped by a signal, after writing its checkpoint at the step it reached."""
 
@@ -61,11 +74,7 @@ class StopRequests:
 
     def __enter__(self) -> StopRequests:
         if threading.current_thread() is threading.main_thread():
-            for signum in _SIGNALS:
-                # an ignored signal stays ignored: a shell starts its background jobs with
-                # SIGINT ignored, so that a Ctrl-C meant for the script spares them
-                if signal.getsignal(signum) is not signal.SIG_IGN:
-                    self._previous[signum] = signal.signal(signum, self._handle)
+            self._previous = _install(self._handle)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -97,10 +106,7 @@ def interrupt_once_per_stop() -> None:
     signal the process was started ignoring stays ignored. A training's
     :class:`StopRequests` puts this handler back when it ends.
     """
-    handler = _InterruptOnce()
-    for signum in _SIGNALS:
-        if signal.getsignal(signum) is not signal.SIG_IGN:
-            signal.signal(signum, handler)
+    _install(_InterruptOnce())
 
 
 __all__ = ["REPEAT_WINDOW_S", "StopRequests", "TrainingInterrupted", "interrupt_once_per_stop"]

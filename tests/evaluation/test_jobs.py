@@ -577,3 +577,16 @@ def test_pieces_of_other_inputs_are_computed_again(tmp_path):
     again = _PiecewiseContext(config)
     run_units(again, [unit], processes=1, progress=False)
     assert again.computed == [(unit, 0), (unit, 1), (unit, 2)]
+
+
+def test_pieces_left_beside_a_stored_unit_go_at_the_next_run(tmp_path):
+    """A run stopped after storing a unit, before removing its pieces, leaves them: the next
+    run, which reads the unit from the cache, removes them."""
+    config = _config(tmp_path)
+    unit = ("open_loop", "Octo")
+    run_units(_PiecewiseContext(config), [unit], processes=1, progress=False)
+    cache = ResultCache(RunLayout.for_run(config.out).evaluation)
+    cache.save_piece(unit, "seed0", "stale", torch.zeros(1))  # as a stop would leave it
+    again = _PiecewiseContext(config)
+    run_units(again, [unit], processes=1, progress=False)
+    assert again.computed == [] and not cache.pieces_folder(unit).parent.exists()
