@@ -19,7 +19,7 @@ from contextlib import ExitStack, contextmanager, redirect_stderr
 from pathlib import Path
 
 import pijepa_trl
-from pijepa_trl.folder_lock import folder_lock, input_lock
+from pijepa_trl.folder_lock import file_lock, folder_lock, input_lock
 
 #: Modules providing ``register(subparsers)``, in the order ``--help`` lists them.
 COMMAND_MODULES = (
@@ -71,14 +71,17 @@ def _lock_folders(args: argparse.Namespace, held: ExitStack) -> None:
     """Lock the output folder the command writes, and share the locks of the folders it
     reads (:data:`INPUT_FOLDERS`), for its whole run (``pijepa_trl.folder_lock``).
 
-    Not for a ``--out`` that is a file (``train-encoder``: one atomic write), nor on the
-    ranks but the first under torchrun (one job, one lock).
+    A ``--out`` that is a file (``train-encoder``) holds its ``OUT.lock`` instead
+    (:func:`~pijepa_trl.folder_lock.file_lock`). Not on the ranks but the first under
+    torchrun (one job, one lock).
     """
     if os.environ.get("RANK", "0") != "0":
         return
     out = None if getattr(args, "out_is_file", False) else getattr(args, "out", None)
     if out is not None:
         held.enter_context(folder_lock(out))
+    elif getattr(args, "out", None) is not None:
+        held.enter_context(file_lock(args.out))
     for name in INPUT_FOLDERS:
         given = getattr(args, name, None)
         for folder in [given] if isinstance(given, str) else given or ():

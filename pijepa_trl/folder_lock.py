@@ -22,6 +22,16 @@ old file, one on a new one). The folder's own lock writes nothing and, being
 the kernel's, dies with its process, so a killed command leaves none behind.
 Where ``flock`` is missing (Windows), commands run unlocked, as before; where a
 file system refuses it (some network ones), they do too, with a warning.
+
+A command whose output is one file (``train-encoder --out enc.pt``, which also keeps
+``enc.pt.resume`` while it trains) cannot lock that file: it is written by an atomic
+replace, which swaps the inode a lock would sit on. Nor its folder: two such commands
+writing two files of one folder (a seed sweep) must run side by side. It holds
+:func:`file_lock` instead, on ``enc.pt.lock``: made for the lock and removed, while
+still held, at the end. A lock file removed while another command had it open leaves
+that command holding the lock of a file no longer there, so the lock counts only once
+the path still names the file locked (checked after locking, retried otherwise). A
+killed command's lock file stays, unlocked; the next command takes it over.
 """
 
 from __future__ import annotations
@@ -137,6 +147,56 @@ def input_lock(folder: str | os.PathLike, name: str) -> Iterator[None]:
             os.close(fd)
 
 
+#: Appended to an output file's name for :func:`file_lock`'s lock file.
+LOCK_SUFFIX = ".lock"
+
+
+@contextmanager
+def file_lock(out: str | os.PathLike) -> Iterator[None]:
+    """Hold the lock of the output file ``out`` for the block, in ``OUT.lock`` (see the
+    module's docstring); ``out``'s folder must exist, or nothing is locked (the command's
+    own checks say that it is missing).
+
+    Raises:
+        FolderInUse: another command writes ``out``.
+    """
+    path = Path(out).with_name(Path(out).name + LOCK_SUFFIX)
+    fd = _locked_file(path) if fcntl is not None and path.parent.is_dir() else None
+    try:
+        yield
+    finally:
+        if fd is not None:
+            path.unlink(missing_ok=True)  # before the release: no one else holds it yet
+            os.close(fd)
+
+
+def _locked_file(path: Path) -> int | None:
+    """An fd holding the exclusive lock of the lock file ``path`` (made if missing)."""
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:  # an unwritable folder: the command's own write says so
+            warnings.warn(f"{path}: cannot make it ({e.strerror}); running unlocked", stacklevel=4)
+            return None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            os.close(fd)
+            if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise FolderInUse(
+                    f"out: {path.with_suffix('')} is being written by another pijepa command "
+                    f"(it holds {path}); wait for that one to end, or give another --out"
+                ) from None
+            warnings.warn(f"{path}: cannot lock it ({e.strerror}); running unlocked", stacklevel=4)
+            return None
+        try:
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                return fd
+        except FileNotFoundError:  # removed by its holder between our open and our lock
+            pass
+        os.close(fd)  # a file no longer at the path: lock the one there now
+
+
 def hold_for_script(parser: argparse.ArgumentParser, folder: str | os.PathLike, held: ExitStack):
     """For the example scripts, which read a finished run and write into it (tuning stores,
     ceilings): hold the run folder's lock in ``held``; a folder in use is ``parser.error``
@@ -153,4 +213,4 @@ def _remove_empty(created: list[Path]) -> None:
             made.rmdir()
 
 
-__all__ = ["FolderInUse", "folder_lock", "hold_for_script", "input_lock"]
+__all__ = ["FolderInUse", "file_lock", "folder_lock", "hold_for_script", "input_lock"]

@@ -39,8 +39,9 @@ def pytest_collection_modifyitems(config, items):
 
 _HOLD = (
     "import sys, time\n"
-    "from pijepa_trl.folder_lock import folder_lock, input_lock\n"
-    "lock = input_lock(sys.argv[1], 'data') if sys.argv[2] == 'read' else folder_lock(sys.argv[1])\n"
+    "from pijepa_trl.folder_lock import file_lock, folder_lock, input_lock\n"
+    "how = {'read': lambda p: input_lock(p, 'data'), 'file': file_lock, 'write': folder_lock}\n"
+    "lock = how[sys.argv[2]](sys.argv[1])\n"
     "with lock:\n"
     "    print('held', flush=True)\n"
     "    time.sleep(120)\n"
@@ -49,7 +50,8 @@ _HOLD = (
 
 @pytest.fixture
 def holder():
-    """Start a process that holds a folder's lock (as a running command does); yields it."""
+    """Start a process that holds a folder's lock (as a running command does), or with
+    ``how="file"`` an output file's; yields it."""
     procs = []
 
     def hold(folder, how: str = "write") -> subprocess.Popen:

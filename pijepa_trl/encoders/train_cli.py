@@ -64,7 +64,7 @@ def register(subparsers) -> None:
         ),
     )
     add_arguments(p, TrainEncoderCommand, flatten=("training",))
-    p.set_defaults(build=_build, run=_run, parser=p, out_is_file=True)  # no folder to lock
+    p.set_defaults(build=_build, run=_run, parser=p, out_is_file=True)  # OUT.lock, no folder
 
 
 def check_out(command: TrainEncoderCommand, store: EpisodeStore) -> None:

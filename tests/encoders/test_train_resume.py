@@ -125,3 +125,28 @@ def test_a_damaged_progress_file_is_named_and_left_as_it_is(tiny_store, tmp_path
     err = capsys.readouterr().err
     assert "enc.pt.resume" in err and "move it away to train" in err
     assert resume_path(out).read_bytes() == b"cut short" and not out.exists()
+
+
+def test_a_second_training_of_one_out_is_refused_while_the_first_runs(
+    tiny_store, tmp_path, holder, capsys, monkeypatch, ctrl_c_raises
+):
+    """Two ``train-encoder`` runs on one ``--out`` would both pass the checks above and
+    write each other's progress file: the second is refused at once and changes nothing."""
+    out = tmp_path / "enc.pt"
+    _stop_at(monkeypatch, 2, lambda: os.kill(os.getpid(), signal.SIGINT))
+    assert main(_argv(tiny_store, out)) == 130
+    monkeypatch.undo()
+    progress = resume_path(out).read_bytes()
+    first = holder(out, "file")  # the same command, still running elsewhere
+    assert main(_argv(tiny_store, out)) == 2
+    err = capsys.readouterr().err
+    assert "is being written by another pijepa command" in err and "enc.pt.lock" in err
+    assert resume_path(out).read_bytes() == progress and not out.exists()
+    # a sweep writing another file of the same folder runs beside it
+    assert main(_argv(tiny_store, tmp_path / "other.pt")) == 0
+    first.kill()  # killed: its lock file stays behind, unlocked, and is taken over
+    first.wait()
+    assert (tmp_path / "enc.pt.lock").exists()
+    assert main(_argv(tiny_store, out)) == 0
+    assert out.is_file() and not resume_path(out).exists()
+    assert sorted(p.name for p in tmp_path.glob("*.lock")) == []

@@ -1,13 +1,15 @@
 """One pijepa command per output folder: a second one is refused at once and changes nothing."""
 
+import os
 import signal
 import sys
 
 import pytest
 
+from pijepa_trl import folder_lock as folder_lock_module
 from pijepa_trl.cli import main
 from pijepa_trl.data.episodes import EpisodeStore
-from pijepa_trl.folder_lock import FolderInUse, folder_lock
+from pijepa_trl.folder_lock import FolderInUse, file_lock, folder_lock
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="flock is POSIX")
 
@@ -101,18 +103,49 @@ def test_the_lock_in_one_process(tmp_path):
         pass
 
 
-def test_train_encoder_writes_a_file_and_locks_no_folder(tmp_path, holder, capsys):
+def test_train_encoder_locks_its_file_not_a_folder(tmp_path, holder, capsys):
     """``train-encoder --out enc.pt`` writes one file atomically: no folder named enc.pt is
-    made for a lock, and the folder holding it may be in use by another command."""
+    made for a lock, the folder holding it may be in use by another command, and a
+    refused command leaves no lock file."""
     holder(tmp_path)
     args = ["train-encoder", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "e.pt")]
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "none" in err and "in use" not in err
-    assert not (tmp_path / "e.pt").exists()
-    # a held lock on the path itself: a command that locked --out as a folder would stop there
-    holder(tmp_path / "f.pt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    holder(tmp_path / "f.pt", "file")  # another command training f.pt
     args[-1] = str(tmp_path / "f.pt")
     assert main(args) == 2
-    err = capsys.readouterr().err
-    assert "none" in err and "in use" not in err
+    assert "being written by another pijepa command" in capsys.readouterr().err
+
+
+def test_the_file_lock_in_one_process(tmp_path):
+    out = tmp_path / "enc.pt"
+    with file_lock(out):
+        assert (tmp_path / "enc.pt.lock").is_file()
+        with pytest.raises(FolderInUse, match=r"enc\.pt is being written"), file_lock(out):
+            pass
+        assert (tmp_path / "enc.pt.lock").is_file()  # the refused one leaves it to its holder
+    assert not (tmp_path / "enc.pt.lock").exists()
+    with file_lock(tmp_path / "missing" / "enc.pt"):  # no folder: nothing to lock in
+        pass
+    assert not (tmp_path / "missing").exists()
+
+
+def test_a_lock_file_removed_before_it_was_locked_is_not_held(tmp_path, monkeypatch):
+    """Its holder removed it between our open and our lock: the path names another file,
+    and the lock counts only on the file there now."""
+    path = tmp_path / "enc.pt.lock"
+    real, calls = folder_lock_module.fcntl.flock, []
+
+    def flock_after_removal(fd, how):
+        if not calls:
+            path.unlink()  # the holder's release, in between
+        calls.append(fd)
+        return real(fd, how)
+
+    monkeypatch.setattr(folder_lock_module.fcntl, "flock", flock_after_removal)
+    fd = folder_lock_module._locked_file(path)
+    assert len(calls) == 2 and fd == calls[1]
+    assert os.fstat(fd).st_ino == os.stat(path).st_ino
+    os.close(fd)
