@@ -44,9 +44,11 @@ from pijepa_trl.encoders.cache import (
 )
 from pijepa_trl.encoders.registry import (
     DEFAULT_ENCODER,
+    SHORT_NAMES,
     available_encoders,
     check_weights,
     load_encoder,
+    registry_name,
     verify_encoder,
 )
 
@@ -64,7 +66,7 @@ class EncodeCommand:
     """Feature cache folder (created; running again resumes)."""
     encoder: str = DEFAULT_ENCODER
     """Encoder name (navworld_learned, the main job's; navworld, random features;
-    dinov2_vits14, vjepa2_vitl...)."""
+    dinov2 or vjepa2, the paper's dinov2_vits14 and vjepa2_vitl; dinov2_vitb14...)."""
     weights: str | None = None
     """Checkpoint file or Hugging Face folder (None: the encoder needs none, or its shipped ones)."""
     batch_size: int = field(default=DEFAULT_BATCH_SIZE, metadata=RUNTIME)
@@ -82,9 +84,13 @@ class EncodeCommand:
     """Show progress."""
 
     def __post_init__(self) -> None:
+        self.encoder = registry_name(self.encoder)  # config.json records the full name
         known = available_encoders()
         if self.encoder not in known:
-            raise ValueError(f"encoder: expected one of {known}, found {self.encoder!r}")
+            raise ValueError(
+                f"encoder: expected one of {', '.join(SHORT_NAMES)} or a registry name "
+                f"{known}, found {self.encoder!r}"
+            )
         check_weights("weights", self.encoder, self.weights)
         if self.batch_size < 1:
             raise ValueError(f"batch_size: expected >= 1, found {self.batch_size}")

@@ -57,6 +57,20 @@ def available_encoders() -> list[str]:
     return ["navworld", "navworld_learned", *DINOV2_ARCHS, *VJEPA2_ARCHS]
 
 
+#: Short encoder names the commands accept -> registry names (the paper's encoders).
+SHORT_NAMES = {"navworld": "navworld", "dinov2": "dinov2_vits14", "vjepa2": "vjepa2_vitl"}
+
+
+def registry_name(name: str) -> str:
+    """The registry name of a short one (:data:`SHORT_NAMES`); any other name as it is.
+
+    Example:
+        >>> registry_name("dinov2"), registry_name("dinov2_vitb14")
+        ('dinov2_vits14', 'dinov2_vitb14')
+    """
+    return SHORT_NAMES.get(name, name)
+
+
 def check_weights(field_name: str, name: str, weights: str | os.PathLike | None) -> None:
     """Raise before any work if encoder ``name`` can only be built from weights the user
     gives (DINOv2, V-JEPA 2) and none are, or if the weights given do not exist. The

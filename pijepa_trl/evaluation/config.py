@@ -21,6 +21,7 @@ from pijepa_trl.data.gnm import GNMConfig
 from pijepa_trl.data.windows import WindowNeed, require_windows
 from pijepa_trl.encoders import DEFAULT_ENCODER, available_encoders, check_weights
 from pijepa_trl.encoders.cache import FeatureCache
+from pijepa_trl.encoders.registry import SHORT_NAMES
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.evaluation.pooled import (
@@ -45,7 +46,7 @@ from pijepa_trl.world_model.train import WorldModelTrainingConfig
 
 FORMATS = ("navworld", "cast", "gnm", "store")
 #: Short encoder names of the command line -> registry names.
-ENCODERS = {"navworld": "navworld", "dinov2": "dinov2_vits14", "vjepa2": "vjepa2_vitl"}
+ENCODERS = SHORT_NAMES
 #: The main job's departures from the paper's MPPI settings, chosen on tuning worlds of
 #: another generator seed with ``examples/tune_planner.py`` (never the validation
 #: windows; the measurement is in docs/results.md): keep the policy's own samples among the

@@ -127,6 +127,23 @@ def test_defaults_are_the_librarys_own(tmp_path):
     assert train.progress
 
 
+def test_encode_takes_the_main_jobs_short_encoder_names(tmp_path):
+    """``--encoder dinov2`` (the README's main-job form) means the same to ``encode``, and
+    its config records the registry name, so both spellings reuse one cache."""
+    weights = tmp_path / "w.pth"
+    weights.write_bytes(b"")  # only its existence is checked before any work
+    for short, full in (("dinov2", "dinov2_vits14"), ("vjepa2", "vjepa2_vitl")):
+        args = _parse("encode", ["--data", "d", "--out", "x", "--encoder", short])
+        args.weights = str(weights)
+        assert from_namespace(EncodeCommand, args).encoder == full
+        plan = PlanCastConfig(encoder=short, weights=str(weights))
+        assert plan.encoder_name == full
+    with pytest.raises(ValueError, match=r"expected one of navworld, dinov2, vjepa2 or a reg"):
+        from_namespace(
+            EncodeCommand, _parse("encode", ["--data", "d", "--out", "x", "--encoder", "dino"])
+        )
+
+
 def test_cli_store_equals_the_librarys(tmp_path):
     """``navworld generate`` writes the bytes ``generate_dataset`` writes with the same settings."""
     from pijepa_trl.data.episodes import EpisodeStore
