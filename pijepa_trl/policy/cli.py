@@ -10,14 +10,12 @@ main job's policy stage reads. Mirrors ``pijepa train-wm``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 
-from pijepa_trl.configuration import add_arguments, check_reuse, from_namespace
-from pijepa_trl.data.windows import require_windows
+from pijepa_trl.configuration import add_arguments
 from pijepa_trl.policy.train import CHECKPOINT_KIND, PolicyTrainingConfig, train_policy
 from pijepa_trl.training.inputs import (
     TrainingInputs,
-    check_same_inputs,
+    build_training,
     run_training,
     training_summary,
 )
@@ -40,18 +38,7 @@ def register(subparsers) -> None:
 
 
 def _build(args: argparse.Namespace):
-    inputs = from_namespace(TrainingInputs, args)
-    config = from_namespace(PolicyTrainingConfig, args)  # checked before open() creates --out
-    store, features = inputs.open()
-    config = dataclasses.replace(
-        config, trainer=dataclasses.replace(config.trainer, out_dir=inputs.out)
-    )
-    # a folder of other settings or of another command: refused with the arguments
-    check_reuse(inputs.out, {CHECKPOINT_KIND: config}, what="the training")
-    check_same_inputs(inputs.out, features)
-    require_windows(store, config.windows_read())
-    inputs.check_out()
-    return store, features, config, inputs.threads
+    return build_training(args, PolicyTrainingConfig, CHECKPOINT_KIND, resolve=False)
 
 
 def _run(built) -> int:

@@ -7,6 +7,8 @@ the training settings themselves come from the training config.
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import hashlib
 import json
 from collections.abc import Callable, Mapping
@@ -16,8 +18,15 @@ from typing import Any
 
 import torch
 
-from pijepa_trl.configuration import ReuseRefused, check_threads, check_writable
+from pijepa_trl.configuration import (
+    ReuseRefused,
+    check_reuse,
+    check_threads,
+    check_writable,
+    from_namespace,
+)
 from pijepa_trl.data.episodes import EpisodeStore
+from pijepa_trl.data.windows import require_windows
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.training.checkpoint import CHECKPOINT_NAME, checkpoint_extras
 from pijepa_trl.training.distributed import process_rank, shutdown_distributed
@@ -49,6 +58,37 @@ class TrainingInputs:
     def check_out(self) -> None:
         """Create ``out`` when it is missing; ``ValueError`` unless it can be written."""
         check_writable(self.out)
+
+
+def build_training(args: argparse.Namespace, config_cls: type, kind: str, *, resolve: bool):
+    """What ``train-wm`` and ``train-policy`` check before any work, in this order: the
+    settings (before ``--out`` is created), the store and its cache, a folder of another
+    command or of other settings or inputs (refused), the windows the training reads
+    (every episode long enough), then ``--out`` is created.
+
+    Args:
+        args: the command's parsed flags (:class:`TrainingInputs` and ``config_cls``).
+        config_cls: the training's config dataclass.
+        kind: its section in ``config.json`` (the checkpoint kind).
+        resolve: complete the config from the feature cache (``config.resolve(features)``:
+            the world model's token shape).
+
+    Returns:
+        ``(store, features, config, threads)``.
+    """
+    inputs = from_namespace(TrainingInputs, args)
+    config = from_namespace(config_cls, args)
+    store, features = inputs.open()
+    config = dataclasses.replace(
+        config, trainer=dataclasses.replace(config.trainer, out_dir=inputs.out)
+    )
+    if resolve:
+        config = config.resolve(features)
+    check_reuse(inputs.out, {kind: config}, what="the training")
+    check_same_inputs(inputs.out, features)
+    require_windows(store, config.windows_read())
+    inputs.check_out()
+    return store, features, config, inputs.threads
 
 
 def inputs_digest(features: FeatureCache) -> str | None:
@@ -112,6 +152,7 @@ def run_training(train: Callable[[], dict], threads: int | None) -> int:
 
 __all__ = [
     "TrainingInputs",
+    "build_training",
     "check_same_inputs",
     "inputs_digest",
     "run_training",

@@ -11,13 +11,11 @@ world-model stage reads. Mirrors ``pijepa train-policy``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 
-from pijepa_trl.configuration import add_arguments, check_reuse, from_namespace
-from pijepa_trl.data.windows import require_windows
+from pijepa_trl.configuration import add_arguments
 from pijepa_trl.training.inputs import (
     TrainingInputs,
-    check_same_inputs,
+    build_training,
     run_training,
     training_summary,
 )
@@ -58,19 +56,7 @@ def register(subparsers) -> None:
 
 
 def _build(args: argparse.Namespace):
-    inputs = from_namespace(TrainingInputs, args)
-    config = from_namespace(WorldModelTrainingConfig, args)  # checked before --out is created
-    store, features = inputs.open()
-    config = dataclasses.replace(
-        config, trainer=dataclasses.replace(config.trainer, out_dir=inputs.out)
-    )
-    config = config.resolve(features)
-    # a folder of other settings or of another command: refused with the arguments
-    check_reuse(inputs.out, {CHECKPOINT_KIND: config}, what="the training")
-    check_same_inputs(inputs.out, features)
-    require_windows(store, config.windows_read())
-    inputs.check_out()
-    return store, features, config, inputs.threads
+    return build_training(args, WorldModelTrainingConfig, CHECKPOINT_KIND, resolve=True)
 
 
 def _run(built) -> int:
