@@ -187,6 +187,7 @@ def _locked_file(path: Path) -> int | None:
                     f"out: {path.with_suffix('')} is being written by another pijepa command "
                     f"(it holds {path}); wait for that one to end, or give another --out"
                 ) from None
+            path.unlink(missing_ok=True)  # no command can lock it here: none holds it
             warnings.warn(f"{path}: cannot lock it ({e.strerror}); running unlocked", stacklevel=4)
             return None
         try:

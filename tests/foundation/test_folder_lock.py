@@ -1,5 +1,6 @@
 """One pijepa command per output folder: a second one is refused at once and changes nothing."""
 
+import errno
 import os
 import signal
 import sys
@@ -149,3 +150,13 @@ def test_a_lock_file_removed_before_it_was_locked_is_not_held(tmp_path, monkeypa
     assert len(calls) == 2 and fd == calls[1]
     assert os.fstat(fd).st_ino == os.stat(path).st_ino
     os.close(fd)
+
+
+def test_a_file_system_without_locks_runs_unlocked_and_leaves_no_lock_file(tmp_path, monkeypatch):
+    def no_locks(fd, how):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(folder_lock_module.fcntl, "flock", no_locks)
+    with pytest.warns(UserWarning, match="cannot lock it"), file_lock(tmp_path / "enc.pt"):
+        pass
+    assert list(tmp_path.iterdir()) == []
