@@ -77,11 +77,10 @@ def _lock_folders(args: argparse.Namespace, held: ExitStack) -> None:
     """
     if os.environ.get("RANK", "0") != "0":
         return
-    out = None if getattr(args, "out_is_file", False) else getattr(args, "out", None)
+    out = getattr(args, "out", None)
     if out is not None:
-        held.enter_context(folder_lock(out))
-    elif getattr(args, "out", None) is not None:
-        held.enter_context(file_lock(args.out))
+        lock = file_lock if getattr(args, "out_is_file", False) else folder_lock
+        held.enter_context(lock(out))
     for name in INPUT_FOLDERS:
         given = getattr(args, name, None)
         for folder in [given] if isinstance(given, str) else given or ():

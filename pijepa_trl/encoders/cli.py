@@ -44,11 +44,9 @@ from pijepa_trl.encoders.cache import (
 )
 from pijepa_trl.encoders.registry import (
     DEFAULT_ENCODER,
-    SHORT_NAMES,
-    available_encoders,
+    check_encoder_name,
     check_weights,
     load_encoder,
-    registry_name,
     verify_encoder,
 )
 
@@ -84,13 +82,7 @@ class EncodeCommand:
     """Show progress."""
 
     def __post_init__(self) -> None:
-        self.encoder = registry_name(self.encoder)  # config.json records the full name
-        known = available_encoders()
-        if self.encoder not in known:
-            raise ValueError(
-                f"encoder: expected one of {', '.join(SHORT_NAMES)} or a registry name "
-                f"{known}, found {self.encoder!r}"
-            )
+        self.encoder = check_encoder_name("encoder", self.encoder)  # config.json: the full name
         check_weights("weights", self.encoder, self.weights)
         if self.batch_size < 1:
             raise ValueError(f"batch_size: expected >= 1, found {self.batch_size}")

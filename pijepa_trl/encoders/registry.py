@@ -71,6 +71,18 @@ def registry_name(name: str) -> str:
     return SHORT_NAMES.get(name, name)
 
 
+def check_encoder_name(field_name: str, name: str) -> str:
+    """The registry name of ``name``, a short one or a registry name; ``ValueError``
+    naming both kinds when it is neither."""
+    known = available_encoders()
+    if registry_name(name) not in known:
+        raise ValueError(
+            f"{field_name}: expected one of {', '.join(SHORT_NAMES)} or a registry name "
+            f"{known}, found {name!r}"
+        )
+    return registry_name(name)
+
+
 def check_weights(field_name: str, name: str, weights: str | os.PathLike | None) -> None:
     """Raise before any work if encoder ``name`` can only be built from weights the user
     gives (DINOv2, V-JEPA 2) and none are, or if the weights given do not exist. The

@@ -19,9 +19,9 @@ from pijepa_trl.data.cast import CastConfig
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.data.gnm import GNMConfig
 from pijepa_trl.data.windows import WindowNeed, require_windows
-from pijepa_trl.encoders import DEFAULT_ENCODER, available_encoders, check_weights
+from pijepa_trl.encoders import DEFAULT_ENCODER, check_weights
 from pijepa_trl.encoders.cache import FeatureCache
-from pijepa_trl.encoders.registry import SHORT_NAMES
+from pijepa_trl.encoders.registry import SHORT_NAMES, check_encoder_name, registry_name
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
 from pijepa_trl.evaluation.pooled import (
@@ -442,12 +442,12 @@ class PlanCastConfig:
 
     @property
     def encoder_name(self) -> str:
-        return ENCODERS.get(self.encoder, self.encoder)
+        return registry_name(self.encoder)
 
     @property
     def policy_encoder_name(self) -> str:
         name = self.policy_encoder or self.encoder
-        return ENCODERS.get(name, name)
+        return registry_name(name)
 
     @property
     def cross_encoder(self) -> bool:
@@ -574,16 +574,6 @@ class EvaluateConfig:
                     f"{self.data}, or leave --{name.replace('_', '-')} out to encode into "
                     f"{Path(self.out) / 'features'}"
                 )
-
-
-def check_encoder_name(field_name: str, name: str) -> None:
-    """Raise ``ValueError`` unless ``name`` is a registered encoder (or a short name)."""
-    known = available_encoders()
-    if name not in known:
-        short = ", ".join(ENCODERS)
-        raise ValueError(
-            f"{field_name}: expected one of {short} or a registry name {known}, found {name!r}"
-        )
 
 
 @dataclass
