@@ -28,7 +28,7 @@ from pijepa_trl.configuration import (
 )
 from pijepa_trl.encoders import verify_encoder
 from pijepa_trl.evaluation.config import EvaluateConfig, PlanCastConfig, PoolConfig
-from pijepa_trl.evaluation.figures import plot_pooled
+from pijepa_trl.evaluation.figures import plot_between_runs, plot_pooled
 from pijepa_trl.evaluation.pipeline import evaluate_checkpoints, layout_of, run_plan_cast
 from pijepa_trl.evaluation.pooled import load_run, pool_runs, pooled_markdown
 from pijepa_trl.evaluation.stages import check_run_folder
@@ -146,6 +146,8 @@ instance over NavWorld worlds of several generator seeds:
 
 #: Section of ``pijepa pool`` in its output folder's ``config.json``.
 POOL_SECTION = "pool"
+#: ``pijepa pool``'s figure of each run's margins against its world model's 8-step error.
+BETWEEN_RUNS_FIGURE = "pooled_world_model.png"
 
 
 def _pool_settings(config: PoolConfig) -> dict[str, PoolConfig]:
@@ -181,7 +183,10 @@ def run_pool(config: PoolConfig) -> int:
         atomic_write_text(out / "pooled.md", text)
         atomic_write_json(out / "pooled.json", result)
         plot_pooled(out / "pooled.png", result)
-        print(f"written to {out}/ (pooled.md, pooled.json, pooled.png)")
+        written = ["pooled.md", "pooled.json", "pooled.png"]
+        if plot_between_runs(out / BETWEEN_RUNS_FIGURE, result, "world_model_ratio"):
+            written.append(BETWEEN_RUNS_FIGURE)
+        print(f"written to {out}/ ({', '.join(written)})")
     return 0
 
 

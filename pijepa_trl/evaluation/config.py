@@ -583,7 +583,8 @@ class PoolConfig:
     runs: tuple[str, ...] = field(metadata=POSITIONAL)
     """Output folders of main-job runs (for instance one per NavWorld generator seed)."""
     out: str | None = field(default=None, metadata=RUNTIME)
-    """Folder for pooled.md, pooled.json and pooled.png (none: print the tables only)."""
+    """Folder for pooled.md, pooled.json, pooled.png and, where the runs report their world
+    model's error, pooled_world_model.png (none: print the tables only)."""
     reference: str = "PiJEPA"
     """The method compared with every other one."""
     metric: str = "ate_xy_final"

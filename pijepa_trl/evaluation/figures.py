@@ -329,3 +329,34 @@ def plot_pooled(path: str | os.PathLike, result: Mapping) -> None:
         ax.legend(fontsize=8)
     fig.tight_layout()
     _save(fig, path)
+
+
+def plot_between_runs(path: str | os.PathLike, result: Mapping, figure: str) -> bool:
+    """Each run's margins against one of its own figures (``figure``, e.g. the world
+    model's ratio to copying), one panel per margin, with each run's 95% interval and
+    the Pearson r of ``pijepa pool``'s "Between runs". False (nothing drawn) when no
+    margin was correlated with ``figure``."""
+    from pijepa_trl.evaluation.between_runs import DIAGNOSTICS, margin_rows
+
+    section = result.get("between_runs") or {}
+    correlations = (section.get("correlations") or {}).get(figure)
+    if not correlations:
+        return False
+    plt = _pyplot()
+    keys = list(correlations)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.6), squeeze=False)
+    for ax, key in zip(axes[0], keys, strict=True):
+        label, rows = margin_rows(result)[key]
+        held = [(diag[figure], d) for d, diag in rows if figure in diag]
+        xs = [x for x, _ in held]
+        ys = [d["mean"] for _, d in held]
+        err = [[d["mean"] - d["low"] for _, d in held], [d["high"] - d["mean"] for _, d in held]]
+        ax.errorbar(xs, ys, yerr=err, fmt="o", capsize=2, color="tab:green", ms=4)
+        ax.axhline(0.0, color="grey", lw=1)
+        c = correlations[key]
+        ax.set_title(f"{label}\nr = {c['r']:+.2f} (p {c['p']:.3f}, {c['runs']} runs)", fontsize=8)
+        ax.set_xlabel(DIAGNOSTICS[figure], fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    _save(fig, path)
+    return True

@@ -24,13 +24,18 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 
 import torch
 
 from pijepa_trl.configuration import CONFIG_NAME, field_defaults, flatten_json
+from pijepa_trl.evaluation.between_runs import (
+    between_runs,
+    between_runs_markdown,
+    run_diagnostics,
+)
 from pijepa_trl.evaluation.cases import (
     CLOSED_LOOP_CASES,
     OPEN_LOOP_CASES,
@@ -62,6 +67,8 @@ class RunCases:
     """``{method: result}``; empty when the run had no closed loop."""
     settings: dict | None = None
     """The run's ``config.json`` (None when it has none)."""
+    diagnostics: dict[str, float] = field(default_factory=dict)
+    """Its own figures a margin may follow (:func:`~pijepa_trl.evaluation.between_runs.run_diagnostics`)."""
 
     @property
     def windows(self) -> int:
@@ -222,6 +229,7 @@ def load_run(folder: str | Path) -> RunCases:
         open_loop=errors,
         closed_loop=closed,
         settings=config,
+        diagnostics=run_diagnostics(folder),
     )
 
 
@@ -290,7 +298,10 @@ def pool_runs(
     success rate (> 0: it succeeds more often) and the final distance. Each pooled
     difference also counts ``runs_excluding_zero``: the runs whose own interval lies
     on the reference's side of 0 (below it in the open loop, above it in the closed
-    loop). Returns a JSON-ready dict; :func:`pooled_markdown` renders it.
+    loop). With two runs or more, ``between_runs`` holds the margins' spread between
+    runs and their correlation with each run's own figures
+    (:func:`~pijepa_trl.evaluation.between_runs.between_runs`). Returns a JSON-ready
+    dict; :func:`pooled_markdown` renders it.
     """
     check_pool_settings(metric, n_resamples)
     methods = _check_methods(runs, reference)
@@ -313,6 +324,7 @@ def pool_runs(
                 "run": run.name,
                 "seed": run.seed,
                 "windows": run.windows,
+                "diagnostics": dict(run.diagnostics),
                 "means": {m: float(per_window[m].mean()) for m in methods},
                 "diffs": {
                     m: {
@@ -356,6 +368,8 @@ def pool_runs(
         result["closed_loop"] = _pool_closed_loop(
             closed_runs, reference=reference, n_resamples=n_resamples, generator=generator
         )
+    if len(runs) > 1:  # drawn after every bootstrap: the pooled intervals do not move
+        result["between_runs"] = between_runs(result, generator=generator)
     return result
 
 
@@ -386,6 +400,7 @@ def _pool_closed_loop(
                 "run": run.name,
                 "seed": run.seed,
                 "tasks": run.tasks,
+                "diagnostics": dict(run.diagnostics),
                 "success_rate": {m: float(success_values[-1][m].mean()) for m in names},
                 "diffs": {m: paired[m] for m in names if m != reference},
             }
@@ -513,4 +528,10 @@ def pooled_markdown(result: Mapping) -> str:
             "\n## Closed loop: how the failed tasks missed (every run's tasks together)\n",
             failure_table(failures),
         ]
+    if result.get("between_runs"):
+        rows = [
+            {"label": run_label(r), "diagnostics": r.get("diagnostics", {})}
+            for r in result["open_loop"]["per_run"]
+        ]
+        lines += ["", *between_runs_markdown(result["between_runs"], rows)]
     return "\n".join(lines) + "\n"
