@@ -199,6 +199,12 @@ def between_runs(result: Mapping, *, permutations: int = 2000, generator: torch.
     return out
 
 
+def _correlation_cell(c: Mapping) -> str:
+    """``r (p P)``; p below 0.001 (at most 1 in 2001 with the default permutations) as such."""
+    p = "p < 0.001" if c["p"] < 0.001 else f"p {c['p']:.3f}"
+    return f"{c['r']:+.2f} ({p})"
+
+
 def _fmt(value: float | None, digits: int = 3) -> str:
     return "" if value is None else f"{value:+.{digits}f}"
 
@@ -257,9 +263,6 @@ def between_runs_markdown(section: Mapping, rows: Sequence[Mapping]) -> list[str
         ]
         for figure, per_margin in correlations.items():
             runs = next(iter(per_margin.values()))["runs"]
-            cells = [
-                f"{per_margin[k]['r']:+.2f} (p {per_margin[k]['p']:.3f})" if k in per_margin else ""
-                for k in keys
-            ]
+            cells = [_correlation_cell(per_margin[k]) if k in per_margin else "" for k in keys]
             lines.append("| " + " | ".join([DIAGNOSTICS[figure], str(runs), *cells]) + " |")
     return lines

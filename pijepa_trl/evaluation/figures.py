@@ -354,7 +354,8 @@ def plot_between_runs(path: str | os.PathLike, result: Mapping, figure: str) -> 
         ax.errorbar(xs, ys, yerr=err, fmt="o", capsize=2, color="tab:green", ms=4)
         ax.axhline(0.0, color="grey", lw=1)
         c = correlations[key]
-        ax.set_title(f"{label}\nr = {c['r']:+.2f} (p {c['p']:.3f}, {c['runs']} runs)", fontsize=8)
+        p = "p < 0.001" if c["p"] < 0.001 else f"p {c['p']:.3f}"
+        ax.set_title(f"{label}\nr = {c['r']:+.2f} ({p}, {c['runs']} runs)", fontsize=8)
         ax.set_xlabel(DIAGNOSTICS[figure], fontsize=8)
         ax.tick_params(labelsize=7)
     fig.tight_layout()

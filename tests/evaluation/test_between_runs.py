@@ -106,18 +106,18 @@ def run_following(name: str, ratio: float, windows: int = 30) -> RunCases:
 
 
 def test_pool_reports_what_the_margins_follow_across_runs():
-    runs = [run_following(f"r{i}", 0.38 + 0.01 * i) for i in range(6)]
+    runs = [run_following(f"r{i}", 0.38 + 0.01 * i) for i in range(8)]
     result = pool_runs(runs, n_resamples=200)
     section = result["between_runs"]
     margin = section["margins"]["open_loop/Octo-WM"]
-    assert margin["runs"] == 6
-    assert margin["mean"] == pytest.approx(-0.1 + 0.405, abs=2e-3)
+    assert margin["runs"] == 8
+    assert margin["mean"] == pytest.approx(-0.1 + 0.415, abs=2e-3)
     follows = section["correlations"]["world_model_ratio"]["open_loop/Octo-WM"]
-    assert follows["r"] > 0.99 and follows["p"] < 0.05 and follows["runs"] == 6
+    assert follows["r"] > 0.99 and follows["p"] < 0.001 and follows["runs"] == 8
     text = pooled_markdown(result)
     assert "## Between runs" in text
     assert "| r0 | 0.380 |" in text
-    assert "| world model / copy (8 steps) | 6 |" in text
+    assert "| world model / copy (8 steps) | 8 | +1.00 (p < 0.001) |" in text
 
 
 def test_the_between_runs_section_leaves_the_pooled_figures_as_they_were(tmp_path):
