@@ -24,6 +24,7 @@ from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.encoders.registry import SHORT_NAMES, check_encoder_name, registry_name
 from pijepa_trl.evaluation.cases import OPEN_LOOP_CASES
 from pijepa_trl.evaluation.methods import METHODS
+from pijepa_trl.evaluation.open_loop import check_planning_seed
 from pijepa_trl.evaluation.pooled import (
     check_pool_reference,
     check_pool_settings,
@@ -108,7 +109,8 @@ class Budget:
     windows: int = 200
     """Open-loop evaluation windows (validation split)."""
     seeds: tuple[int, ...] = (0, 1, 2)
-    """Planner seeds per window."""
+    """Planner seeds per window (integers in [0, 2**16): each batch of windows is seeded from
+    its planning seed and its index, ``open_loop.chunk_seed``)."""
     closed_loop_episodes: int = 128
     """Closed-loop NavWorld tasks per method."""
     closed_loop_methods: tuple[str, ...] = ("Octo", "PiJEPA")
@@ -267,7 +269,9 @@ class Budget:
         check_guidance_weight(self.policy_guidance, "policy_guidance")
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")
-        self.seeds = tuple(int(s) for s in self.seeds)
+        for seed in self.seeds:
+            check_planning_seed(seed)
+        self.seeds = tuple(self.seeds)
         self.closed_loop_methods = tuple(self.closed_loop_methods)
 
 

@@ -268,6 +268,34 @@ def plan_diagnostics(out: TensorDictBase, wm_normalizer: BoundsNormalizer) -> di
     }
 
 
+#: Planning seeds take the low 16 bits of a batch's generator seed, the batch's index the
+#: next 16: the CPU generator (mt19937) keeps only a seed's low 32 bits.
+SEED_BITS = 16
+
+
+def check_planning_seed(seed: int, name: str = "seeds") -> None:
+    """``ValueError`` unless ``seed`` is an int in [0, 2**16)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**SEED_BITS:
+        raise ValueError(f"{name}: expected integers in [0, 2**{SEED_BITS}), found {seed!r}")
+
+
+def chunk_seed(seed: int, index: int) -> int:
+    """The generator seed of the ``index``-th batch of windows under planning seed ``seed``.
+
+    Re-seeding every batch keeps common random numbers across methods: with one
+    seed per planning seed, the draws of a batch would depend on how many numbers
+    the method drew for the batches before it (MPPI draws many, Octo-WM none), so
+    two methods' policies would sample differently on every window past the first
+    batch and their paired difference would carry the samples' noise. Batch 0
+    keeps the planning seed itself; later batches put their index above the
+    seed's 16 bits, so no two (seed, batch) pairs share a seed.
+    """
+    check_planning_seed(seed)
+    if not 0 <= index < 2**SEED_BITS:
+        raise ValueError(f"index: expected a batch index in [0, 2**{SEED_BITS}), found {index}")
+    return seed | (index << SEED_BITS)
+
+
 def run_open_loop(
     methods: Mapping[str, Method],
     batch: OpenLoopBatch,
@@ -286,8 +314,11 @@ def run_open_loop(
         methods: ``{name: module}``; each reads an observation TensorDict and writes ``keys.PLAN``.
         batch: from :func:`build_open_loop_batch`.
         wm_normalizer: to unnormalise the plans.
-        generator: the generator the methods sample with; re-seeded with each seed
-            before each method, so every method sees the same seeds.
+        generator: the generator the methods sample with; re-seeded before each
+            method's every batch of windows (:func:`chunk_seed`), so every method sees
+            the same seeds, and each batch the same draws whatever the methods drew
+            before it: methods that sample the policy first (Octo, Octo-WM, PiJEPA)
+            start from the same policy samples on every window.
         seeds: planner seeds.
         batch_size: windows planned per call (all planners plan a batch in one call).
         prepare: maps an observation TensorDict to the methods' input (e.g. ``env.reset``).
@@ -304,9 +335,9 @@ def run_open_loop(
     for name, method in methods.items():
         per_seed, diag_per_seed = [], []
         for seed in seeds:
-            generator.manual_seed(int(seed))
             plans, diags = [], []
-            for sl in chunks:
+            for index, sl in enumerate(chunks):
+                generator.manual_seed(chunk_seed(int(seed), index))
                 td = batch.observations[sl].clone()
                 if device is not None:
                     td = td.to(device)

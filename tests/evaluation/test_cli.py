@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[2]
     [
         (["--windows", "0"], "windows: expected >= 1, found 0"),
         (["--seeds", "0", "0"], "seeds: expected distinct values, found [0, 0]"),
+        (["--seeds", "0", "70000"], "seeds: expected integers in [0, 2**16), found 70000"),
         (["--closed-loop-methods", "Octo", "Octo"], "closed_loop_methods: expected distinct"),
         (["--encoder", "nope"], "encoder: expected one of navworld, dinov2, vjepa2"),
         (["--data", "/no/such/folder"], "data: expected an existing folder"),

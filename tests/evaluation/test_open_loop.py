@@ -8,8 +8,9 @@ from tensordict.nn import TensorDictModuleBase
 from pijepa_trl import keys
 from pijepa_trl.data.episodes import Episode, EpisodeStore, write_episode
 from pijepa_trl.data.windows import eval_windows, fit_action_normalizer, window_actions
+from pijepa_trl.evaluation.config import Budget
 from pijepa_trl.evaluation.figures import plot_trajectories
-from pijepa_trl.evaluation.open_loop import build_open_loop_batch, run_open_loop
+from pijepa_trl.evaluation.open_loop import build_open_loop_batch, chunk_seed, run_open_loop
 from pijepa_trl.evaluation.tables import csv_rows, markdown_table, write_csv
 from pijepa_trl.metrics import ERROR_KEYS
 from pijepa_trl.normalization import BoundsNormalizer
@@ -210,3 +211,57 @@ def test_open_loop_runs_methods_on_the_device_and_scores_on_the_cpu(store, devic
     there = run_open_loop({"Still": StillOn(norm, device)}, batch, device=device, **common)
     assert there.poses["Still"].device.type == "cpu"
     torch.testing.assert_close(there.poses["Still"], here.poses["Still"])
+
+
+class FirstDraw(Still):
+    """Records the first number it draws for each window, then draws ``extra`` more per
+    window, as a planner does after sampling its policy."""
+
+    def __init__(self, normalizer, generator, extra):
+        super().__init__(normalizer)
+        self.generator, self.extra, self.draws = generator, extra, []
+
+    def forward(self, td):
+        n = td.batch_size[0]
+        self.draws.append(torch.rand(n, generator=self.generator))
+        torch.rand(n, self.extra, generator=self.generator)
+        return super().forward(td)
+
+
+def test_every_batch_of_windows_gives_every_method_the_same_draws(store):
+    """Common random numbers on every window, not only the first batch's: a method that
+    draws more per window (MPPI) does not shift what the next method draws later."""
+    norm = BoundsNormalizer(low=torch.full((4,), -1.5), high=torch.full((4,), 1.5))
+    windows = eval_windows(store, split="val", context=CONTEXT, horizon=HORIZON, count=6, seed=0)
+    batch = build_open_loop_batch(
+        store, PoseLatents(store), windows, context=CONTEXT, horizon=HORIZON, wm_normalizer=norm
+    )
+    generator = torch.Generator()
+    pick, search = FirstDraw(norm, generator, 0), FirstDraw(norm, generator, 50)
+    run_open_loop(
+        {"search": search, "pick": pick},
+        batch,
+        wm_normalizer=norm,
+        generator=generator,
+        seeds=(0, 1),
+        batch_size=2,
+        progress=False,
+    )
+    assert len(pick.draws) == len(search.draws) == 6  # 2 seeds x 3 batches
+    for a, b in zip(pick.draws, search.draws, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    first = torch.cat(pick.draws)
+    assert first.unique().numel() == first.numel()  # no two batches or seeds share draws
+    # the first batch keeps the planning seed itself
+    torch.testing.assert_close(
+        pick.draws[3], torch.rand(2, generator=torch.Generator().manual_seed(1))
+    )
+    assert chunk_seed(1, 0) == 1 and chunk_seed(1, 2) == 1 + 2 * 2**16
+
+
+@pytest.mark.parametrize("seed", [-1, 2**16, 1.5])
+def test_planning_seeds_outside_16_bits_are_refused(seed):
+    with pytest.raises(ValueError, match=r"seeds: expected integers in \[0, 2\*\*16\)"):
+        chunk_seed(seed, 0)
+    with pytest.raises(ValueError, match="seeds: expected integers"):
+        Budget(seeds=(0, seed))
