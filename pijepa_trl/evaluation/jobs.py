@@ -563,7 +563,7 @@ class EvaluationContext:
                 {name: self.method(name)},
                 self.open_loop_batch,
                 wm_normalizer=self.normalizer,
-                generator=self.generator,  # re-seeded with the seed: seeds are independent
+                generator=self.generator,  # re-seeded per seed and chunk: seeds are independent
                 seeds=(seed,),
                 batch_size=self.setup.budget.open_loop_batch,
                 progress=progress,
