@@ -37,7 +37,7 @@ from tensordict import TensorDict
 from pijepa_trl import keys
 from pijepa_trl.configuration import check_output_file, check_threads
 from pijepa_trl.evaluation.jobs import EvaluationContext
-from pijepa_trl.evaluation.open_loop import plan_to_poses
+from pijepa_trl.evaluation.open_loop import chunk_seed, plan_to_poses
 from pijepa_trl.evaluation.pipeline import PlanCastConfig, setup_of
 from pijepa_trl.folder_lock import hold_for_script
 from pijepa_trl.geometry import rotate
@@ -125,25 +125,32 @@ def run(
     }
     chunks = [slice(i, i + chunk) for i in range(0, len(batch.windows), chunk)]
 
-    def plan_all(method) -> torch.Tensor:
-        """Plans (W, H, A), chunk by chunk as the main job plans (so the same draws)."""
+    def plan_all(method, seed: int) -> torch.Tensor:
+        """Plans (W, H, A), chunk by chunk and seeded as the main job plans (the same draws)."""
         plans = []
-        for sl in chunks:
+        for index, sl in enumerate(chunks):
+            g.manual_seed(chunk_seed(seed, index))
             oracle_env.windows = batch.windows[sl]
             with torch.no_grad():
                 plans.append(method(batch.observations[sl].clone())[keys.PLAN])
         return torch.cat(plans)
 
-    def draw_samples(td) -> torch.Tensor:
-        return prior.samples(td, horizon=horizon, generator=g)
+    def draw_samples(seed: int) -> torch.Tensor:
+        """The policy's samples (W, N_pi, H, A): those every method starts from."""
+        drawn = []
+        for index, sl in enumerate(chunks):
+            g.manual_seed(chunk_seed(seed, index))
+            with torch.no_grad():
+                drawn.append(
+                    prior.samples(batch.observations[sl].clone(), horizon=horizon, generator=g)
+                )
+        return torch.cat(drawn)
 
     rows: dict[str, list[dict]] = {}
     separation: list[dict[str, float]] = []
     bar = progress_bar(total=len(seeds) * (len(methods) + 1), desc="oracle", disable=not progress)
     for seed in seeds:
-        g.manual_seed(seed)  # the policy draws the same samples as Octo-WM below
-        with torch.no_grad():
-            samples = torch.cat([draw_samples(batch.observations[sl].clone()) for sl in chunks])
+        samples = draw_samples(seed)  # the samples every method below starts from
         poses = plan_to_poses(samples, normalizer)  # (W, N_pi, H, 3)
         gt = batch.gt_poses[:, None].expand_as(poses)
         final = (poses[..., -1, :2] - gt[..., -1, :2]).norm(dim=-1)  # (W, N_pi)
@@ -157,8 +164,7 @@ def run(
             rows.setdefault(name, []).append(_errors(picked, batch.gt_poses))
         bar.update()
         for name, method in methods.items():
-            g.manual_seed(seed)
-            plan = plan_all(method)
+            plan = plan_all(method, seed)
             rows.setdefault(name, []).append(
                 _errors(plan_to_poses(plan, normalizer), batch.gt_poses)
             )

@@ -423,6 +423,7 @@ class PlanCastConfig:
                 closed_loop_methods=METHODS,
                 latency_repeats=1,
                 report_starts=6,
+                open_loop_batch=4,  # 6 windows in 2 batches: the per-batch seeding runs
             ),
         )
         config.update(overrides)

@@ -142,7 +142,7 @@ def test_plan_cast_smoke_then_cached(smoke_run):
     # The oracle ceiling reads the finished run (NavWorld): every row, finite errors.
     oracle = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "oracle_ceiling.py"), "--out", str(out)]
-        + ["--windows", "4", "--seeds", "0", "--quiet"],
+        + ["--windows", "6", "--seeds", "0", "--quiet"],
         capture_output=True,
         text=True,
         timeout=600,
@@ -150,6 +150,11 @@ def test_plan_cast_smoke_then_cached(smoke_run):
     assert oracle.returncode == 0, oracle.stderr[-3000:]
     table = json.loads((out / "oracle.json").read_text())["table"]
     assert {"PiJEPA (oracle)", "Octo-WM (oracle)", "best sample by true error"} <= set(table)
+    # its world-model rows are the main job's own plans: the same windows, seeds and draws
+    for method in ("Octo-WM", "PiJEPA"):
+        assert table[f"{method} (world model)"]["ate_xy_final"] == pytest.approx(
+            first_summary["open_loop"][method]["ate_xy_final"]["mean"], abs=1e-6
+        ), method
     # Octo-WM picks one of the same N_pi samples: never better than the best of them.
     best = table["best sample by true error"]["ate_xy_final"]
     for scorer in ("world model", "oracle"):
@@ -235,8 +240,9 @@ def test_evaluate_scores_the_checkpoints_of_a_run_with_the_same_numbers(smoke_ru
     evaluate += ["--world-model", str(out / "world_model"), "--policy", str(out / "policy")]
     evaluate += ["--data", str(out / "data"), "--out", str(tmp_path / "eval")]
     evaluate += ["--windows", "6", "--seeds", "0", "--closed-loop-episodes", "0"]
-    evaluate += ["--latency-repeats", "1", "--report-starts", "6"]
     smoke = PlanCastConfig.smoke().budget
+    evaluate += ["--latency-repeats", "1", "--report-starts", "6"]
+    evaluate += ["--open-loop-batch", str(smoke.open_loop_batch)]
     evaluate += ["--mppi", json.dumps(smoke.mppi), "--default-mppi", json.dumps(smoke.default_mppi)]
     second = subprocess.run(evaluate, capture_output=True, text=True, timeout=900)
     assert second.returncode == 0, second.stderr[-3000:]
