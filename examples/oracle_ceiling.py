@@ -37,7 +37,7 @@ from tensordict import TensorDict
 from pijepa_trl import keys
 from pijepa_trl.configuration import check_output_file, check_threads
 from pijepa_trl.evaluation.jobs import EvaluationContext
-from pijepa_trl.evaluation.open_loop import chunk_seed, plan_to_poses
+from pijepa_trl.evaluation.open_loop import plan_to_poses, seeded_chunks
 from pijepa_trl.evaluation.pipeline import PlanCastConfig, setup_of
 from pijepa_trl.folder_lock import hold_for_script
 from pijepa_trl.geometry import rotate
@@ -126,10 +126,9 @@ def run(
     chunks = [slice(i, i + chunk) for i in range(0, len(batch.windows), chunk)]
 
     def plan_all(method, seed: int) -> torch.Tensor:
-        """Plans (W, H, A), chunk by chunk and seeded as the main job plans (the same draws)."""
+        """Plans (W, H, A), batch by batch and seeded as the main job plans (the same draws)."""
         plans = []
-        for index, sl in enumerate(chunks):
-            g.manual_seed(chunk_seed(seed, index))
+        for sl in seeded_chunks(g, seed, len(batch.windows), chunk):
             oracle_env.windows = batch.windows[sl]
             with torch.no_grad():
                 plans.append(method(batch.observations[sl].clone())[keys.PLAN])
@@ -137,14 +136,13 @@ def run(
 
     def draw_samples(seed: int) -> torch.Tensor:
         """The policy's samples (W, N_pi, H, A): those every method starts from."""
-        drawn = []
-        for index, sl in enumerate(chunks):
-            g.manual_seed(chunk_seed(seed, index))
-            with torch.no_grad():
-                drawn.append(
+        with torch.no_grad():
+            return torch.cat(
+                [
                     prior.samples(batch.observations[sl].clone(), horizon=horizon, generator=g)
-                )
-        return torch.cat(drawn)
+                    for sl in seeded_chunks(g, seed, len(batch.windows), chunk)
+                ]
+            )
 
     rows: dict[str, list[dict]] = {}
     separation: list[dict[str, float]] = []

@@ -134,16 +134,16 @@ def permutation_correlation(
     return r, p
 
 
-def _margins(result: Mapping) -> list[tuple[str, str, list[tuple[dict, Mapping]]]]:
-    """(key, label, per run ({mean, low, high}, its diagnostics)) of every margin in a
-    :func:`~pijepa_trl.evaluation.pooled.pool_runs` result (the closed loop's over the runs
-    that ran one)."""
+def margin_rows(result: Mapping) -> dict[str, tuple[str, list[tuple[dict, Mapping]]]]:
+    """``{margin key: (label, per run ({mean, low, high}, its diagnostics))}`` of every
+    margin in a :func:`~pijepa_trl.evaluation.pooled.pool_runs` result (the closed loop's
+    over the runs that ran one)."""
     ref = result["reference"]
-    out = []
+    out = {}
     rows = result["open_loop"]["per_run"]
     for m in result["open_loop"]["pooled"]["diffs"]:
         per_run = [(r["diffs"][m], r.get("diagnostics", {})) for r in rows]
-        out.append((f"open_loop/{m}", f"open loop, {ref} - {m} (m)", per_run))
+        out[f"open_loop/{m}"] = (f"open loop, {ref} - {m} (m)", per_run)
     closed = result.get("closed_loop")
     for m in closed["pooled"]["diffs"] if closed else ():
         per_run = [
@@ -157,13 +157,8 @@ def _margins(result: Mapping) -> list[tuple[str, str, list[tuple[dict, Mapping]]
             )
             for r in closed["per_run"]
         ]
-        out.append((f"closed_loop/{m}", f"closed loop, {ref} - {m} (success)", per_run))
+        out[f"closed_loop/{m}"] = (f"closed loop, {ref} - {m} (success)", per_run)
     return out
-
-
-def margin_rows(result: Mapping) -> dict[str, tuple[str, list[tuple[dict, Mapping]]]]:
-    """``{margin key: (label, per run ({mean, low, high}, its diagnostics))}``."""
-    return {key: (label, rows) for key, label, rows in _margins(result)}
 
 
 def between_runs(result: Mapping, *, permutations: int = 2000, generator: torch.Generator) -> dict:
@@ -174,9 +169,9 @@ def between_runs(result: Mapping, *, permutations: int = 2000, generator: torch.
     {"r", "p", "runs"}}}}``; a figure is correlated with a margin over the runs that hold
     both, when at least :data:`MIN_RUNS_FOR_CORRELATION` do.
     """
-    margins = _margins(result)
+    margins = margin_rows(result)
     out = {"margins": {}, "correlations": {}}
-    for key, label, per_run in margins:
+    for key, (label, per_run) in margins.items():
         diffs = [d for d, _ in per_run]
         out["margins"][key] = {
             "label": label,
@@ -186,7 +181,7 @@ def between_runs(result: Mapping, *, permutations: int = 2000, generator: torch.
         }
     for figure in DIAGNOSTICS:
         per_margin = {}
-        for key, _, per_run in margins:
+        for key, (_, per_run) in margins.items():
             held = [(diag[figure], d["mean"]) for d, diag in per_run if figure in diag]
             if len(held) < MIN_RUNS_FOR_CORRELATION:
                 continue
@@ -199,10 +194,13 @@ def between_runs(result: Mapping, *, permutations: int = 2000, generator: torch.
     return out
 
 
+def p_text(p: float) -> str:
+    """``p 0.042``; below 0.001 (at most 1 in 2001 with the default permutations) as such."""
+    return "p < 0.001" if p < 0.001 else f"p {p:.3f}"
+
+
 def _correlation_cell(c: Mapping) -> str:
-    """``r (p P)``; p below 0.001 (at most 1 in 2001 with the default permutations) as such."""
-    p = "p < 0.001" if c["p"] < 0.001 else f"p {c['p']:.3f}"
-    return f"{c['r']:+.2f} ({p})"
+    return f"{c['r']:+.2f} ({p_text(c['p'])})"
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:

@@ -269,9 +269,7 @@ class Budget:
         check_guidance_weight(self.policy_guidance, "policy_guidance")
         if self.report_starts is not None and self.report_starts < 1:
             raise ValueError(f"report_starts: expected None or >= 1, found {self.report_starts}")
-        for seed in self.seeds:
-            check_planning_seed(seed)
-        self.seeds = tuple(self.seeds)
+        self.seeds = tuple(check_planning_seed(seed) for seed in self.seeds)
         self.closed_loop_methods = tuple(self.closed_loop_methods)
 
 

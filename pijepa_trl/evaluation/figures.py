@@ -8,6 +8,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
+from pijepa_trl.evaluation.between_runs import DIAGNOSTICS, margin_rows, p_text
 from pijepa_trl.evaluation.tables import ACTION_USE_LABELS, action_use_rows
 from pijepa_trl.io import atomic_path
 
@@ -336,8 +337,6 @@ def plot_between_runs(path: str | os.PathLike, result: Mapping, figure: str) -> 
     model's ratio to copying), one panel per margin, with each run's 95% interval and
     the Pearson r of ``pijepa pool``'s "Between runs". False (nothing drawn) when no
     margin was correlated with ``figure``."""
-    from pijepa_trl.evaluation.between_runs import DIAGNOSTICS, margin_rows
-
     section = result.get("between_runs") or {}
     correlations = (section.get("correlations") or {}).get(figure)
     if not correlations:
@@ -345,8 +344,9 @@ def plot_between_runs(path: str | os.PathLike, result: Mapping, figure: str) -> 
     plt = _pyplot()
     keys = list(correlations)
     fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.6), squeeze=False)
+    margins = margin_rows(result)
     for ax, key in zip(axes[0], keys, strict=True):
-        label, rows = margin_rows(result)[key]
+        label, rows = margins[key]
         held = [(diag[figure], d) for d, diag in rows if figure in diag]
         xs = [x for x, _ in held]
         ys = [d["mean"] for _, d in held]
@@ -354,8 +354,7 @@ def plot_between_runs(path: str | os.PathLike, result: Mapping, figure: str) -> 
         ax.errorbar(xs, ys, yerr=err, fmt="o", capsize=2, color="tab:green", ms=4)
         ax.axhline(0.0, color="grey", lw=1)
         c = correlations[key]
-        p = "p < 0.001" if c["p"] < 0.001 else f"p {c['p']:.3f}"
-        ax.set_title(f"{label}\nr = {c['r']:+.2f} ({p}, {c['runs']} runs)", fontsize=8)
+        ax.set_title(f"{label}\nr = {c['r']:+.2f} ({p_text(c['p'])}, {c['runs']} runs)", fontsize=8)
         ax.set_xlabel(DIAGNOSTICS[figure], fontsize=8)
         ax.tick_params(labelsize=7)
     fig.tight_layout()

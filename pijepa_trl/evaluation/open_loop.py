@@ -11,7 +11,8 @@ ground-truth poses ``p_{t+1..t+H}`` expressed in the frame of ``p_t``.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping, Sequence
+import operator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -273,10 +274,15 @@ def plan_diagnostics(out: TensorDictBase, wm_normalizer: BoundsNormalizer) -> di
 SEED_BITS = 16
 
 
-def check_planning_seed(seed: int, name: str = "seeds") -> None:
-    """``ValueError`` unless ``seed`` is an int in [0, 2**16)."""
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**SEED_BITS:
+def check_planning_seed(seed, name: str = "seeds") -> int:
+    """``seed`` as an int (any integer type); ``ValueError`` unless it lies in [0, 2**16)."""
+    try:
+        value = operator.index(seed) if not isinstance(seed, bool) else None
+    except TypeError:
+        value = None
+    if value is None or not 0 <= value < 2**SEED_BITS:
         raise ValueError(f"{name}: expected integers in [0, 2**{SEED_BITS}), found {seed!r}")
+    return value
 
 
 def chunk_seed(seed: int, index: int) -> int:
@@ -290,10 +296,20 @@ def chunk_seed(seed: int, index: int) -> int:
     keeps the planning seed itself; later batches put their index above the
     seed's 16 bits, so no two (seed, batch) pairs share a seed.
     """
-    check_planning_seed(seed)
+    seed = check_planning_seed(seed)
     if not 0 <= index < 2**SEED_BITS:
         raise ValueError(f"index: expected a batch index in [0, 2**{SEED_BITS}), found {index}")
     return seed | (index << SEED_BITS)
+
+
+def seeded_chunks(
+    generator: torch.Generator, seed: int, n: int, batch_size: int
+) -> Iterator[slice]:
+    """The batches of ``n`` windows, ``batch_size`` at a time, ``generator`` re-seeded
+    (:func:`chunk_seed`) before each is yielded: how every open-loop planner is run."""
+    for index, start in enumerate(range(0, n, batch_size)):
+        generator.manual_seed(chunk_seed(seed, index))
+        yield slice(start, min(start + batch_size, n))
 
 
 def run_open_loop(
@@ -329,15 +345,13 @@ def run_open_loop(
     n = batch.observations.shape[0]
     poses: dict[str, torch.Tensor] = {}
     diagnostics: dict[str, dict[str, torch.Tensor]] = {}
-    chunks = [slice(i, min(i + batch_size, n)) for i in range(0, n, batch_size)]
-    total = len(methods) * len(seeds) * len(chunks)
+    total = len(methods) * len(seeds) * -(-n // batch_size)
     bar = progress_bar(total=total, desc="open-loop", disable=not progress, leave=False)
     for name, method in methods.items():
         per_seed, diag_per_seed = [], []
         for seed in seeds:
             plans, diags = [], []
-            for index, sl in enumerate(chunks):
-                generator.manual_seed(chunk_seed(int(seed), index))
+            for sl in seeded_chunks(generator, seed, n, batch_size):
                 td = batch.observations[sl].clone()
                 if device is not None:
                     td = td.to(device)

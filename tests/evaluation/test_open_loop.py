@@ -265,3 +265,10 @@ def test_planning_seeds_outside_16_bits_are_refused(seed):
         chunk_seed(seed, 0)
     with pytest.raises(ValueError, match="seeds: expected integers"):
         Budget(seeds=(0, seed))
+
+
+def test_planning_seeds_of_any_integer_type_are_kept_as_ints():
+    assert Budget(seeds=(np.int64(2), 0)).seeds == (2, 0)
+    assert type(Budget(seeds=(np.int64(2),)).seeds[0]) is int
+    with pytest.raises(ValueError, match="seeds: expected integers"):
+        Budget(seeds=(True,))
