@@ -15,7 +15,7 @@ import hashlib
 import importlib.util
 import json
 from collections.abc import Mapping
-from functools import lru_cache
+from functools import cache, lru_cache
 from pathlib import Path
 
 import torch
@@ -73,6 +73,23 @@ def code_of(tree: ast.AST) -> str:
     return ast.dump(tree, annotate_fields=False)
 
 
+def parsed_module(path: Path) -> tuple[frozenset[str], frozenset[str], str]:
+    """One file's (imported ``pijepa_trl`` modules, their packages, code without docstrings).
+
+    Parsed once per version of the file (its modification time and size): the units'
+    digests walk mostly the same modules, and parsing them was most of a digest's time.
+    """
+    stat = path.stat()
+    return _parse(path, stat.st_mtime_ns, stat.st_size)
+
+
+@cache
+def _parse(path: Path, mtime_ns: int, size: int) -> tuple[frozenset[str], frozenset[str], str]:
+    tree = ast.parse(path.read_text())
+    modules, packages = imported_modules(tree)
+    return frozenset(modules), frozenset(packages), code_of(tree)  # code_of edits the tree
+
+
 @lru_cache(maxsize=16)
 def code_digest(entries: tuple[str, ...], leaves: tuple[str, ...] = ()) -> str:
     """SHA-256 of the code of ``entries`` and every ``pijepa_trl`` module they import, transitively.
@@ -92,12 +109,12 @@ def code_digest(entries: tuple[str, ...], leaves: tuple[str, ...] = ()) -> str:
         if not follow or name in expanded:
             continue
         expanded.add(name)
-        modules, packages = imported_modules(ast.parse(path.read_text()))
+        modules, packages, _ = parsed_module(path)
         todo += [(m, True) for m in modules] + [(p, False) for p in packages]
     h = hashlib.sha256()
     for name in sorted(hashed):
         h.update(name.encode())
-        h.update(code_of(ast.parse(hashed[name].read_text())).encode())
+        h.update(parsed_module(hashed[name])[2].encode())
     return h.hexdigest()
 
 
@@ -119,4 +136,11 @@ def plain_digest(h, value) -> None:
         h.update(json.dumps(value, default=str).encode())
 
 
-__all__ = ["code_digest", "code_of", "imported_modules", "module_file", "plain_digest"]
+__all__ = [
+    "code_digest",
+    "code_of",
+    "imported_modules",
+    "module_file",
+    "parsed_module",
+    "plain_digest",
+]

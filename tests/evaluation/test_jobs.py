@@ -273,6 +273,34 @@ def test_code_digest_reads_what_a_unit_runs_not_docstrings_or_other_modules():
     assert "pijepa_trl.evaluation.pipeline" not in closure
 
 
+def test_code_digest_parses_each_file_once_and_sees_its_edits(tmp_path, monkeypatch):
+    import os
+
+    from pijepa_trl.evaluation import fingerprint
+
+    files = {"pijepa_trl.a": tmp_path / "a.py", "pijepa_trl.b": tmp_path / "b.py"}
+    files["pijepa_trl.a"].write_text("from pijepa_trl.b import f\nY = f()\n")
+    files["pijepa_trl.b"].write_text('"""B."""\ndef f():\n    return 1\n')
+    monkeypatch.setattr(fingerprint, "module_file", files.get)
+    digest = fingerprint.code_digest.__wrapped__  # uncached
+    misses = fingerprint._parse.cache_info().misses
+    base = digest(("pijepa_trl.a",))
+    assert digest(("pijepa_trl.a",)) == base
+    assert digest(("pijepa_trl.b",)) != base
+    assert fingerprint._parse.cache_info().misses == misses + 2  # a.py and b.py, once each
+
+    def edit(text: str) -> None:  # a new version of b.py, whatever the clock's resolution
+        path = files["pijepa_trl.b"]
+        stamp = path.stat().st_mtime_ns
+        path.write_text(text)
+        os.utime(path, ns=(stamp + 10**9, stamp + 10**9))
+
+    edit('"""Another docstring."""\ndef f():\n    return 1\n')
+    assert digest(("pijepa_trl.a",)) == base  # docstrings do not count
+    edit('"""B."""\ndef f():\n    return 2\n')
+    assert digest(("pijepa_trl.a",)) != base  # the imported module's code does
+
+
 def test_result_cache_round_trip_and_refusals(tmp_path):
     cache = ResultCache(tmp_path / "evaluation")
     unit = ("open_loop", "Octo")
