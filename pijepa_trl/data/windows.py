@@ -326,9 +326,11 @@ def eval_windows(
     return torch.tensor(sorted(chosen), dtype=torch.long).reshape(-1, 2)
 
 
-def _check_windows(
-    store: EpisodeStore, windows: torch.Tensor, length: int, offset: int
+def check_windows(
+    store: EpisodeStore, windows: torch.Tensor, length: int, offset: int = 0
 ) -> torch.Tensor:
+    """``windows`` (B, 2) ``(episode_index, start)`` as int64, once each one's frames
+    ``start + offset .. + length - 1`` are known to lie in its episode (else a clear error)."""
     windows = torch.as_tensor(windows, dtype=torch.long)
     if windows.ndim != 2 or windows.shape[1] != 2:
         raise ValueError(
@@ -361,7 +363,7 @@ def window_poses(
     Poses are in the store's world frame (metres, radians); use
     :func:`pijepa_trl.geometry.relative_poses` to express them in the start frame.
     """
-    windows = _check_windows(store, windows, length, offset)
+    windows = check_windows(store, windows, length, offset)
     first = store.offsets()[windows[:, 0].numpy()] + windows[:, 1].numpy() + offset  # (B,)
     idx = first[:, None] + np.arange(int(length))[None, :]  # (B, L) rows of all_poses
     return torch.from_numpy(store.all_poses()[idx])  # (B, L, 3)
@@ -386,7 +388,7 @@ def window_frames(
     store: EpisodeStore, windows: torch.Tensor, length: int, *, offset: int = 0
 ) -> torch.Tensor:
     """(B, length, H, W, 3) uint8 frames of each window (all episodes must share one image size)."""
-    windows = _check_windows(store, windows, length, offset)
+    windows = check_windows(store, windows, length, offset)
     if len(windows) == 0:
         return torch.zeros(0, int(length), 0, 0, 3, dtype=torch.uint8)
     rows = windows.tolist()
@@ -409,7 +411,7 @@ def window_placeholders(
     store: EpisodeStore, windows: torch.Tensor, length: int, *, offset: int = 0
 ) -> torch.Tensor:
     """(B, length) bool placeholder flags of each window's frames."""
-    windows = _check_windows(store, windows, length, offset)
+    windows = check_windows(store, windows, length, offset)
     out = np.empty((len(windows), int(length)), dtype=bool)
     for b, (ep, start) in enumerate(windows.tolist()):
         s = start + offset

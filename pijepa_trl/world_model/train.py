@@ -18,7 +18,7 @@ from pijepa_trl.normalization import BoundsNormalizer
 from pijepa_trl.training import Trainer, TrainerConfig, fit_in_run_folder, load_checkpoint
 from pijepa_trl.training.inputs import inputs_digest
 from pijepa_trl.world_model.config import PredictorConfig
-from pijepa_trl.world_model.data import LatentWindows
+from pijepa_trl.world_model.data import LatentWindows, gather_windows
 from pijepa_trl.world_model.evaluate import rollout_errors, rollout_metrics
 from pijepa_trl.world_model.loss import WorldModelLoss, WorldModelLossConfig
 from pijepa_trl.world_model.predictor import FrameCausalPredictor
@@ -58,23 +58,16 @@ def validation_batch(
 ) -> TensorDict:
     """The deterministic validation windows a world model is scored on (``config``), as a
     batch of ``context + config.horizon`` frames: the same during training and after it."""
-    windows = LatentWindows(
-        store=store,
-        cache=features,
+    windows = eval_windows(
+        store,
         split=config.split,
         context=context,
         horizon=config.horizon,
-        normalizer=normalizer,
+        count=config.count,
+        seed=config.seed,
     )
-    return windows.gather(
-        eval_windows(
-            store,
-            split=config.split,
-            context=context,
-            horizon=config.horizon,
-            count=config.count,
-            seed=config.seed,
-        )
+    return gather_windows(
+        store, features, windows, length=context + config.horizon, normalizer=normalizer
     )
 
 

@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 import torch
 
+from pijepa_trl import keys
 from pijepa_trl.cli import main as cli_main
 from pijepa_trl.data.episodes import Episode, EpisodeStore, write_episode
+from pijepa_trl.data.windows import fit_action_normalizer
 from pijepa_trl.encoders.cache import FeatureCache
 from pijepa_trl.training import TrainerConfig
 from pijepa_trl.world_model import (
@@ -20,6 +22,7 @@ from pijepa_trl.world_model import (
     train_world_model,
     validation_batch,
 )
+from pijepa_trl.world_model.data import LatentWindows, gather_windows
 from pijepa_trl.world_model.train import WorldModelEvalConfig, WorldModelTrainingConfig
 
 
@@ -122,6 +125,32 @@ def test_train_evaluate_load_and_plan(tiny_data, tmp_path):
         load_world_model(
             tmp_path / "run", expected_config=PredictorConfig(**{**pcfg.__dict__, "width": 32})
         )
+
+
+def test_validation_windows_read_only_their_episodes(tiny_data, monkeypatch):
+    """gather_windows gives LatentWindows.gather's batch, bit for bit, reading only the
+    episodes its windows lie in; windows outside their episode are refused by name."""
+    store = EpisodeStore(tiny_data / "data")
+    cache = FeatureCache(tiny_data / "cache", store=store)
+    normalizer = fit_action_normalizer(store, frame="local", split="train")
+    everything = LatentWindows(
+        store=store, cache=cache, split="train", context=2, horizon=3, normalizer=normalizer
+    )
+    windows = torch.tensor([[1, 0], [1, 4], [3, 7]])  # two of the six train episodes
+    read = []
+    original = FeatureCache.latent
+    monkeypatch.setattr(
+        FeatureCache, "latent", lambda self, ep: read.append(ep) or original(self, ep)
+    )
+    batch = gather_windows(store, cache, windows, length=5, normalizer=normalizer)
+    assert sorted(read) == [1, 3]
+    expected = everything.gather(windows)
+    assert torch.equal(batch[keys.LATENT], expected[keys.LATENT])
+    assert torch.equal(batch[keys.ACTION], expected[keys.ACTION])
+    with pytest.raises(IndexError, match=r"frames \[8, 13\) outside episode 'ep3' of 12"):
+        gather_windows(store, cache, torch.tensor([[3, 8]]), length=5, normalizer=normalizer)
+    with pytest.raises(ValueError, match="at least one"):
+        gather_windows(store, cache, torch.zeros(0, 2), length=5, normalizer=normalizer)
 
 
 def test_short_windows_raise(tiny_data, tmp_path):
