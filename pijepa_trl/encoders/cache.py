@@ -372,6 +372,7 @@ def encode_store(
         disable=not progress,
         position=rank if world_size > 1 else None,
     )
+    _remove_stale_writes(out / "episodes", {cache._folder(i).name for i in mine})
     writers: dict[int, _EpisodeWriter] = {}
     try:
         _encode_batched(
@@ -491,6 +492,22 @@ def _same_probe(a: list[float], b: list[float]) -> bool:
     return a.shape == b.shape and bool(np.all(np.abs(a - b) <= 0.05 * scale))
 
 
+def _remove_stale_writes(episodes: Path, names: set[str]) -> None:
+    """Remove the temporary folders a killed run left for the episodes ``names`` (this
+    rank's: only it ever writes them), in one listing of ``episodes``.
+
+    A writer's folder is ``.tmp-{name}-{suffix}`` (``tempfile.mkdtemp``: the suffix has no
+    '-'), so the name is what precedes the last '-': episode ``a`` never claims episode
+    ``a-b``'s folder, as a glob ``.tmp-a-*`` would. One listing per run, not one per
+    episode: 2048 episodes paid 2 s of quadratic globbing.
+    """
+    if not episodes.is_dir():
+        return
+    for entry in os.scandir(episodes):
+        if entry.name.startswith(".tmp-") and entry.name[5:].rpartition("-")[0] in names:
+            shutil.rmtree(entry.path, ignore_errors=True)
+
+
 class _EpisodeWriter:
     """Writes one episode's latents under a temporary name; :meth:`commit` renames it into place."""
 
@@ -498,9 +515,6 @@ class _EpisodeWriter:
         self, folder: Path, placeholder: np.ndarray, tokens_shape, np_dtype, fingerprint: str
     ):
         folder.parent.mkdir(parents=True, exist_ok=True)
-        # Leftovers of a killed run on this episode (only this rank ever writes it).
-        for stale in folder.parent.glob(f".tmp-{folder.name}-*"):
-            shutil.rmtree(stale, ignore_errors=True)
         self.folder = folder
         self.tmp_root = Path(tempfile.mkdtemp(prefix=f".tmp-{folder.name}-", dir=folder.parent))
         self.tmp = self.tmp_root / folder.name

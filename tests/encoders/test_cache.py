@@ -70,13 +70,17 @@ def test_interrupted_run_resumes(tiny_store, tmp_path, enc):
     with pytest.raises(FileNotFoundError, match="not encoded yet"):
         partial.latent(3)
     assert not list((out / "episodes").glob(".tmp-*"))  # the partial episode was removed
-    # A killed process (no cleanup) leaves a temporary folder: it never loads and is cleared on resume.
-    (out / "episodes" / ".tmp-ep003-abc" / "ep003").mkdir(parents=True)
+    # A killed process (no cleanup) leaves a temporary folder: it never loads and is cleared on
+    # resume, for a finished episode too; another rank's folder (an episode this store does
+    # not hold, whose id extends one it does) is left alone.
+    for stale in (".tmp-ep003-abc", ".tmp-ep000-k1x_9"):
+        (out / "episodes" / stale / stale.split("-")[1]).mkdir(parents=True)
+    (out / "episodes" / ".tmp-ep003-b-xyz").mkdir()
     resumed = CountingEncoder(enc)
     cache = encode_store(tiny_store, resumed, out, batch_size=3, progress=False)
     assert cache.complete
     assert resumed.frames == 2 * 7  # only the two missing episodes
-    assert not list((out / "episodes").glob(".tmp-*"))
+    assert [p.name for p in (out / "episodes").glob(".tmp-*")] == [".tmp-ep003-b-xyz"]
     again = CountingEncoder(enc)
     encode_store(tiny_store, again, out, batch_size=3, progress=False)
     assert again.frames == 0
