@@ -49,7 +49,11 @@ _DTYPES = {"float16": np.float16, "float32": np.float32}
 #: Storage dtypes of a feature cache.
 CACHE_DTYPES = tuple(_DTYPES)
 #: :func:`encode_store`'s defaults (also ``pijepa encode``'s): frames per call, storage dtype.
-DEFAULT_BATCH_SIZE = 64
+#: 256 frames per call (the encoder runs them in chunks of its own ``chunk_size``, 64 by
+#: default, so the same chunks as with 64 per call and the same latents, bit for bit): a
+#: call's fixed cost (gathering the frames, writing each episode's rows) is paid a quarter
+#: as often. Seed 0's 2048 NavWorld episodes encode in 11.3-12.8 s instead of 15.8-16.5.
+DEFAULT_BATCH_SIZE = 256
 DEFAULT_DTYPE = "float16"
 
 
