@@ -9,6 +9,7 @@ import torch
 from pijepa_trl.cli import main as pijepa_main
 from pijepa_trl.data.episodes import EpisodeStore
 from pijepa_trl.encoders import FeatureCache, encode_store, load_encoder
+from tests.encoders.conftest import make_store
 from tests.torchrun import run_torchrun
 
 ENC_OPTS = {"grid": (2, 2), "dim": 8, "image_size": (32, 32), "channels": (8,)}
@@ -56,6 +57,18 @@ def test_round_trip(tiny_store, tmp_path, enc, dtype):
     assert cache.placeholder(1).sum() == 2
     FeatureCache(tmp_path / "cache", store=store)  # aligned
     assert cache.latents(0, 2, 5).shape == (3, 4, 8) and cache.latents(0, 2, 5).dtype == np.float32
+
+
+def test_the_default_batch_runs_the_chunks_of_64_frame_calls(tmp_path, enc):
+    """256 frames per call by default, run by the encoder in chunks of its chunk_size (64):
+    the latents of 64-frame calls, bit for bit, in a quarter of the calls."""
+    store = make_store(tmp_path / "data", episodes=8, length=40, hw=(32, 32))  # 318 real frames
+    by_64, default = CountingEncoder(enc), CountingEncoder(enc)
+    small = encode_store(store, by_64, tmp_path / "c64", batch_size=64, progress=False)
+    large = encode_store(store, default, tmp_path / "c256", progress=False)
+    assert (by_64.calls, default.calls) == (5, 2) and by_64.frames == default.frames == 318
+    for i in range(8):
+        assert np.array_equal(np.asarray(small.latent(i)), np.asarray(large.latent(i)))
 
 
 def test_interrupted_run_resumes(tiny_store, tmp_path, enc):
