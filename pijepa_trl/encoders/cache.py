@@ -502,8 +502,8 @@ def _remove_stale_writes(episodes: Path, names: set[str]) -> None:
 
     A writer's folder is ``.tmp-{name}-{suffix}`` (``tempfile.mkdtemp``: the suffix has no
     '-'), so the name is what precedes the last '-': episode ``a`` never claims episode
-    ``a-b``'s folder, as a glob ``.tmp-a-*`` would. One listing per run, not one per
-    episode: 2048 episodes paid 2 s of quadratic globbing.
+    ``a-b``'s folder, as a glob ``.tmp-a-*`` would. One listing per run, not one glob
+    per episode: 2048 globs over a folder of 2048 episodes took 3.1 s, the listing 1 ms.
     """
     if not episodes.is_dir():
         return
