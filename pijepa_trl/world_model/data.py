@@ -8,26 +8,9 @@ from tensordict import TensorDict
 
 from pijepa_trl import keys
 from pijepa_trl.data.episodes import EpisodeStore
-from pijepa_trl.data.windows import WindowSampler, check_windows
+from pijepa_trl.data.windows import WindowSampler, check_windows, window_actions
 from pijepa_trl.geometry import poses_to_actions
 from pijepa_trl.normalization import BoundsNormalizer
-
-
-def episode_arrays(
-    store: EpisodeStore, cache, episode: int, normalizer: BoundsNormalizer
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """One episode's latents (T, n, d) as float32 and its normalised local-frame actions
-    (T, 4): ``actions[t]`` is taken at frame t, the last row is zeros (no action after
-    the last frame)."""
-    z = torch.from_numpy(np.array(cache.latent(episode), dtype=np.float32))  # (T, n, d)
-    pose = torch.from_numpy(np.array(store.pose(episode), dtype=np.float64))  # (T, 3)
-    if len(pose) != len(z):
-        raise ValueError(
-            f"episode {episode}: cache has {len(z)} frames but the store has {len(pose)} "
-            "poses; re-encode"
-        )
-    a = poses_to_actions(pose[None], "local")[0].float()  # (T-1, 4)
-    return z, torch.cat((normalizer.normalize(a).values, a.new_zeros(1, 4)))
 
 
 def gather_windows(
@@ -39,26 +22,27 @@ def gather_windows(
     normalizer: BoundsNormalizer,
 ) -> TensorDict:
     """The batch of ``windows`` (B, 2) ``(episode_index, start)`` of ``length`` frames, as
-    :meth:`LatentWindows.gather` gives it, reading only the episodes the windows lie in.
+    :meth:`LatentWindows.gather` gives it, reading only the windows' own rows.
 
     For a fixed list of windows (the validation windows a world model is scored on),
     where :class:`LatentWindows` loads every episode of a split: the main job's 256
-    train-split windows (2048 episodes) take 0.25 s instead of 2.75.
+    train-split windows (2048 episodes) take 0.08 s instead of 2.6-3.4. The latents and
+    actions are the ones :func:`~pijepa_trl.data.windows.window_actions` and the cache
+    give any window; each episode's memory map is opened once.
     """
     cache.check_aligned(store)
     windows = check_windows(store, windows, length)
     if len(windows) == 0:
         raise ValueError("windows: expected at least one (episode, start), found none")
-    latents, actions = [], []
-    loaded = {}
-    for ep, start in windows.tolist():
-        if ep not in loaded:
-            loaded[ep] = episode_arrays(store, cache, ep, normalizer)
-        z, a = loaded[ep]
-        latents.append(z[start : start + length])
-        actions.append(a[start : start + length - 1])
+    rows = windows.tolist()
+    opened = {ep: cache.latent(ep) for ep in dict.fromkeys(ep for ep, _ in rows)}  # once each
+    latents = np.stack([opened[ep][s : s + length] for ep, s in rows]).astype(np.float32)
+    actions = window_actions(store, windows, length, frame="local").float()  # (B, L-1, 4)
     return TensorDict(
-        {keys.LATENT: torch.stack(latents), keys.ACTION: torch.stack(actions)},
+        {
+            keys.LATENT: torch.from_numpy(latents),  # (B, L, n, d)
+            keys.ACTION: normalizer.normalize(actions).values,
+        },
         [len(windows)],
     )
 
@@ -109,7 +93,14 @@ class LatentWindows:
         lat, act, offsets, real = [], [], {}, []
         total = 0
         for ep in episodes:
-            z, a = episode_arrays(store, cache, ep, normalizer)
+            z = torch.from_numpy(np.array(cache.latent(ep), dtype=np.float32))  # (T_ep, n, d)
+            pose = torch.from_numpy(np.array(store.pose(ep), dtype=np.float64))  # (T_ep, 3)
+            if len(pose) != len(z):
+                raise ValueError(
+                    f"episode {ep}: cache has {len(z)} frames but the store has {len(pose)} poses; re-encode"
+                )
+            a = poses_to_actions(pose[None], "local")[0].float()  # (T_ep-1, 4)
+            a = torch.cat((normalizer.normalize(a).values, a.new_zeros(1, 4)))  # pad to T_ep
             offsets[ep] = total
             total += len(z)
             lat.append(z)
